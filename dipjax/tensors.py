@@ -60,14 +60,17 @@ def stokes_dipole_ee(R, e):
     """S_ijk e_j e_k; R (..., 3), e (3,) unit -> (..., 3)."""
     r2 = jnp.sum(R * R, axis=-1, keepdims=True)
     Z = jnp.sum(R * e, axis=-1, keepdims=True)
-    return R * (r2 - 3.0 * Z**2) / r2**2.5
+    inv_r2 = 1.0 / r2
+    return R * (r2 - 3.0 * Z * Z) * inv_r2 * inv_r2 * jnp.sqrt(inv_r2)
 
 
 def potential_quadrupole_ee(R, e):
     """T_ijk e_j e_k; R (..., 3), e (3,) unit -> (..., 3)."""
     r2 = jnp.sum(R * R, axis=-1, keepdims=True)
     Z = jnp.sum(R * e, axis=-1, keepdims=True)
-    return -6.0 * (2.0 * e * Z + R) / r2**2.5 + 30.0 * R * Z**2 / r2**3.5
+    inv_r2 = 1.0 / r2
+    inv_r5 = inv_r2 * inv_r2 * jnp.sqrt(inv_r2)
+    return -6.0 * (2.0 * e * Z + R) * inv_r5 + 30.0 * R * Z * Z * inv_r5 * inv_r2
 
 
 def far_field_velocity(R, e, c_s, c_t):
@@ -86,7 +89,7 @@ def icep_far_field(R, e):
 
 
 # --- Ewald split of c_S S + c_T T (Hasimoto splitting for S, Gaussian screening of 1/r for T) ---
-_TWO_OVER_SQRT_PI = 2.0 / jnp.sqrt(jnp.pi)
+_TWO_OVER_SQRT_PI = 1.1283791670955126  # 2 / sqrt(pi)
 
 
 def real_space_ee(R, e, xi, c_s, c_t):
@@ -94,18 +97,29 @@ def real_space_ee(R, e, xi, c_s, c_t):
 
     R (..., 3), e (3,) unit, xi scalar (1/length) -> (..., 3). Tends to far_field_velocity as xi -> 0
     and decays like exp(-xi^2 r^2). Not defined at R = 0 (the self term is excluded by the caller).
+    With E = erfc(xi r), G = (2/sqrt(pi)) exp(-xi^2 r^2) (PHYSICS-NOTES.md):
+        A_s = R [E/r^3 + xi G/r^2] - R Z^2 b + e Z (2 xi^3 G)
+        A_t = -2 b (2 e Z + R) - 2 (b'/r) R Z^2
+        b = 3E/r^5 + 3 xi G/r^4 + 2 xi^3 G/r^2,
+        b'/r = -15E/r^7 - 15 xi G/r^6 - 10 xi^3 G/r^4 - 4 xi^5 G/r^2
+    evaluated as alpha R + beta Z e with integer powers only (pow is slow on CPU).
     """
     r2 = jnp.sum(R * R, axis=-1, keepdims=True)
-    r = jnp.sqrt(r2)
+    inv_r2 = 1.0 / r2
+    inv_r = jnp.sqrt(inv_r2)
     Z = jnp.sum(R * e, axis=-1, keepdims=True)
-    E = erfc(xi * r)
-    G = _TWO_OVER_SQRT_PI * jnp.exp(-(xi**2) * r2)  # c G, with c = 2/sqrt(pi)
-    xi3G = xi**3 * G
-    b = 3.0 * E / r2**2.5 + 3.0 * xi * G / r2**2 + 2.0 * xi3G / r2
-    a_s = R * (E / (r2 * r) + xi * G / r2) - R * Z**2 * b + e * Z * (2.0 * xi3G)
-    b_prime_over_r = -15.0 * E / r2**3.5 - 15.0 * xi * G / r2**3 - 10.0 * xi3G / r2**2 - 4.0 * xi**5 * G / r2
-    a_t = -2.0 * b * (2.0 * e * Z + R) - 2.0 * b_prime_over_r * R * Z**2
-    return c_s * a_s + c_t * a_t
+    E = erfc(xi * r2 * inv_r)
+    G = _TWO_OVER_SQRT_PI * jnp.exp(-(xi * xi) * r2)
+    xiG = xi * G
+    xi3G = xi * xi * xiG
+    E_r3 = E * inv_r * inv_r2
+    b = (3.0 * E_r3 * inv_r2 + 3.0 * xiG * inv_r2 * inv_r2 + 2.0 * xi3G * inv_r2)
+    b_prime_over_r = -(15.0 * E_r3 * inv_r2 * inv_r2 + 15.0 * xiG * inv_r2 * inv_r2 * inv_r2
+                       + 10.0 * xi3G * inv_r2 * inv_r2 + 4.0 * xi * xi * xi3G * inv_r2)
+    Z2 = Z * Z
+    alpha = c_s * (E_r3 + xiG * inv_r2 - Z2 * b) - 2.0 * c_t * (b + b_prime_over_r * Z2)
+    beta = 2.0 * c_s * xi3G - 4.0 * c_t * b
+    return alpha * R + beta * Z * e
 
 
 def fourier_ee(k, e, xi, c_s, c_t):

@@ -1,0 +1,181 @@
+"""Smooth particle-mesh Ewald (SPME) sums of the far-field dipolophoresis kernel.
+
+For every sphere a it computes u(x_a) = sum_b sum_p K(x_b - x_a + p):ee with K = c_S S + c_T T,
+the coefficients set by the Scene's switches (tensors.kernel_coefficients). Hasimoto splitting:
+
+* real space: the screened kernel tensors.real_space_ee over the Scene's neighbour list, r < r_cut;
+* reciprocal space: every sphere carries the same unit ee source, so ONE structure factor serves
+  S and T, DEP and ICEP. Unit charges are spread with cardinal B-splines onto the mesh, one rfftn,
+  one combined influence function -i B(k) |b(k)|^2 (B the Fourier kernel, |b|^2 the B-spline Euler
+  factor), three irfftn, and interpolation back with the same splines.
+
+The k = 0 mode is removed (zero mean velocity). Parameters come from tuning.choose_ewald through
+the Scene. Everything is differentiable in positions, box lengths, field direction and xi.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_md import partition, space
+
+from dipjax import neighbors, tensors, tuning
+from dipjax.scene import Scene
+
+
+def bspline_weights(frac, order, xp=jnp):
+    """Cardinal B-spline weights M_p(frac + j), j = 0..p-1, for frac in [0, 1); (...,) -> (..., p).
+
+    xp: the array module (jnp inside programs, np for host-side constants).
+    """
+    w = [xp.ones_like(frac)] + [xp.zeros_like(frac)] * (order - 1)
+    for n in range(2, order + 1):
+        new = []
+        for j in range(order):
+            x = frac + j
+            left = x * w[j]
+            right = (n - x) * w[j - 1] if j > 0 else 0.0
+            new.append((left + right) / (n - 1))
+        w = new
+    return xp.stack(w, axis=-1)
+
+
+def euler_factor(grid_size: int, order: int) -> np.ndarray:
+    """|b(m)|^2 of Essmann et al. (1995) for m = 0..K-1 (float64, host); zero where undefined."""
+    m = np.arange(grid_size)
+    knots = np.arange(order - 1)
+    # M_p at the integers 1..p-1, from the same recursion.
+    mp = bspline_weights(np.zeros(()), order, xp=np)[1:]  # M_p(j), j = 1..p-1
+    denom = np.abs(np.sum(mp[None, :] * np.exp(2j * np.pi * np.outer(m, knots) / grid_size), axis=1)) ** 2
+    return np.where(denom > 1e-14, 1.0 / np.maximum(denom, 1e-300), 0.0)
+
+
+@functools.lru_cache(maxsize=64)
+def _mesh_constants(grid: tuple, order: int):
+    """Per-axis Euler factors (rfft layout on the last axis), with odd-kernel Nyquist modes zeroed."""
+    factors = []
+    for axis, k in enumerate(grid):
+        b2 = euler_factor(k, order)
+        if k % 2 == 0:
+            b2[k // 2] = 0.0  # an odd kernel has no real Nyquist component
+        if axis == 2:
+            b2 = b2[: k // 2 + 1]
+        factors.append(b2)
+    return tuple(factors)
+
+
+def _wave_numbers(grid, box):
+    """k-vectors of the rfft layout: three arrays broadcasting to (Kx, Ky, Kz//2+1)."""
+    kx = 2 * jnp.pi * jnp.fft.fftfreq(grid[0], d=1.0 / grid[0]) / box[0]
+    ky = 2 * jnp.pi * jnp.fft.fftfreq(grid[1], d=1.0 / grid[1]) / box[1]
+    kz = 2 * jnp.pi * jnp.fft.rfftfreq(grid[2], d=1.0 / grid[2]) / box[2]
+    return kx[:, None, None], ky[None, :, None], kz[None, None, :]
+
+
+def influence_function(grid, order, box, xi, field, c_s, c_t, dtype):
+    """-i B(k) |b(k)|^2 on the rfft grid, shape (3, Kx, Ky, Kz//2+1) complex."""
+    kx, ky, kz = _wave_numbers(grid, box)
+    k = jnp.stack(jnp.broadcast_arrays(kx, ky, kz), axis=-1)
+    B = tensors.fourier_ee(k, field, xi, c_s, c_t)
+    bx, by, bz = (jnp.asarray(b, dtype) for b in _mesh_constants(tuple(grid), order))
+    euler = bx[:, None, None] * by[None, :, None] * bz[None, None, :]
+    return jnp.moveaxis(B * euler[..., None], -1, 0) * (-1j)
+
+
+def _stencil(positions, box, grid, order):
+    """Flat grid indices (N, p^3) and weights (N, p^3) of each sphere's B-spline stencil."""
+    grid_arr = jnp.asarray(grid)
+    u = positions / box * grid_arr  # grid coordinates
+    base = jnp.floor(u)
+    w = bspline_weights(u - base, order)  # (N, 3, p)
+    offsets = jnp.arange(order)
+    cell = (base.astype(jnp.int32)[:, :, None] - offsets) % grid_arr[None, :, None]  # (N, 3, p)
+    flat = (cell[:, 0, :, None, None] * grid[1] + cell[:, 1, None, :, None]) * grid[2] + cell[:, 2, None, None, :]
+    weight = w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]
+    n = positions.shape[0]
+    return flat.reshape(n, -1), weight.reshape(n, -1)
+
+
+def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
+    """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3)."""
+    dtype = positions.dtype
+    flat, weight = _stencil(positions, box, grid, order)
+    total = grid[0] * grid[1] * grid[2]
+    charge = jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1)).reshape(grid)
+    spectrum = jnp.fft.rfftn(charge)
+    influence = influence_function(grid, order, box, xi, field, c_s, c_t, dtype)
+    fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)).reshape(3, total)
+    gathered = jnp.einsum("np,inp->ni", weight, fields[:, flat])
+    volume = box[0] * box[1] * box[2]
+    return gathered * (total / volume)
+
+
+def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
+    """Real-space part over a Dense neighbour list idx (N, M); positions (N, 3) -> (N, 3)."""
+    R, valid = neighbors.pair_displacements(positions, idx, box)
+    r2 = jnp.sum(R * R, axis=-1)
+    mask = valid & (r2 < r_cut**2) & (r2 > 0)
+    safe = neighbors.safe_separation(R, mask, jnp.asarray([r_cut, 0.0, 0.0], R.dtype))
+    contrib = tensors.real_space_ee(safe, field, xi, c_s, c_t)
+    return jnp.sum(jnp.where(mask[..., None], contrib, 0.0), axis=1)
+
+
+def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t):
+    """sum_b sum_p (c_S S + c_T T)(x_b - x_a + p):ee for every sphere a; positions (N, 3) -> (N, 3).
+
+    idx: jax-md Dense neighbour indices (N, M) covering every pair closer than r_cut; box (3,);
+    xi splitting parameter; field (3,) unit; grid (3 ints) and order static mesh parameters.
+    """
+    wrapped = jnp.mod(positions, box)
+    real = real_space_velocity(wrapped, idx, box, xi, field, r_cut, c_s, c_t)
+    recip = reciprocal_velocity(wrapped, box, xi, field, grid, order, c_s, c_t)
+    return real + recip
+
+
+def velocity(positions, idx, scene: Scene):
+    """Periodic far-field velocity of every sphere, units eps a E0^2 / eta; positions (N, 3) -> (N, 3).
+
+    idx: the scene's jax-md Dense neighbour indices (N, M), from neighbors.neighbor_fn(scene).
+    Returns zeros (and computes nothing) when DEP and ICEP are both off.
+    """
+    if not scene.far_field:
+        return jnp.zeros_like(positions)
+    c_s, c_t = scene.kernel_coefficients
+    return ewald_sum(positions, idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid, scene.order,
+                     c_s, c_t)
+
+
+_jit_ewald_sum = jax.jit(ewald_sum, static_argnums=(5, 6, 7, 8, 9))
+
+
+def periodic_sums(positions, box, tol=1e-6):
+    """The two periodic sums of the paper's appendix, field along z, by SPME.
+
+    positions (N, 3) and box (3,) in sphere radii; tol the relative RMS error of each sum.
+    Returns (u_s, u_t), each (N, 3): u_s = sum_b sum_p S(x_b - x_a + p):zz and the same with T.
+    Parameters are tuned per sum (host side, from tuning.choose_ewald); evaluation is jitted.
+    """
+    positions = jnp.asarray(positions)
+    box_np = np.asarray(box, dtype=float).reshape(-1)
+    if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 1:
+        raise ValueError(f"positions has shape {positions.shape}: an (N, 3) array with N >= 1 is required")
+    if not np.all(np.isfinite(np.asarray(positions))):
+        raise ValueError("positions contain NaN or Inf: every coordinate must be finite")
+    if box_np.shape != (3,) or not np.all(np.isfinite(box_np)) or np.any(box_np <= 0):
+        raise ValueError(f"box={box!r}: three finite positive box lengths are required")
+    if not (1e-12 <= float(tol) <= 1e-1):
+        raise ValueError(f"tol={tol!r}: the tolerance must lie in [1e-12, 1e-1]")
+    field = jnp.asarray([0.0, 0.0, 1.0], positions.dtype)
+    box_j = jnp.asarray(box_np, positions.dtype)
+    wrapped = jnp.mod(positions, box_j)
+    out = []
+    for c_s, c_t in ((1.0, 0.0), (0.0, 1.0)):
+        choice = tuning.choose_ewald(positions.shape[0], tuple(box_np), float(tol), c_s, c_t)
+        displacement, _ = space.periodic(box_np)
+        nbrs = partition.neighbor_list(displacement, box_np, choice.r_cut, format=partition.Dense).allocate(wrapped)
+        out.append(_jit_ewald_sum(positions, nbrs.idx, box_j, jnp.asarray(choice.xi, positions.dtype), field,
+                                  choice.r_cut, choice.grid, choice.order, c_s, c_t))
+    return tuple(out)
