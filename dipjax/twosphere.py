@@ -1,0 +1,422 @@
+"""Exact two-sphere dipolophoresis (DEP and ICEP) by twin multipole expansions (offline solver).
+
+Problem (units: radius a = 1, field E0 = 1, velocities eps a E0^2 / eta, forces eps a^2 E0^2).
+Two identical ideally polarizable spheres, centres x_a = 0 and x_b = R z_hat, in unbounded
+electrolyte under a uniform unit field e, thin Debye layers:
+  electric:  Laplace outside, phi -> -e.x, insulating surfaces dphi/dn = 0; each sphere a
+             conductor at phi0_i = surface mean of phi (zero net charge); zeta = phi0_i - phi.
+  ICEP:      Helmholtz-Smoluchowski slip u_s = zeta grad_s phi = -(1/2) grad_s (phi - phi0)^2;
+             spheres force- and torque-free.
+  DEP:       F_i = -(1/2) oint |grad_s phi|^2 n dA (Maxwell stress, E.n = 0); torque-free, no slip.
+The relative velocity V = U_b - U_a = [A cos^2 th + B sin^2 th] R_hat + C sin th cos th th_hat,
+th the angle between R and e, th_hat = dR_hat/dth.
+
+Method: twin multipole expansions, with the re-expansion done by quadrature. Around each centre
+the disturbance is a truncated sum (degrees n = 1..L) of decaying solid harmonics r^-(n+1) Y_n^m
+(electric) and of Lamb's general exterior solution (pressure, potential and toroidal families,
+Happel & Brenner 3.2). The azimuthal split is exact because both centres lie on the z axis:
+  field parallel to R  (phi_inf = -z):  m = 0;
+  field perpendicular   (phi_inf = -x):  m = 1;
+  A: m = 0 slip/force from the m = 0 field; B: the m = 0 part of the m = 1 field squared (the
+  m = 2 part moves nothing); C: the m = 1 cross term of the two fields.
+Boundary conditions are imposed in Galerkin form: the trace of the partner's expansion on a
+sphere is projected onto that sphere's scalar (electric) or vector spherical harmonics of
+degree <= L by Gauss-Legendre quadrature in cos(theta) (the phi integral is analytic). This is
+the classical twin multipole method (Saintillan 2008, Jeffrey & Onishi 1984) with the addition
+theorems replaced by exact-to-rounding quadrature, which keeps one code path for the potential,
+all three Lamb families and all rigid-body motions, and makes the Stokes solver testable on
+classical resistance problems. Why not bispherical coordinates: they are best at contact, but
+the slip-driven m = 1 Stokes problem has no compact bispherical form; the multipole method
+converges geometrically like exp(-L mu0), cosh mu0 = R/2, which reaches R = 2.005 (mu0 = 0.071)
+with L of a few hundred.
+
+Truncation: L(R) = ceil(L_SCALE / mu0) + L_MIN, quadrature nodes NQ = 2 L + 48. The convergence
+estimate is the change when L grows by 25 %.
+
+Lubrication (gap eps = R - 2 -> 0, measured, see `main`): the electric problem stays regular
+(insulating spheres: finite field in the gap, finite DEP force), so the squeeze resistance
+~ 1/eps makes A and B vanish linearly in eps, while C, resisted only by log(1/eps) terms,
+tends to a finite limit slowly. Below the last tabulated point the interpolant
+(`dipjax.nearfield`) scales A and B linearly to zero at contact and holds C.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+import numpy as np
+import scipy.linalg
+
+GENERATOR_VERSION = "1.0"
+MECHANISMS = ("dep", "icep")
+L_SCALE = 14.0
+L_MIN = 12
+DATA_DIR = os.path.join(os.path.dirname(__file__), "data")
+TABLE_FILE = "twosphere_tables.npz"
+META_FILE = "twosphere_tables.json"
+
+
+# ----------------------------------------------------------------------------------------------
+# Angular functions and Lamb's exterior families
+# ----------------------------------------------------------------------------------------------
+def _legendre(L, x):
+    """P_n(x) and P_n'(x), n = 0..L; x (N,) -> two arrays (L+1, N)."""
+    P = np.zeros((L + 1, x.size))
+    dP = np.zeros_like(P)
+    P[0] = 1.0
+    if L >= 1:
+        P[1] = x
+        dP[1] = 1.0
+    for n in range(2, L + 1):
+        P[n] = ((2 * n - 1) * x * P[n - 1] - (n - 1) * P[n - 2]) / n
+        dP[n] = dP[n - 2] + (2 * n - 1) * P[n - 1]
+    return P, dP
+
+
+def _angular(m, L, x, s):
+    """Stripped angular functions of degree 1..L at cos(theta) = x, sin(theta) = s.
+
+    Returns Y, Yt = dY/dtheta, Yp = (1/sin) dY/dphi, Q: each (L, N). For m = 1, Y = P_n^1 cos(phi)
+    / sqrt(n(n+1)) with cos(phi) stripped from Y, Yt and sin(phi) from Yp; Q is the theta
+    component of grad_s(Y sin-type) x r_hat (cos(phi) stripped). m = 0: Yp = Q = 0.
+    """
+    P, dP = _legendre(L, x)
+    n = np.arange(1, L + 1)[:, None]
+    P, dP = P[1:], dP[1:]
+    if m == 0:
+        z = np.zeros_like(P)
+        return P, -s * dP, z, z
+    nrm = 1.0 / np.sqrt(n * (n + 1.0))
+    return s * dP * nrm, (n * (n + 1.0) * P - x * dP) * nrm, -dP * nrm, dP * nrm
+
+
+def _families(m, L, r, x, s):
+    """Solid harmonics and Lamb's exterior families about one centre, at points (r, theta).
+
+    Returns pot (L, N) and velocity fields phi, p, chi, each (3, L, N) as stripped spherical
+    components (r, theta, phi) in the source frame. Degree n:
+      pot = r^-(n+1) Y;  phi = grad pot;
+      p: pressure r^-(n+1) Y, u = (2-n)/(2n(2n-1)) r^2 grad p + (n+1)/(n(2n-1)) x p;
+      chi: u = curl(x r^-(n+1) Y_sin) (m = 1 only).
+    """
+    Y, Yt, Yp, Q = _angular(m, L, x, s)
+    n = np.arange(1, L + 1)[:, None]
+    logr = np.log(r)[None, :]
+    rn = np.exp(-n * logr)  # r^-n
+    rn1 = rn / r
+    rn2 = rn1 / r
+    pot = rn1 * Y
+    phi = np.stack([-(n + 1) * rn2 * Y, rn2 * Yt, rn2 * Yp])
+    alpha = (n + 1.0) / (2.0 * (2 * n - 1.0))
+    beta = (2.0 - n) / (2.0 * n * (2 * n - 1.0))
+    p = np.stack([alpha * rn * Y, beta * rn * Yt, beta * rn * Yp])
+    chi = np.stack([np.zeros_like(Y), rn1 * Q, -rn1 * Yt])
+    return pot, phi, p, chi
+
+
+def _to_target(u, xs, ss, xt, st):
+    """Rotate stripped spherical components (3, K, N) from a source frame to the target frame."""
+    u_rho = u[0] * ss + u[1] * xs
+    u_z = u[0] * xs - u[1] * ss
+    return np.stack([u_rho * st + u_z * xt, u_rho * xt - u_z * st, u[2]])
+
+
+# ----------------------------------------------------------------------------------------------
+# The discretised problem for one azimuthal order
+# ----------------------------------------------------------------------------------------------
+def truncation(R):
+    """Default truncation order L(R) for separation R > 2 (int)."""
+    mu0 = math.acosh(R / 2.0)
+    return int(math.ceil(L_SCALE / mu0)) + L_MIN
+
+
+def _check_R(R):
+    R = float(R)
+    if not math.isfinite(R) or R <= 2.0:
+        raise ValueError(f"R={R!r}: the centre-to-centre distance must be finite and > 2 (radii 1)")
+    return R
+
+
+class _System:
+    """Quadrature nodes, harmonic traces and Galerkin projections for order m, centres z_c."""
+
+    def __init__(self, m, centres, L, nq):
+        self.m, self.L, self.centres = m, L, list(centres)
+        self.x, self.w = np.polynomial.legendre.leggauss(nq)
+        self.s = np.sqrt(1.0 - self.x**2)
+        nc = len(self.centres)
+        Y, Yt, Yp, Q = _angular(m, L, self.x, self.s)
+        l = np.arange(1, L + 1)[:, None]
+        self.test_r = Y * self.w
+        self.test_g = np.stack([Yt, Yp]) * self.w / (l * (l + 1.0))
+        self.test_t = np.stack([Q, -Yt]) * self.w
+        # traces[t][s] = (pot, phi, p, chi) of source s on target t, target-frame components
+        self.traces = [[None] * nc for _ in range(nc)]
+        for t, zt in enumerate(self.centres):
+            for k, zs in enumerate(self.centres):
+                if t == k:
+                    pot, phi, p, chi = _families(m, L, np.ones_like(self.x), self.x, self.s)
+                else:
+                    dz = zt + self.x - zs
+                    r = np.hypot(self.s, dz)
+                    xs, ss = dz / r, self.s / r
+                    pot, phi, p, chi = _families(m, L, r, xs, ss)
+                    phi, p, chi = (_to_target(f, xs, ss, self.x, self.s) for f in (phi, p, chi))
+                self.traces[t][k] = (pot, phi, p, chi)
+
+    def project(self, u):
+        """Galerkin projection of target-frame fields u (3, K, N) -> (n_test, K)."""
+        rows = [self.test_r @ u[0].T, self.test_g[0] @ u[1].T + self.test_g[1] @ u[2].T]
+        if self.m == 1:
+            rows.append(self.test_t[0] @ u[1].T + self.test_t[1] @ u[2].T)
+        return np.concatenate(rows, axis=0)
+
+    def rigid(self):
+        """Stripped rigid motions on a unit sphere: list of (3, N): U along z (m=0) or x, Omega_y."""
+        x, s = self.x, self.s
+        if self.m == 0:
+            return [np.stack([x, -s, 0 * x])]
+        return [np.stack([s, x, -np.ones_like(x)]), np.stack([0 * x, np.ones_like(x), -x])]
+
+    # ---- electric ---------------------------------------------------------------------------
+    def electric(self):
+        """Solve the Neumann problem; per sphere (psi, dpsi/dtheta, psi/sin) at the nodes."""
+        nc, L = len(self.centres), self.L
+        M = np.zeros((nc * L, nc * L))
+        rhs = np.zeros(nc * L)
+        x, s = self.x, self.s
+        inc_grad = np.stack([-x, s, 0 * x]) if self.m == 0 else np.stack([-s, -x, np.ones_like(x)])
+        for t in range(nc):
+            for k in range(nc):
+                M[t * L:(t + 1) * L, k * L:(k + 1) * L] = self.test_r @ self.traces[t][k][1][0].T
+            rhs[t * L:(t + 1) * L] = -self.test_r @ inc_grad[0]
+        a = np.linalg.solve(M, rhs)
+        out = []
+        for t, zt in enumerate(self.centres):
+            val = -(zt + x) if self.m == 0 else -s.copy()
+            dth = inc_grad[1].copy()
+            for k in range(nc):
+                pot, phi = self.traces[t][k][:2]
+                ak = a[k * L:(k + 1) * L]
+                val = val + ak @ pot
+                dth = dth + ak @ phi[1]
+            if self.m == 0:
+                val = val - 0.5 * np.sum(self.w * val)  # surface mean: the conductor's potential
+            out.append((val, dth, val / s))
+        return out, a
+
+    # ---- Stokes -----------------------------------------------------------------------------
+    def stokes_matrix(self):
+        """Columns: Lamb coefficients (phi_1..L, p_1..L[, chi_1..L]) per sphere, then rigid motions."""
+        nc, L = len(self.centres), self.L
+        nfam = 2 if self.m == 0 else 3
+        nr = len(self.rigid())
+        blocks = []
+        for t in range(nc):
+            row = []
+            for k in range(nc):
+                _, phi, p, chi = self.traces[t][k]
+                fams = [phi, p] if self.m == 0 else [phi, p, chi]
+                row.append(self.project(np.concatenate(fams, axis=1)))
+            rig = np.zeros((nfam * L, nr * nc))
+            for j, g in enumerate(self.rigid()):
+                rig[:, t * nr + j] = -self.project(g[:, None, :])[:, 0]
+            row.append(rig)
+            blocks.append(np.concatenate(row, axis=1))
+        return np.concatenate(blocks, axis=0), nfam, nr
+
+    def _index(self, nfam):
+        """Column indices of the force (p_1) and torque (chi_1) coefficients of each sphere."""
+        L = self.L
+        force = [k * nfam * L + L for k in range(len(self.centres))]
+        torque = [k * nfam * L + 2 * L for k in range(len(self.centres))] if nfam == 3 else []
+        return force, torque
+
+    def y1(self):
+        """Value factor of the degree-1 angular function (P_1 = cos; P_1^1/sqrt 2 = sin/sqrt 2)."""
+        return 1.0 if self.m == 0 else 1.0 / math.sqrt(2.0)
+
+    def mobility(self, slips, forces, torques=None):
+        """Rigid velocities for prescribed slip, force and torque on each sphere.
+
+        slips: list over spheres of (3, N) stripped surface velocities, or a list of such lists
+        (several right-hand sides); forces/torques: arrays (n_rhs, n_spheres) of the non-
+        hydrodynamic force (z for m = 0, x for m = 1) and torque (y, m = 1) on each sphere.
+        Returns (n_rhs, n_spheres * n_rigid): per sphere U (and Omega_y for m = 1).
+        """
+        Mfull, nfam, nr = self.stokes_matrix()
+        fcol, tcol = self._index(nfam)
+        known = fcol + tcol
+        unknown = np.setdiff1d(np.arange(Mfull.shape[1]), known)
+        lu = scipy.linalg.lu_factor(Mfull[:, unknown])
+        forces = np.atleast_2d(forces)
+        torques = np.zeros_like(forces) if torques is None else np.atleast_2d(torques)
+        res = []
+        for i, sl in enumerate(slips):
+            rhs = np.concatenate([self.project(u[:, None, :])[:, 0] for u in sl])
+            cf = forces[i] / (4.0 * math.pi * self.y1())
+            rhs = rhs - Mfull[:, fcol] @ cf
+            if tcol:
+                ct = torques[i] / (8.0 * math.pi * self.y1())
+                rhs = rhs - Mfull[:, tcol] @ ct
+            sol = scipy.linalg.lu_solve(lu, rhs)
+            res.append(sol[-nr * len(self.centres):])
+        return np.array(res)
+
+    def resistance(self, velocities):
+        """Hydrodynamic force (and torque, m = 1) on each sphere for prescribed rigid motions.
+
+        velocities: (n_spheres, n_rigid) rigid-motion amplitudes; returns (forces, torques) with
+        shapes (n_spheres,) (torques empty for m = 0).
+        """
+        Mfull, nfam, nr = self.stokes_matrix()
+        ncoef = Mfull.shape[1] - nr * len(self.centres)
+        rhs = -Mfull[:, ncoef:] @ np.asarray(velocities, float).ravel()
+        c = np.linalg.solve(Mfull[:, :ncoef], rhs)
+        fcol, tcol = self._index(nfam)
+        forces = -4.0 * math.pi * self.y1() * c[fcol]
+        torques = -8.0 * math.pi * self.y1() * c[tcol] if tcol else np.zeros(0)
+        return forces, torques
+
+
+# ----------------------------------------------------------------------------------------------
+# Pair functions
+# ----------------------------------------------------------------------------------------------
+def _dep_forces(sys0, el0, el1, sphere):
+    """DEP force components (A: z, B: z, C: x) on one sphere from the surface fields."""
+    x, s, w = sys0.x, sys0.s, sys0.w
+    _, d0, _ = el0[sphere]
+    f1, d1, q1 = el1[sphere]
+    fa = -math.pi * np.sum(w * d0**2 * x)
+    fb = -0.5 * math.pi * np.sum(w * (d1**2 + q1**2) * x)
+    fc = -math.pi * np.sum(w * d0 * d1 * s)
+    return fa, fb, fc
+
+
+def solve(R, L=None, nq=None):
+    """A, B, C of DEP and ICEP at separation R (> 2) with truncation order L.
+
+    Returns {"dep": (A, B, C), "icep": (A, B, C), "L": L, "nq": nq}.
+    """
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    nq = 2 * L + 48 if nq is None else int(nq)
+    centres = (0.0, R)
+    sys0, sys1 = _System(0, centres, L, nq), _System(1, centres, L, nq)
+    el0, _ = sys0.electric()
+    el1, _ = sys1.electric()
+    # slips (stripped) on each sphere
+    slip_a, slip_b, slip_c = [], [], []
+    for t in range(2):
+        f0, d0, _ = el0[t]
+        f1, d1, q1 = el1[t]
+        z = np.zeros_like(f0)
+        slip_a.append(np.stack([z, -f0 * d0, z]))
+        slip_b.append(np.stack([z, -0.5 * f1 * d1, z]))
+        slip_c.append(np.stack([z, -(d0 * f1 + f0 * d1), f0 * q1]))
+    dep = [_dep_forces(sys0, el0, el1, t) for t in range(2)]
+    zero2 = [np.zeros((3, nq))] * 2
+    u0 = sys0.mobility([slip_a, slip_b, zero2, zero2],
+                       np.array([[0, 0], [0, 0], [dep[0][0], dep[1][0]], [dep[0][1], dep[1][1]]]))
+    u1 = sys1.mobility([slip_c, zero2], np.array([[0, 0], [dep[0][2], dep[1][2]]]))
+    # u0 rows: (U_a, U_b); u1 rows: (U_a, Om_a, U_b, Om_b)
+    icep = (u0[0, 1] - u0[0, 0], u0[1, 1] - u0[1, 0], -(u1[0, 2] - u1[0, 0]))
+    dep_v = (u0[2, 1] - u0[2, 0], u0[3, 1] - u0[3, 0], -(u1[1, 2] - u1[1, 0]))
+    return {"dep": tuple(map(float, dep_v)), "icep": tuple(map(float, icep)), "L": L, "nq": nq}
+
+
+def solve_converged(R, L=None, growth=1.25):
+    """Solve at L and at growth*L; returns the finer result plus "error": the largest change of
+    each mechanism's (A, B, C) relative to max(|A|, |B|, |C|) of that mechanism."""
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    coarse = solve(R, L)
+    fine = solve(R, int(math.ceil(growth * L)))
+    err = {}
+    for mech in MECHANISMS:
+        c, f = np.array(coarse[mech]), np.array(fine[mech])
+        err[mech] = float(np.max(np.abs(f - c)) / np.max(np.abs(f)))
+    fine["error"] = err
+    fine["L_coarse"] = L
+    return fine
+
+
+def isolated_sphere(L=8, nq=64):
+    """One sphere in the unit field along z: surface (psi, ICEO slip u_theta) at Gauss nodes
+    x = cos(theta), and the Lamb coefficients; for tests. Returns dict of arrays."""
+    sys0 = _System(0, (0.0,), L, nq)
+    (el,), a = sys0.electric()
+    psi, dpsi, _ = el
+    slip = np.stack([0 * psi, -psi * dpsi, 0 * psi])
+    Mfull, nfam, nr = sys0.stokes_matrix()
+    fcol, _ = sys0._index(nfam)
+    unknown = np.setdiff1d(np.arange(Mfull.shape[1]), fcol)
+    sol = np.linalg.solve(Mfull[:, unknown], sys0.project(slip[:, None, :])[:, 0])
+    coef = np.zeros(Mfull.shape[1])
+    coef[unknown] = sol
+    return {"x": sys0.x, "psi": psi, "dpsi": dpsi, "slip_theta": slip[1], "potential_coef": a,
+            "phi_coef": coef[:L], "p_coef": coef[L:2 * L], "U": coef[-1]}
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables
+# ----------------------------------------------------------------------------------------------
+R_MIN_TABLE = 2.001
+R_MAX_TABLE = 8.0
+N_TABLE = 64
+
+
+def table_nodes(n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE):
+    """Chebyshev (second kind, endpoints included) nodes in s = log(R - 2), ascending R."""
+    s0, s1 = math.log(r_min - 2.0), math.log(r_max - 2.0)
+    k = np.arange(n)
+    s = 0.5 * (s0 + s1) - 0.5 * (s1 - s0) * np.cos(math.pi * k / (n - 1))
+    return 2.0 + np.exp(s)
+
+
+def generate_tables(path=DATA_DIR, n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE, verbose=True):
+    """Solve at the table nodes, write the .npz table and the JSON metadata; returns the metadata."""
+    R = table_nodes(n, r_min, r_max)
+    vals = {m: np.zeros((n, 3)) for m in MECHANISMS}
+    err = {m: np.zeros(n) for m in MECHANISMS}
+    Ls = np.zeros(n, int)
+    t0 = time.time()
+    for i, r in enumerate(R):
+        res = solve_converged(r)
+        Ls[i] = res["L"]
+        for m in MECHANISMS:
+            vals[m][i] = res[m]
+            err[m][i] = res["error"][m]
+        if verbose:
+            print(f"R={r:.6f} L={res['L']} err dep={err['dep'][i]:.1e} icep={err['icep'][i]:.1e} "
+                  f"({time.time() - t0:.0f} s)", flush=True)
+    os.makedirs(path, exist_ok=True)
+    np.savez(os.path.join(path, TABLE_FILE), R=R, dep=vals["dep"], icep=vals["icep"],
+             dep_error=err["dep"], icep_error=err["icep"], L=Ls)
+    meta = {
+        "generator": "dipjax.twosphere", "generator_version": GENERATOR_VERSION,
+        "method": "twin multipole expansions (Lamb), Galerkin re-expansion by Gauss-Legendre",
+        "nodes": "Chebyshev-Lobatto in s = log(R - 2)", "n_nodes": n, "R_min": r_min, "R_max": r_max,
+        "truncation": f"L = ceil({L_SCALE} / acosh(R/2)) + {L_MIN}, nq = 2L + 48; "
+                      "error estimate = change from L to ceil(1.25 L), relative to max(|A|,|B|,|C|)",
+        "L_range": [int(Ls.min()), int(Ls.max())],
+        "max_error": {m: float(err[m].max()) for m in MECHANISMS},
+        "max_error_R_ge_2.1": {m: float(err[m][R >= 2.1].max()) for m in MECHANISMS},
+        "columns": "A, B, C of V = U_b - U_a",
+        "below_R_min": "A, B scaled linearly to 0 at R = 2; C held (dipjax.nearfield)",
+    }
+    with open(os.path.join(path, META_FILE), "w") as fh:
+        json.dump(meta, fh, indent=1)
+    return meta
+
+
+def main():
+    """Regenerate the shipped tables (deterministic): python -m dipjax.twosphere."""
+    meta = generate_tables()
+    print(json.dumps(meta, indent=1))
+
+
+if __name__ == "__main__":
+    main()
