@@ -151,16 +151,18 @@ def fft_size(n: int) -> int:
         m += 1
 
 
-#: Relative costs of one pair evaluation, one B-spline stencil point (spread or gather, per
-#: component), and one FFT butterfly (grid points x log2 grid points), measured on CPU.
-COST_PAIR, COST_STENCIL, COST_FFT = 1.0, 0.6, 1.5
+#: Measured costs in ns on the reference 2-core CPU (float64, jit): one listed pair of the Dense
+#: neighbour list (kernel evaluation; padding included), one B-spline stencil point (weights,
+#: spreading and the three-component gather together), one mesh point (influence function, one
+#: rfftn and three irfftn). See benchmarks/ewald_time_vs_error.py.
+COST_PAIR_NS, COST_STENCIL_NS, COST_GRID_NS = 85.0, 12.5, 40.0
 
 
 def cost_model(n, n_density, list_cutoff, grid, order):
-    """Predicted relative cost of one velocity evaluation."""
+    """Predicted time of one velocity evaluation, in ns."""
     pairs = n * n_density * 4.0 / 3.0 * math.pi * list_cutoff**3
     points = grid[0] * grid[1] * grid[2]
-    return COST_PAIR * pairs + COST_STENCIL * 4 * n * order**3 + COST_FFT * 2 * points * math.log2(points)
+    return COST_PAIR_NS * pairs + COST_STENCIL_NS * n * order**3 + COST_GRID_NS * points
 
 
 def _smallest_r_cut(xi, budget, n_density, c_s, c_t):
@@ -219,9 +221,9 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
     best = None
     for xi in np.geomspace(0.15, 3.0, 24):
         r_cut = _smallest_r_cut(xi, budget, n_density, c_s, c_t)
-        if 2 * r_cut > min(box):
-            continue
         list_cut = max(r_cut, min_list_cutoff) + skin
+        if 2 * list_cut > min(box):  # minimum image needs the whole list within half a box
+            continue
         for p in orders:
             grid = _coarsest_grid(xi, box, p, budget, n_density, c_s, c_t)
             if grid is None:

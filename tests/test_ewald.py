@@ -1,0 +1,177 @@
+"""SPME against an independent structure-factor Ewald sum (tests/ewald_reference.py).
+
+The reference is proven first (xi independence, brute-force image sums, self images); then SPME's
+relative RMS velocity error ||u - u_ref|| / ||u_ref|| is checked against the requested tolerance.
+"""
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dipjax  # noqa: F401
+from dipjax import Scene, ewald, neighbors, packing
+from ewald_reference import brute_force_images, ewald_reference
+
+L = 20.0
+ICEP_DEP = (-9 / 8, -11 / 24 + 1 / 12)
+
+
+def rel_rms(u, ref):
+    u, ref = np.asarray(u), np.asarray(ref)
+    return float(np.sqrt(np.mean((u - ref) ** 2) / np.mean(ref**2)))
+
+
+@functools.lru_cache(maxsize=None)
+def configuration(phi, box=(L, L, L), seed=3):
+    n = int(round(phi * np.prod(box) / (4 / 3 * math.pi)))
+    return packing.random_packing(n, box, seed=seed)
+
+
+@functools.lru_cache(maxsize=None)
+def reference(phi, box=(L, L, L), c_s=ICEP_DEP[0], c_t=ICEP_DEP[1]):
+    return ewald_reference(configuration(phi, box), box, c_s=c_s, c_t=c_t, s=6.5)
+
+
+def spme(x, scene):
+    nbrs = neighbors.neighbor_fn(scene).allocate(jnp.asarray(x, scene.real_dtype))
+    return jax.jit(ewald.velocity)(jnp.asarray(x, scene.real_dtype), nbrs.idx, scene)
+
+
+# ---------- the reference is right ----------
+def test_reference_independent_of_xi():
+    rng = np.random.default_rng(0)
+    box = np.array([9.0, 10.0, 11.0])
+    x = rng.random((30, 3)) * box
+    for c_s, c_t in ((1.0, 0.0), (0.0, 1.0)):
+        a = ewald_reference(x, box, c_s=c_s, c_t=c_t, xi=0.35, s=7.0)
+        b = ewald_reference(x, box, c_s=c_s, c_t=c_t, xi=0.8, s=7.0)
+        # both truncations are ~exp(-49): the difference is round-off of sums of O(1) terms
+        assert np.max(np.abs(a - b)) / np.max(np.abs(a)) < 1e-12
+
+
+def test_reference_T_matches_extrapolated_image_sum():
+    """T's direct sum over spheres of whole cells converges (absolutely, as radius^-2 in the
+    truncation); a Richardson extrapolation in the radius must agree with the Ewald value."""
+    rng = np.random.default_rng(1)
+    box = np.array([6.0, 6.0, 6.0])
+    x = rng.random((8, 3)) * box
+    ref = ewald_reference(x, box, c_s=0.0, c_t=1.0, s=7.0)
+    radii = (6.0, 9.0, 12.0)
+    sums = [brute_force_images(x, box, radius=r) for r in radii]
+    errs = [rel_rms(s, ref) for s in sums]
+    assert errs[2] < errs[1] < errs[0]  # converging towards the reference
+    # fit u(R) = u_inf + c / R^2 through the two largest radii
+    r1, r2 = radii[1], radii[2]
+    u_inf = (sums[2] * r2**2 - sums[1] * r1**2) / (r2**2 - r1**2)
+    assert rel_rms(u_inf, ref) < 0.2 * errs[2]
+
+
+def test_reference_self_images_vanish():
+    box = np.array([7.0, 8.0, 9.0])
+    u = ewald_reference(np.array([[1.0, 2.0, 3.0]]), box, c_s=1.0, c_t=1.0)
+    assert np.max(np.abs(u)) < 1e-14
+
+
+# ---------- SPME against the reference ----------
+FAST_CASES = [(0.3, 1e-3), (0.3, 1e-5), (0.3, 1e-8), (0.05, 1e-6), (0.55, 1e-4)]
+SLOW_CASES = [(phi, tol) for phi in (0.05, 0.3, 0.55) for tol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)]
+
+
+def _check_case(phi, tol):
+    x = configuration(phi)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=tol)
+    err = rel_rms(spme(x, scene), reference(phi))
+    assert err <= tol, f"phi={phi} tol={tol:g}: achieved {err:.2e} (predicted {scene.predicted_error:.2e})"
+    return err
+
+
+@pytest.mark.parametrize("phi, tol", FAST_CASES)
+def test_spme_reaches_tolerance(phi, tol):
+    _check_case(phi, tol)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("phi, tol", SLOW_CASES)
+def test_spme_reaches_tolerance_full_matrix(phi, tol):
+    _check_case(phi, tol)
+
+
+def test_spme_non_cubic_box_and_oblique_field():
+    box = (16.0, 20.0, 26.0)
+    x = configuration(0.3, box)
+    field = np.array([0.2, -0.3, 1.0]) / np.linalg.norm([0.2, -0.3, 1.0])
+    ref = ewald_reference(x, box, e=field, c_s=ICEP_DEP[0], c_t=ICEP_DEP[1], s=6.5)
+    for tol in (1e-4, 1e-7):
+        scene = Scene.create(x.shape[0], box, tol=tol, field=field)
+        assert rel_rms(spme(x, scene), ref) <= tol
+
+
+def test_periodic_sums_separately():
+    x = configuration(0.3)
+    u_s, u_t = ewald.periodic_sums(x, (L, L, L), tol=1e-6)
+    assert rel_rms(u_s, reference(0.3, c_s=1.0, c_t=0.0)) <= 1e-6
+    assert rel_rms(u_t, reference(0.3, c_s=0.0, c_t=1.0)) <= 1e-6
+    with pytest.raises(ValueError, match="NaN"):
+        ewald.periodic_sums(np.full((3, 3), np.nan), (L, L, L))
+
+
+def test_mean_velocity_is_zero():
+    x = configuration(0.3)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
+    u = np.asarray(spme(x, scene))
+    # every term is odd in R and k = 0 is removed: the mean is round-off of O(1) sums
+    assert np.max(np.abs(u.mean(axis=0))) < 1e-13 * np.sqrt(np.mean(u**2)) * x.shape[0]
+
+
+def test_float32_reaches_1e5():
+    x = configuration(0.3)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-5, dtype="float32")
+    u = spme(x, scene)
+    assert u.dtype == jnp.float32
+    assert rel_rms(u, reference(0.3)) <= 1e-5
+
+
+def test_switches_change_kernel():
+    x = configuration(0.05)
+    dep_only = Scene.create(x.shape[0], (L, L, L), tol=1e-6, icep=False)
+    ref = ewald_reference(x, (L, L, L), c_s=0.0, c_t=1 / 12, s=6.5)
+    assert rel_rms(spme(x, dep_only), ref) <= 1e-6
+    off = Scene.create(x.shape[0], (L, L, L), dep=False, icep=False)
+    assert np.all(np.asarray(ewald.velocity(jnp.asarray(x), None, off)) == 0.0)
+
+
+def test_gradients_match_finite_differences():
+    """d(w . u)/dx and d(w . u)/dL by jax.grad against central differences (step 1e-5: truncation
+    ~1e-10, round-off ~1e-11 relative to the O(1) derivative)."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(configuration(0.05))
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-8)
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    w = jnp.asarray(rng.normal(size=x.shape))
+
+    def objective(pos, box):
+        return jnp.sum(w * ewald.velocity(pos, idx, scene.replace(box=box)))
+
+    gx, gb = jax.jit(jax.grad(objective, argnums=(0, 1)))(x, scene.box)
+    h = 1e-5
+    for a, d in ((0, 2), (7, 0), (11, 1)):
+        dx = jnp.zeros_like(x).at[a, d].set(h)
+        fd = (objective(x + dx, scene.box) - objective(x - dx, scene.box)) / (2 * h)
+        np.testing.assert_allclose(gx[a, d], fd, rtol=1e-6, atol=1e-9)
+    for d in range(3):
+        db = jnp.zeros(3).at[d].set(h)
+        fd = (objective(x, scene.box + db) - objective(x, scene.box - db)) / (2 * h)
+        np.testing.assert_allclose(gb[d], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_vmap_over_boxes():
+    x = jnp.asarray(configuration(0.05))
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    boxes = jnp.stack([scene.box, scene.box * 1.02])
+    batched = jax.vmap(lambda b: ewald.velocity(x * b / scene.box, idx, scene.replace(box=b)))(boxes)
+    single = ewald.velocity(x * boxes[1] / scene.box, idx, scene.replace(box=boxes[1]))
+    np.testing.assert_allclose(batched[1], single, rtol=1e-12, atol=1e-14)
