@@ -343,6 +343,41 @@ def solve_converged(R, L=None, growth=1.25):
     return fine
 
 
+def surface_potential(R, m, L=None, nq=None):
+    """Electric problem alone, field along z (m = 0) or x (m = 1) for spheres at z = 0 and R.
+
+    Returns (x, [(psi, dpsi/dtheta) for sphere a, b]): x (nq,) Gauss nodes cos(theta) of each
+    sphere's own polar angle; psi = phi - phi0 (m = 1: the cos(phi) amplitude), each (nq,).
+    """
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    sys = _System(m, (0.0, R), L, 2 * L + 48 if nq is None else int(nq))
+    el, _ = sys.electric()
+    return sys.x, [(f, d) for f, d, _ in el]
+
+
+def resistance(R, m, velocities, L=None):
+    """Rigid spheres at z = 0 and R, no slip: hydrodynamic forces (and torques) for prescribed motions.
+
+    m = 0: velocities (2, 1) = U_z of a, b -> (F_z (2,), empty); m = 1: velocities (2, 2) =
+    (U_x, Omega_y) of a, b -> (F_x (2,), T_y (2,)). Units: viscosity 1, radius 1.
+    """
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    return _System(m, (0.0, R), L, 2 * L + 48).resistance(velocities)
+
+
+def mobility(R, m, forces, torques=None, L=None):
+    """Rigid spheres at z = 0 and R, no slip: velocities for prescribed forces (2,) (z for m = 0, x
+    for m = 1) and torques (2,) (y, m = 1). Returns per sphere U (and Omega_y): (2,) or (4,)."""
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    sys = _System(m, (0.0, R), L, 2 * L + 48)
+    zero = [np.zeros((3, sys.x.size))] * 2
+    tq = None if torques is None else np.atleast_2d(np.asarray(torques, float))
+    return sys.mobility([zero], np.atleast_2d(np.asarray(forces, float)), tq)[0]
+
+
 def isolated_sphere(L=8, nq=64):
     """One sphere in the unit field along z: surface (psi, ICEO slip u_theta) at Gauss nodes
     x = cos(theta), and the Lamb coefficients; for tests. Returns dict of arrays."""
