@@ -11,5 +11,6 @@ jax.config.update("jax_enable_x64", True)
 __version__ = "0.1.0"
 
 from dipjax.scene import Scene  # noqa: E402
+from dipjax.integrate import Trajectory, simulate  # noqa: E402
 
-__all__ = ["Scene", "__version__"]
+__all__ = ["Scene", "Trajectory", "simulate", "__version__"]

@@ -7,11 +7,17 @@ here from the *traced* box, so they are differentiable in the box lengths and co
 """
 from __future__ import annotations
 
+import warnings
+
 import jax.numpy as jnp
 import numpy as np
 from jax_md import partition, space
 
 from dipjax.scene import Scene
+
+# jax-md's Dense pruning scatters int64 into an int32 buffer under x64; JAX warns about the cast,
+# which is exact here (indices < N). Silence only that message.
+warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
 
 
 def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25) -> partition.NeighborFn:

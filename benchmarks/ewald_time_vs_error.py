@@ -1,0 +1,182 @@
+"""SPME time against achieved error, cost against N, and the direct structure-factor Ewald.
+
+Writes benchmarks/results/ewald.json and benchmarks/results/ewald.png.
+
+(a) N = 1000, L = 20 (phi = 0.52, hard-sphere packing): time per velocity evaluation (jitted,
+    neighbour-list update check included, no rebuild) against the relative RMS error measured
+    against the structure-factor reference, tol = 1e-2 .. 1e-10, float64 and float32.
+(b) phi = 0.3, tol = 1e-4: time per evaluation for N = 1e3 .. 1e5, fitted exponent, peak memory
+    (each N in a fresh subprocess, ru_maxrss).
+(c) the direct structure-factor Ewald (tests/ewald_reference.py, NumPy) on the same axes.
+
+Run: python benchmarks/ewald_time_vs_error.py [--quick]
+"""
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+
+
+def time_call(f, *args, repeat=10):
+    import jax
+    jax.block_until_ready(f(*args))
+    best = []
+    for _ in range(3):
+        t = time.perf_counter()
+        for _ in range(repeat):
+            jax.block_until_ready(f(*args))
+        best.append((time.perf_counter() - t) / repeat)
+    return min(best)
+
+
+def evaluation(scene, x):
+    """Jitted (neighbour update check + velocity) and its rebuild cost."""
+    import jax
+    import jax.numpy as jnp
+    from dipjax import ewald, neighbors
+    nf = neighbors.neighbor_fn(scene)
+    xj = jnp.asarray(x, scene.real_dtype)
+    nbrs = nf.allocate(xj)
+
+    @jax.jit
+    def velocity(pos, nbrs):
+        nbrs = nbrs.update(pos)
+        return ewald.velocity(pos, nbrs.idx, scene), nbrs
+
+    t_eval = time_call(velocity, xj, nbrs)
+    rebuild = jax.jit(lambda pos, nb: nf.update(pos, nb, ))
+    # a displacement beyond half the skin forces the rebuild branch
+    shifted = jnp.mod(xj + scene.skin, scene.box)
+    t_rebuild = time_call(rebuild, shifted, nbrs, repeat=3)
+    u, _ = velocity(xj, nbrs)
+    return np.asarray(u, dtype=np.float64), t_eval, t_rebuild
+
+
+def part_a(quick):
+    from dipjax import Scene, packing
+    from ewald_reference import ewald_reference
+    L, n = 20.0, 1000
+    x = packing.random_packing(n, (L, L, L), seed=11)
+    c = (-9 / 8, -11 / 24 + 1 / 12)
+    t = time.perf_counter()
+    ref = ewald_reference(x, (L, L, L), c_s=c[0], c_t=c[1], s=7.0)
+    t_ref = time.perf_counter() - t
+    rows = []
+    tols = [1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10]
+    if quick:
+        tols = [1e-2, 1e-4, 1e-6]
+    for dtype in ("float64", "float32"):
+        for tol in tols:
+            if dtype == "float32" and tol < 1e-6:
+                continue
+            scene = Scene.create(n, (L, L, L), tol=tol, dtype=dtype)
+            u, t_eval, t_rebuild = evaluation(scene, x)
+            err = float(np.sqrt(np.mean((u - ref) ** 2) / np.mean(ref**2)))
+            rows.append(dict(dtype=dtype, tol=tol, error=err, predicted=scene.predicted_error, seconds=t_eval,
+                             rebuild_seconds=t_rebuild, xi=float(scene.xi), r_cut=scene.r_cut, grid=scene.grid,
+                             order=scene.order))
+            print(f"(a) {dtype} tol {tol:.0e}: error {err:.2e} (predicted {scene.predicted_error:.2e}) "
+                  f"{t_eval * 1e3:.2f} ms, rebuild {t_rebuild * 1e3:.1f} ms, grid {scene.grid} p {scene.order} "
+                  f"r_c {scene.r_cut:.2f}", flush=True)
+    # (c) direct structure-factor Ewald at a few truncations, same configuration
+    direct = []
+    for s in ([3.0, 4.0, 5.0] if quick else [2.5, 3.0, 3.5, 4.0, 5.0, 6.0]):
+        t = time.perf_counter()
+        u = ewald_reference(x, (L, L, L), c_s=c[0], c_t=c[1], s=s)
+        dt = time.perf_counter() - t
+        err = float(np.sqrt(np.mean((u - ref) ** 2) / np.mean(ref**2)))
+        direct.append(dict(s=s, error=err, seconds=dt))
+        print(f"(c) direct Ewald s={s}: error {err:.2e}, {dt:.2f} s", flush=True)
+    return dict(n=n, L=L, reference_seconds=t_ref, spme=rows, direct=direct)
+
+
+def one_size(n):
+    """Subprocess body for (b): prints a JSON line."""
+    from dipjax import Scene, packing
+    import jax.numpy as jnp
+    phi = 0.3
+    scene = Scene.from_phi(n, phi, tol=1e-4)
+    L = float(scene.box[0])
+    x = packing.random_packing(n, (L, L, L), seed=1) if n <= 20000 else _lattice(n, L)
+    _, t_eval, t_rebuild = evaluation(scene, x)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps(dict(n=n, seconds=t_eval, rebuild_seconds=t_rebuild, peak_rss_mb=rss, grid=scene.grid,
+                          order=scene.order, r_cut=scene.r_cut)))
+
+
+def _lattice(n, L):
+    """Jittered simple-cubic positions (non-overlapping at phi = 0.3) for the largest sizes."""
+    m = math.ceil(n ** (1 / 3))
+    g = (np.stack(np.meshgrid(*[np.arange(m)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n] + 0.5) * (L / m)
+    rng = np.random.default_rng(0)
+    return np.mod(g + rng.uniform(-0.1, 0.1, g.shape), L)
+
+
+def part_b(quick):
+    sizes = [1000, 3000, 10000] if quick else [1000, 3000, 10000, 30000, 100000]
+    rows = []
+    for n in sizes:
+        out = subprocess.run([sys.executable, __file__, "--size", str(n)], capture_output=True, text=True, check=True)
+        row = json.loads(out.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(f"(b) N={n}: {row['seconds'] * 1e3:.1f} ms, peak {row['peak_rss_mb']:.0f} MB, grid {row['grid']}",
+              flush=True)
+    ns = np.array([r["n"] for r in rows], float)
+    ts = np.array([r["seconds"] for r in rows])
+    slope = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
+    print(f"(b) fitted exponent {slope:.3f}")
+    return dict(phi=0.3, tol=1e-4, rows=rows, exponent=slope)
+
+
+def plot(result, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for dtype, mk in (("float64", "o-"), ("float32", "s--")):
+        rows = [r for r in result["a"]["spme"] if r["dtype"] == dtype]
+        ax1.loglog([r["error"] for r in rows], [r["seconds"] * 1e3 for r in rows], mk, label=f"SPME {dtype}")
+    d = result["a"]["direct"]
+    ax1.loglog([r["error"] for r in d], [r["seconds"] * 1e3 for r in d], "^:", label="direct structure factor (NumPy)")
+    ax1.set_xlabel("relative RMS velocity error")
+    ax1.set_ylabel("time per evaluation (ms)")
+    ax1.set_title("N = 1000, L = 20")
+    ax1.invert_xaxis()
+    ax1.legend()
+    b = result["b"]["rows"]
+    ax2.loglog([r["n"] for r in b], [r["seconds"] * 1e3 for r in b], "o-",
+               label=f"SPME tol 1e-4 (exponent {result['b']['exponent']:.2f})")
+    ax2.set_xlabel("N")
+    ax2.set_ylabel("time per evaluation (ms)")
+    ax2.set_title("phi = 0.3")
+    ax2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--size", type=int)
+    args = ap.parse_args()
+    if args.size:
+        one_size(args.size)
+        return
+    result = dict(a=part_a(args.quick), b=part_b(args.quick), machine=dict(cpus=os.cpu_count()))
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "ewald.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    plot(result, os.path.join(HERE, "results", "ewald.png"))
+
+
+if __name__ == "__main__":
+    main()

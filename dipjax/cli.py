@@ -1,0 +1,106 @@
+"""The `dipjax` command: `dipjax run ...` simulates a suspension and writes an H5MD file.
+
+    dipjax run --phi 0.3 --n 400 --steps 2000 --out run.h5 [--walls --chi 0.1] [--dt 0.005]
+               [--tol 1e-4] [--seed 0] [--save-every 50] [--near-field] [--resume]
+
+A bad argument gets a one-line error (exit status 2), never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dipjax", description="Dipolophoresis of ideally conductive spheres (JAX).")
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="simulate a suspension and write an H5MD trajectory")
+    run.add_argument("--phi", type=float, default=0.3, help="volume fraction (0, 0.64]")
+    run.add_argument("--n", type=int, default=400, help="number of spheres")
+    run.add_argument("--steps", type=int, default=2000, help="number of time steps")
+    run.add_argument("--save-every", type=int, default=50, help="steps between saved frames")
+    run.add_argument("--dt", type=float, default=0.005, help="time step, units eta/(eps E0^2)")
+    run.add_argument("--tol", type=float, default=1e-4, help="relative RMS tolerance of the Ewald sums")
+    run.add_argument("--seed", type=int, default=0, help="seed of the initial hard-sphere packing")
+    run.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
+    run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
+    run.add_argument("--near-field", action="store_true", help="exact two-sphere near field for R < 4")
+    run.add_argument("--no-dep", action="store_true", help="switch dielectrophoresis off")
+    run.add_argument("--no-icep", action="store_true", help="switch induced-charge electrophoresis off")
+    run.add_argument("--float32", action="store_true", help="single precision")
+    run.add_argument("--out", default="run.h5", help="output H5MD file")
+    run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _scene(args):
+    from dipjax import Scene
+
+    common = dict(tol=args.tol, dt=args.dt, dep=not args.no_dep, icep=not args.no_icep, near_field=args.near_field,
+                  walls=args.walls, dtype="float32" if args.float32 else "float64")
+    if args.chi is not None and not args.walls:
+        raise ValueError("--chi is only meaningful with --walls")
+    if args.walls and args.chi is not None:
+        if not (0 < args.chi < 1) or not math.isfinite(args.chi):
+            raise ValueError(f"--chi={args.chi} is not allowed: the confinement 2a/Lz must lie in (0, 1)")
+        lz = 2.0 / args.chi
+        lxy = math.sqrt(args.n * 4.0 / 3.0 * math.pi / args.phi / lz)
+        return Scene.create(args.n, (lxy, lxy, lz), **common)
+    return Scene.from_phi(args.n, args.phi, **common)
+
+
+def _summary(traj, scene, seconds, path) -> str:
+    import numpy as np
+
+    v = traj.velocities
+    lines = [
+        "dipjax run finished",
+        f"  spheres {scene.n}   phi {float(scene.phi):.4f}   box {np.round(np.asarray(scene.box), 3).tolist()}"
+        + (f"   walls (chi {float(scene.chi):.4f})" if scene.walls else "   periodic"),
+        f"  physics: DEP {'on' if scene.dep else 'off'}, ICEP {'on' if scene.icep else 'off'}, "
+        f"near field {'on' if scene.near_field else 'off'}, contact on",
+        f"  Ewald: xi {float(scene.xi):.4f}, r_cut {scene.r_cut:.3f}, grid {scene.grid}, order {scene.order}, "
+        f"predicted error {scene.predicted_error:.2e} (tol {scene.tol:g})",
+        f"  steps {int(traj.steps[-1])}   dt {float(scene.dt):g}   t_end {float(traj.times[-1]):g}   frames {len(traj.steps)}",
+        f"  |U| rms {float(np.sqrt(np.mean(v ** 2))):.4g}   U_z rms {float(np.sqrt(np.mean(v[..., 2] ** 2))):.4g}   "
+        f"U_x rms {float(np.sqrt(np.mean(v[..., 0] ** 2))):.4g}   (units eps a E0^2/eta)",
+        f"  wall time {seconds:.1f} s   ({int(traj.steps[-1]) / max(seconds, 1e-9):.1f} steps/s incl. compilation)",
+        f"  written to {path}",
+    ]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from dipjax import integrate, packing
+
+    scene = _scene(args)
+    positions = None if args.resume else packing.pack(scene, seed=args.seed)
+    t0 = time.perf_counter()
+    traj = integrate.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
+                              resume=args.resume, progress=not args.quiet,
+                              parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
+    print(_summary(traj, scene, time.perf_counter() - t0, args.out))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    warnings.simplefilter("ignore", FutureWarning)
+    try:
+        if args.command == "run":
+            return run(args)
+    except (ValueError, FileNotFoundError, FloatingPointError, OSError) as exc:
+        print(f"dipjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dipjax {args.command}: interrupted; resume with --resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

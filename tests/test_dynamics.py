@@ -1,0 +1,159 @@
+"""Dynamics: mobility assembly, contact, AB2, rollouts, simulate, restart."""
+import math
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dipjax
+from dipjax import Scene, contact, ewald, integrate, mobility, neighbors, packing
+
+
+def _idx(scene, x):
+    return neighbors.neighbor_fn(scene).allocate(jnp.mod(jnp.asarray(x), scene.box)).idx
+
+
+def test_isolated_sphere_does_not_move():
+    # one sphere in a periodic box: its own images cancel (odd kernels), so it stays put
+    box = jnp.array([12.0, 13.0, 14.0])
+    x = jnp.array([[3.0, 4.0, 5.0]])
+    idx = jnp.full((1, 1), 1)  # no neighbours
+    u = ewald.ewald_sum(x, idx, box, 0.6, jnp.array([0.0, 0.0, 1.0]), 4.0, (16, 16, 16), 6, -9 / 8, -3 / 8)
+    assert float(jnp.max(jnp.abs(u))) < 1e-14
+
+
+def _pair_distance_after(offset, steps=200):
+    scene = Scene.create(2, (40.0, 40.0, 40.0), tol=1e-5, dt=0.01)
+    x = np.array([[20.0, 20.0, 20.0], [20.0, 20.0, 20.0]]) + np.array([[0, 0, 0], offset])
+    traj = dipjax.simulate(scene, x, steps, save_every=steps)
+    d = traj.positions[-1, 1] - traj.positions[-1, 0]
+    return float(np.linalg.norm(d)), traj
+
+
+def test_aligned_pair_attracts_side_by_side_pair_repels():
+    d_aligned, _ = _pair_distance_after([0.0, 0.0, 3.0])
+    d_side, _ = _pair_distance_after([3.0, 0.0, 0.0])
+    assert d_aligned < 3.0 - 0.05
+    assert d_side > 3.0 + 0.05
+
+
+def test_mean_velocity_zero_for_any_configuration():
+    rng = np.random.default_rng(0)
+    scene = Scene.from_phi(150, 0.2, tol=1e-6)
+    x = packing.pack(scene, seed=1) + rng.normal(scale=0.01, size=(150, 3))
+    u = np.asarray(mobility.velocity(jnp.asarray(x), _idx(scene, x), scene))
+    assert np.max(np.abs(u.mean(axis=0))) < 1e-14 * 150
+
+
+def test_switches_remove_their_cost():
+    scene = Scene.from_phi(50, 0.1, dep=False, icep=False)
+    x = packing.pack(scene, seed=0)
+    jaxpr = jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(scene, x), scene)
+    assert "fft" not in str(jaxpr) and "erfc" not in str(jaxpr)  # no mesh, no real-space kernel
+
+
+def test_contact_projection_resolves_cluster():
+    scene = Scene.from_phi(200, 0.55, tol=1e-3)
+    x = packing.pack(scene, seed=2)
+    rng = np.random.default_rng(3)
+    squeezed = jnp.asarray(x + rng.normal(scale=0.02, size=x.shape))
+    idx = _idx(scene, squeezed)
+    assert float(contact.max_overlap(squeezed, idx, scene)) > 1e-3
+    fixed, disp = contact.project(squeezed, idx, scene)
+    assert float(contact.max_overlap(fixed, idx, scene)) < 1e-9
+    S = contact.interparticle_stresslet(squeezed, idx, disp, scene)
+    assert float(jnp.trace(S.sum(axis=0))) < 0  # repulsive contact forces: compressive virial
+
+
+def test_walls_keep_spheres_inside():
+    scene = Scene.create(120, (14.0, 14.0, 10.0), walls=True, tol=1e-3, dt=0.01)
+    x = packing.pack(scene, seed=0)
+    traj = dipjax.simulate(scene, x, 300, save_every=50)
+    z = traj.positions[..., 2]
+    assert z.min() >= 1 - 1e-9 and z.max() <= 10.0 - 1 + 1e-9
+
+
+def test_time_step_converges_at_second_order():
+    """10 well separated spheres over t = 1: error(dt) against a dt/8 reference falls ~4x per halving."""
+    rng = np.random.default_rng(4)
+    L = 24.0
+    x = packing.random_packing(10, (L, L, L), seed=7)
+    finals = {}
+    for dt in (0.04, 0.02, 0.01, 0.0025):
+        scene = Scene.create(10, (L, L, L), tol=1e-8, dt=dt)
+        steps = int(round(1.0 / dt))
+        finals[dt] = dipjax.simulate(scene, x, steps, save_every=steps).positions[-1]
+    ref = finals[0.0025]
+    errs = [np.max(np.abs(finals[dt] - ref)) for dt in (0.04, 0.02, 0.01)]
+    orders = [math.log2(errs[i] / errs[i + 1]) for i in range(2)]
+    assert all(1.7 < p < 2.5 for p in orders), (errs, orders)
+
+
+def test_rollout_vmaps_over_states():
+    scene = Scene.from_phi(40, 0.1, tol=1e-4)
+    xs = [packing.pack(scene, seed=s) for s in (0, 1)]
+    nf = neighbors.neighbor_fn(scene)
+    cap = max(nf.allocate(jnp.asarray(x)).max_occupancy for x in xs)
+    states = [integrate.init_state(scene, x, neighbor_fn=nf, capacity=cap) for x in xs]
+    states = [s.__class__(s.positions, s.velocity, nf.allocate(jnp.mod(s.positions, scene.box),
+              extra_capacity=cap - s.nbrs.max_occupancy), s.step, s.key) for s in states]
+    batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    out = jax.jit(jax.vmap(lambda s: integrate.rollout(s, scene, 20)))(batched)
+    single = jax.jit(lambda s: integrate.rollout(s, scene, 20))(states[1])
+    np.testing.assert_allclose(out.positions[1], single.positions, rtol=0, atol=1e-12)
+
+
+def test_nan_is_reported_with_its_step():
+    scene = Scene.from_phi(30, 0.1, tol=1e-3)
+    state = integrate.init_state(scene, packing.pack(scene, seed=0))
+    poisoned = state.__class__(state.positions, state.velocity.at[3, 1].set(jnp.nan), state.nbrs,
+                               jnp.asarray(5, jnp.int32), state.key)
+    _, _, _, bad = integrate.advance_frames(poisoned, scene, 2, 3)
+    assert int(bad) == 5
+
+
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [(dict(steps=-1), "steps="), (dict(steps=10, save_every=3), "multiple"), (dict(steps=10, save_every=0), "save_every=")],
+)
+def test_bad_run_arguments(kwargs, fragment):
+    scene = Scene.from_phi(20, 0.05)
+    with pytest.raises(ValueError, match=fragment):
+        dipjax.simulate(scene, packing.pack(scene), **kwargs)
+
+
+def test_bad_positions_rejected():
+    scene = Scene.from_phi(20, 0.05)
+    x = packing.pack(scene)
+    with pytest.raises(ValueError, match="NaN"):
+        dipjax.simulate(scene, np.where(np.arange(60).reshape(20, 3) == 7, np.nan, x), 10, save_every=5)
+    x2 = x.copy()
+    x2[1] = x2[0] + [1.0, 0, 0]
+    with pytest.raises(ValueError, match="overlap"):
+        dipjax.simulate(scene, x2, 10, save_every=5)
+
+
+def test_resume_is_bit_identical(tmp_path):
+    scene = Scene.from_phi(60, 0.3, tol=1e-4)
+    x = packing.pack(scene, seed=5)
+    full = dipjax.simulate(scene, x, 120, save_every=20, out=tmp_path / "full.h5", chunk_steps=40)
+    # interrupted run: the first 80 steps, then resume to 120 from its checkpoint
+    dipjax.simulate(scene, x, 80, save_every=20, out=tmp_path / "part.h5", chunk_steps=40)
+    resumed = dipjax.simulate(scene, None, 120, save_every=20, out=tmp_path / "part.h5", resume=True, chunk_steps=40)
+    np.testing.assert_array_equal(resumed.steps, full.steps)
+    np.testing.assert_array_equal(resumed.positions, full.positions)
+    np.testing.assert_array_equal(resumed.velocities, full.velocities)
+    with h5py.File(tmp_path / "part.h5", "r") as f:
+        assert f["particles/all/position/value"].shape == (7, 60, 3)
+
+
+@pytest.mark.slow
+def test_dense_suspension_keeps_overlaps_below_1e6():
+    scene = Scene.from_phi(300, 0.6, tol=1e-3, dt=0.005)
+    x = packing.pack(scene, seed=0)
+    traj = dipjax.simulate(scene, x, 2000, save_every=100)
+    idx = _idx(scene, traj.positions[-1])
+    worst = max(float(contact.max_overlap(jnp.asarray(p), _idx(scene, p), scene)) for p in traj.positions[-5:])
+    assert worst < 1e-6
