@@ -1,0 +1,171 @@
+"""Tests of the interpolated two-sphere pair functions (dipjax.nearfield)."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dipjax  # noqa: F401  (enables float64)
+from dipjax import nearfield as nf
+from dipjax import tensors, twosphere
+
+E = np.array([0.0, 0.0, 1.0])
+
+
+def _direction(th):
+    return np.array([math.sin(th), 0.0, math.cos(th)])
+
+
+def _abc_from_velocity(vel, R):
+    """(A, B, C) from a velocity-of-a function vel(Rvec, e), using V = -2 U_a."""
+    V0 = -2 * np.asarray(vel(R * E, E))
+    V90 = -2 * np.asarray(vel(R * _direction(math.pi / 2), E))
+    th = math.pi / 4
+    rhat = _direction(th)
+    th_hat = np.array([math.cos(th), 0.0, -math.sin(th)])  # dR_hat/dth, away from e
+    V45 = -2 * np.asarray(vel(R * rhat, E))
+    return V0 @ E, V90 @ _direction(math.pi / 2), (V45 @ th_hat) / (math.sin(th) * math.cos(th)), V45, rhat, th_hat
+
+
+@pytest.mark.parametrize("R", [3.0, 4.0, 7.5])
+def test_far_field_tensors_are_the_lambda2_lambda4_series(R):
+    l = 2 / R
+    series = {"icep": (-9 / 8 * l**2 + 11 / 16 * l**4, 9 / 16 * l**2 - 11 / 32 * l**4, 11 / 16 * l**4),
+              "dep": (-1 / 8 * l**4, 1 / 16 * l**4, -1 / 8 * l**4)}
+    for mech, vel in (("icep", tensors.icep_far_field), ("dep", tensors.dep_far_field)):
+        A, B, C, V45, rhat, th_hat = _abc_from_velocity(vel, R)
+        # exact algebra: only rounding separates the tensors from the series
+        np.testing.assert_allclose((A, B, C), series[mech], rtol=1e-13, atol=1e-16)
+        # the A, B, C form holds at any angle (here 45 degrees, no component off the plane)
+        np.testing.assert_allclose(V45, 0.5 * (A + B) * rhat + 0.5 * C * th_hat, atol=1e-15)
+
+
+def test_two_sphere_velocity_reproduces_pair_functions():
+    for mech in nf.MECHANISMS:
+        for R in (2.05, 3.3):
+            A, B, C, V45, rhat, th_hat = _abc_from_velocity(
+                lambda r, e: nf.two_sphere_velocity(jnp.asarray(r), jnp.asarray(e), mech), R)
+            ref = [float(f) for f in nf.pair_functions(jnp.array(R), mech)]
+            np.testing.assert_allclose((A, B, C), ref, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(V45, 0.5 * (A + B) * rhat + 0.5 * C * th_hat, atol=1e-14)
+
+
+def test_signs_and_pair_symmetry():
+    for mech in nf.MECHANISMS:
+        ua = nf.two_sphere_velocity(jnp.array([0.0, 0.0, 2.5]), jnp.array(E), mech)
+        assert ua[2] > 0  # aligned pair: a moves towards b (attraction)
+        ua = nf.two_sphere_velocity(jnp.array([2.5, 0.0, 0.0]), jnp.array(E), mech)
+        assert ua[0] < 0  # side by side: a moves away from b (repulsion)
+        R = jnp.array([0.7, -1.1, 1.9])
+        np.testing.assert_allclose(nf.two_sphere_velocity(-R, jnp.array(E), mech),
+                                   -nf.two_sphere_velocity(R, jnp.array(E), mech), atol=1e-15)
+
+
+def _mid_nodes():
+    R = nf._R_NODES
+    s = np.log(R - 2.0)
+    mid = 2.0 + np.exp(0.5 * (s[1:] + s[:-1]))
+    return mid
+
+
+@pytest.mark.parametrize("target", [2.01, 2.05, 2.3, 3.1, 3.9, 6.0])
+def test_interpolation_matches_fresh_solves_between_nodes(target):
+    mid = _mid_nodes()
+    R = float(mid[np.argmin(np.abs(mid - target))])
+    fresh = twosphere.solve(R)
+    for mech in nf.MECHANISMS:
+        got = np.array([float(f) for f in nf.pair_functions(jnp.array(R), mech)])
+        ref = np.array(fresh[mech])
+        # the brief's accuracy target, relative to the mechanism's largest function at this R
+        assert np.max(np.abs(got - ref)) < 1e-6 * np.max(np.abs(ref)), (R, mech, got - ref)
+
+
+@pytest.mark.slow
+def test_interpolation_near_contact_between_nodes():
+    mid = _mid_nodes()
+    for R in mid[:4]:
+        fresh = twosphere.solve(float(R))
+        for mech in nf.MECHANISMS:
+            got = np.array([float(f) for f in nf.pair_functions(jnp.array(R), mech)])
+            ref = np.array(fresh[mech])
+            assert np.max(np.abs(got - ref)) < 1e-6 * np.max(np.abs(ref)), (R, mech, got - ref)
+
+
+def test_exact_at_nodes_and_documented_extrapolation():
+    for mech in nf.MECHANISMS:
+        vals = np.stack([np.asarray(f) for f in nf.pair_functions(jnp.asarray(nf._R_NODES), mech)], 1)
+        np.testing.assert_allclose(vals, nf._VALUES[mech], rtol=1e-10, atol=1e-14)
+        end = vals[0]
+        below = np.stack([np.asarray(f) for f in nf.pair_functions(jnp.array([0.0, 1.0, 2.0, 2.0005]), mech)], 1)
+        np.testing.assert_allclose(below, np.tile(end, (4, 1)), rtol=0, atol=0)
+        # continuous at R_MAX, and beyond it the far-field series plus a lambda^6 term
+        lo = np.array([float(f) for f in nf.pair_functions(jnp.array(nf.R_MAX - 1e-9), mech)])
+        hi = np.array([float(f) for f in nf.pair_functions(jnp.array(nf.R_MAX + 1e-9), mech)])
+        np.testing.assert_allclose(lo, hi, atol=1e-9)
+        far = np.array([float(f) for f in nf.pair_functions(jnp.array(40.0), mech)])
+        series = np.array([float(f) for f in nf.far_field_series(2 / 40.0, mech)])
+        assert np.max(np.abs(far - series)) < (2 / 40.0)**6
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_dtypes_shapes_and_gradients(dtype):
+    R = jnp.linspace(1.5, 9.0, 12, dtype=dtype).reshape(3, 4)
+    for mech in nf.MECHANISMS:
+        out = nf.pair_functions(R, mech)
+        assert all(o.shape == (3, 4) and o.dtype == dtype for o in out)
+        assert all(bool(jnp.all(jnp.isfinite(o))) for o in out)
+    Rvec = jnp.array([[0.3, 0.4, 2.2], [0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [1.0, 1.0, -2.0]], dtype)
+    e = jnp.array(E, dtype)
+    f = jax.jit(lambda r: jnp.sum(nf.pair_correction(r, e, True, True) ** 2))
+    g = jax.grad(f)(Rvec)
+    assert g.dtype == dtype and bool(jnp.all(jnp.isfinite(g)))
+    u = nf.two_sphere_velocity(Rvec[0], e, "icep")
+    assert u.dtype == dtype
+
+
+def test_gradient_matches_finite_difference():
+    Rvec = jnp.array([0.4, -0.3, 2.3])
+    e = jnp.array(E)
+    for mech in nf.MECHANISMS:
+        J = jax.jacfwd(lambda r: nf.two_sphere_velocity(r, e, mech))(Rvec)
+        h = 1e-6
+        fd = np.stack([(np.asarray(nf.two_sphere_velocity(Rvec.at[k].add(h), e, mech))
+                        - np.asarray(nf.two_sphere_velocity(Rvec.at[k].add(-h), e, mech))) / (2 * h)
+                       for k in range(3)], 1)
+        # central differences: O(h^2) truncation and O(eps/h) rounding, both below 1e-8
+        np.testing.assert_allclose(J, fd, atol=1e-8)
+
+
+def test_pair_correction_definition_and_cutoff():
+    e = jnp.array(E)
+    R = jnp.array([[0.0, 0.0, 2.4], [1.0, 2.0, 2.5], [0.0, 4.0, 0.0], [0.0, 0.0, 0.0]])
+    got = nf.pair_correction(R, e, True, True)
+    expect = sum(nf.two_sphere_velocity(R[:2], e, m) for m in nf.MECHANISMS) \
+        - tensors.dep_far_field(R[:2], e) - tensors.icep_far_field(R[:2], e)
+    np.testing.assert_allclose(got[:2], expect, atol=1e-15)
+    assert bool(jnp.all(got[2:] == 0))
+    only = nf.pair_correction(R[:1], e, True, False)
+    np.testing.assert_allclose(only, nf.two_sphere_velocity(R[:1], e, "dep") - tensors.dep_far_field(R[:1], e),
+                               atol=1e-15)
+    assert bool(jnp.all(nf.pair_correction(R, e, False, False) == 0))
+
+
+def test_total_velocity_continuous_at_cutoff_to_far_field_accuracy():
+    # far field + correction just inside R = 4 vs far field alone just outside: the jump is the
+    # far field's truncation error, O(lambda^5) = O(1/32) of its lambda^5 coefficient
+    e = jnp.array(E)
+    for th in (0.0, 0.6, math.pi / 2):
+        d = jnp.array(_direction(th))
+        inside = nf.pair_correction(d * (4 - 1e-9), e, True, True)
+        jump = float(jnp.linalg.norm(inside))
+        l5 = (27 / 64 + 3 / 32) * 0.5**5  # largest lambda^5 coefficients (ICEP + DEP) at lambda = 1/2
+        assert jump < 1.5 * l5, (th, jump)
+        assert float(jnp.linalg.norm(nf.pair_correction(d * (4 + 1e-9), e, True, True))) == 0.0
+
+
+def test_bad_mechanism():
+    with pytest.raises(ValueError):
+        nf.pair_functions(jnp.array([3.0]), "ep")
+    with pytest.raises(ValueError):
+        nf.two_sphere_velocity(jnp.array([0.0, 0.0, 3.0]), jnp.array(E), "DEP")
