@@ -53,12 +53,12 @@ def max_overlap(positions, idx, scene: Scene):
     return jnp.maximum(pair, wall)
 
 
-def project(positions, idx, scene: Scene, *, overlap_tol=1e-10, max_sweeps=64):
+def project(positions, idx, scene: Scene, *, overlap_tol=1e-10, max_sweeps=64, with_displacements=False):
     """Move overlapping spheres back to contact (and inside the walls).
 
     positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M).
-    Returns (new positions (N, 3), pair_displacement (N, M, 3)), the second being the total
-    displacement of each sphere a caused by each listed neighbour b (for contact forces).
+    Returns the new positions (N, 3); with `with_displacements`, also the total displacement
+    (N, M, 3) of each sphere a caused by each listed neighbour b (for the contact forces).
     """
     def sweep(carry):
         x, acc, _, k = carry
@@ -66,16 +66,17 @@ def project(positions, idx, scene: Scene, *, overlap_tol=1e-10, max_sweeps=64):
         x_new = x + jnp.sum(push, axis=1)
         x_new = x_new + _wall_push(x_new, scene)
         depth = 2.0 * jnp.max(jnp.linalg.norm(push, axis=-1))
-        return x_new, acc + push, depth, k + 1
+        return x_new, (acc + push if with_displacements else acc), depth, k + 1
 
     def not_done(carry):
         _, _, depth, k = carry
         return (depth > overlap_tol) & (k < max_sweeps)
 
     start = positions + _wall_push(positions, scene)
-    init = (start, jnp.zeros(idx.shape + (3,), positions.dtype), jnp.asarray(jnp.inf, positions.dtype), 0)
+    acc0 = jnp.zeros(idx.shape + (3,) if with_displacements else (), positions.dtype)
+    init = (start, acc0, jnp.asarray(jnp.inf, positions.dtype), 0)
     x, acc, _, _ = jax.lax.while_loop(not_done, sweep, init)
-    return x, acc
+    return (x, acc) if with_displacements else x
 
 
 def interparticle_stresslet(positions, idx, pair_displacement, scene: Scene):

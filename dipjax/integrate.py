@@ -62,13 +62,35 @@ def allocate(nf, wrapped, capacity: int | None = None):
     return nbrs
 
 
+def init_batch(scene: Scene, positions_batch, keys=None) -> State:
+    """A batched State (leading axis B) for jax.vmap(rollout): one neighbour-list layout shared by
+    all members (same capacity and static metadata), each with its own pairs.
+
+    positions_batch (B, N, 3); keys optional (B, 2) PRNG keys.
+    """
+    nf = neighbors.neighbor_fn(scene)
+    wrapped = [wrap(jnp.asarray(x, scene.real_dtype), scene) for x in positions_batch]
+    capacity = max(int(nf.allocate(w).max_occupancy) for w in wrapped)
+    lists = [allocate(nf, w, capacity) for w in wrapped]
+    capacity = max(int(nb.max_occupancy) for nb in lists)
+    lists = [allocate(nf, w, capacity) for w in wrapped]
+    template = lists[0]
+    nbrs = dataclasses.replace(template, idx=jnp.stack([nb.idx for nb in lists]),
+                               reference_position=jnp.stack([nb.reference_position for nb in lists]),
+                               error=jax.tree_util.tree_map(lambda *e: jnp.stack(e), *[nb.error for nb in lists]))
+    positions = jnp.stack([jnp.asarray(x, scene.real_dtype) for x in positions_batch])
+    b = positions.shape[0]
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)
+    return State(positions, jnp.zeros_like(positions), nbrs, jnp.zeros(b, jnp.int32), keys)
+
+
 def step(state: State, scene: Scene):
     """One AB2 step with contact projection. Returns (new state, velocity at the old positions)."""
     nbrs = state.nbrs.update(wrap(state.positions, scene))
     u = mobility.velocity(state.positions, nbrs.idx, scene)
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
-    x, _ = contact.project(moved, nbrs.idx, scene)
+    x = contact.project(moved, nbrs.idx, scene)
     return State(x, u, nbrs, state.step + 1, state.key), u
 
 
@@ -204,7 +226,7 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     params = dict(parameters or {}, steps=int(steps), save_every=int(save_every))
     if resume:
         state = _load_state(checkpoint, scene, nf)
-        io.truncate_to_step(out, int(state.step))
+        io.truncate_to_step(out, int(state.step) - 1)  # frame `step` is written again by the next chunk
         writer = io.TrajectoryWriter(out, scene, parameters=params, mode="a")
     else:
         x = check_positions(scene, positions)

@@ -61,7 +61,7 @@ def test_contact_projection_resolves_cluster():
     squeezed = jnp.asarray(x + rng.normal(scale=0.02, size=x.shape))
     idx = _idx(scene, squeezed)
     assert float(contact.max_overlap(squeezed, idx, scene)) > 1e-3
-    fixed, disp = contact.project(squeezed, idx, scene)
+    fixed, disp = contact.project(squeezed, idx, scene, with_displacements=True)
     assert float(contact.max_overlap(fixed, idx, scene)) < 1e-9
     S = contact.interparticle_stresslet(squeezed, idx, disp, scene)
     assert float(jnp.trace(S.sum(axis=0))) < 0  # repulsive contact forces: compressive virial
@@ -93,16 +93,14 @@ def test_time_step_converges_at_second_order():
 
 def test_rollout_vmaps_over_states():
     scene = Scene.from_phi(40, 0.1, tol=1e-4)
-    xs = [packing.pack(scene, seed=s) for s in (0, 1)]
-    nf = neighbors.neighbor_fn(scene)
-    cap = max(nf.allocate(jnp.asarray(x)).max_occupancy for x in xs)
-    states = [integrate.init_state(scene, x, neighbor_fn=nf, capacity=cap) for x in xs]
-    states = [s.__class__(s.positions, s.velocity, nf.allocate(jnp.mod(s.positions, scene.box),
-              extra_capacity=cap - s.nbrs.max_occupancy), s.step, s.key) for s in states]
-    batched = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    xs = np.stack([packing.pack(scene, seed=s) for s in (0, 1)])
+    batched = integrate.init_batch(scene, xs)
     out = jax.jit(jax.vmap(lambda s: integrate.rollout(s, scene, 20)))(batched)
-    single = jax.jit(lambda s: integrate.rollout(s, scene, 20))(states[1])
+    single_state = jax.tree_util.tree_map(lambda a: a[1], batched)
+    single = jax.jit(lambda s: integrate.rollout(s, scene, 20))(single_state)
+    # same program per member; vmap only changes the batching of identical arithmetic
     np.testing.assert_allclose(out.positions[1], single.positions, rtol=0, atol=1e-12)
+    assert float(jnp.max(jnp.abs(out.positions[0] - out.positions[1]))) > 0.1
 
 
 def test_nan_is_reported_with_its_step():
