@@ -34,8 +34,10 @@ ICEP_PREFACTOR = 9.0 / 16.0
 H_PREFACTOR = 45.0 / 32.0
 #: Isolated-sphere ICEO stresslet 9 pi (ee - I/3).
 ISOLATED_PREFACTOR = 9.0 * math.pi
-#: Pair-element budget of one chunk of targets in the O(N^2) sums (chunk * N <= this).
-PAIR_CHUNK_ELEMENTS = 1 << 19
+#: Pair-element budget of one chunk of targets in the O(N^2) sums (chunk * N <= this): cache-sized
+#: on CPU (measured: 2^16-2^18 equally fast, 2^20 slower), large on accelerators.
+PAIR_CHUNK_ELEMENTS = {"cpu": 1 << 17}
+PAIR_CHUNK_ELEMENTS_ACCELERATOR = 1 << 22
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,7 +123,8 @@ def _check_bins(bins, ndim, name="bins"):
 
 def _default_chunk(n, chunk):
     if chunk is None:
-        return int(max(1, min(n, PAIR_CHUNK_ELEMENTS // n)))
+        budget = PAIR_CHUNK_ELEMENTS.get(jax.default_backend(), PAIR_CHUNK_ELEMENTS_ACCELERATOR)
+        return int(max(1, min(n, budget // n)))
     chunk = int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be a positive int, got {chunk}")
@@ -137,20 +140,23 @@ def minimum_image(dr, box):
 
 
 def _scan_targets(body, init, positions, box, chunk):
-    """Run body(carry, R, valid, target_index) over chunks of targets; R = x_b - x_a (chunk, N, 3).
+    """Run body(carry, R, valid, target_index) over chunks of targets.
 
-    valid (chunk, N) is False for self pairs and padded targets. body returns (carry, y) with y of
-    leading size chunk; the ys are concatenated over targets and cut to N.
+    R = (Rx, Ry, Rz), the minimum-image components of x_b - x_a, each (chunk, N) (components kept
+    apart so that XLA fuses the per-pair arithmetic into the reductions). valid (chunk, N) is False
+    for self pairs and padded targets. body returns (carry, y) with y of leading size chunk; the ys
+    are concatenated over targets and cut to N.
     """
     n = positions.shape[0]
     m = -(-n // chunk)
     idx = jnp.arange(m * chunk)
     tpos = jnp.zeros((m * chunk, 3), positions.dtype).at[:n].set(positions)
+    cols = positions.T
     src = jnp.arange(n)
 
     def step(carry, xs):
         tp, ti = xs
-        R = minimum_image(positions[None, :, :] - tp[:, None, :], box)
+        R = tuple(minimum_image(cols[k][None, :] - tp[:, k][:, None], box[k]) for k in range(3))
         valid = (ti[:, None] != src[None, :]) & (ti[:, None] < n)
         return body(carry, R, valid, ti)
 
@@ -175,13 +181,15 @@ def _stresslets_core(positions, box, e, cutoff, chunk, want):
     ee = jnp.outer(e, e)
 
     def body(carry, R, valid, _):
-        r2 = jnp.sum(R * R, axis=-1)
+        x, y, z = R
+        r2 = x * x + y * y + z * z
         ok = valid & (r2 < cutoff**2) & (r2 > 0)
-        safe = jnp.where(ok, r2, 1.0)
-        w = jnp.where(ok, safe**-1.5, 0.0)                     # 1/R^3
-        Rh = R / jnp.sqrt(safe)[..., None]
-        c = Rh @ e                                              # cos of the angle to the field
-        v = jnp.einsum("ab,abi->ai", w * c, Rh)                 # sum c R_hat / R^3
+        inv = lax.rsqrt(jnp.where(ok, r2, 1.0))
+        w = jnp.where(ok, inv**3, 0.0)                          # 1/R^3
+        h = (x * inv, y * inv, z * inv)                         # R_hat
+        c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]             # cos of the angle to the field
+        wc = w * c
+        v = jnp.stack([jnp.sum(wc * h[i], axis=1) for i in range(3)], axis=1)   # sum c R_hat / R^3
         vE = v[:, :, None] * e[None, None, :]
         sym = vE + jnp.swapaxes(vE, 1, 2)                       # v e + e v
         out = {}
@@ -189,8 +197,12 @@ def _stresslets_core(positions, box, e, cutoff, chunk, want):
             s0 = jnp.sum(w, axis=1)
             out["icep"] = ICEP_PREFACTOR * (2.0 * s0[:, None, None] * ee - 3.0 * sym)
         if "h" in want:
-            s1 = jnp.sum(w * (1.0 - 3.0 * c**2), axis=1)
-            q = jnp.einsum("ab,abi,abj->aij", w * (1.0 - 5.0 * c**2), Rh, Rh)
+            c2 = c * c
+            s1 = jnp.sum(w * (1.0 - 3.0 * c2), axis=1)
+            w5 = w * (1.0 - 5.0 * c2)
+            q = {(i, j): jnp.sum(w5 * h[i] * h[j], axis=1) for i in range(3) for j in range(i, 3)}
+            q = jnp.stack([jnp.stack([q[min(i, j), max(i, j)] for j in range(3)], axis=1) for i in range(3)],
+                          axis=1)
             out["h"] = H_PREFACTOR * (s1[:, None, None] * eye - 3.0 * q - 3.0 * sym)
         return carry, out
 
@@ -386,23 +398,23 @@ def _bin_volumes_and_valid(geometry, edges, exclusion):
 
 
 def _bin_index(geometry, R, r_max, bins):
-    """Flat bin index of each separation (..., 3); out-of-range pairs map to prod(bins)."""
+    """Flat bin index of each separation R = (Rx, Ry, Rz); out-of-range pairs map to prod(bins)."""
     total = int(np.prod(bins))
+    x, y, z = R
     if geometry == "cylindrical":
-        rho = jnp.sqrt(R[..., 0] ** 2 + R[..., 1] ** 2)
-        s = jnp.where(R[..., 0] < 0, -rho, rho)
-        z = R[..., 2]
+        rho = jnp.sqrt(x * x + y * y)
+        s = jnp.where(x < 0, -rho, rho)
         i = jnp.floor((s + r_max) / (2 * r_max) * bins[0]).astype(jnp.int32)
         k = jnp.floor((z + r_max) / (2 * r_max) * bins[1]).astype(jnp.int32)
         inside = (i >= 0) & (i < bins[0]) & (k >= 0) & (k < bins[1])
         flat = i * bins[1] + k
     else:
-        r = jnp.sqrt(jnp.sum(R * R, axis=-1))
+        r = jnp.sqrt(x * x + y * y + z * z)
         i = jnp.floor(r / r_max * bins[0]).astype(jnp.int32)
         inside = i < bins[0]
         flat = i
         if geometry == "angular":
-            cos = jnp.clip(R[..., 2] / jnp.where(r > 0, r, 1.0), -1.0, 1.0)
+            cos = jnp.clip(z / jnp.where(r > 0, r, 1.0), -1.0, 1.0)
             k = jnp.clip(jnp.floor(jnp.arccos(cos) / jnp.pi * bins[1]).astype(jnp.int32), 0, bins[1] - 1)
             flat = i * bins[1] + k
     return jnp.where(inside, flat, total)
@@ -698,7 +710,7 @@ def relaxation_time(t, c, *, window=None, nsigma=3.0, noise=None):
 @functools.partial(jax.jit, static_argnames=("chunk",))
 def _nearest_core(positions, box, chunk):
     def body(carry, R, valid, _):
-        r2 = jnp.where(valid, jnp.sum(R * R, axis=-1), jnp.inf)
+        r2 = jnp.where(valid, R[0] * R[0] + R[1] * R[1] + R[2] * R[2], jnp.inf)
         return carry, jnp.sqrt(jnp.min(r2, axis=1))
     return _scan_targets(body, 0.0, positions, box, chunk)[1]
 
@@ -796,7 +808,6 @@ def block_update(state: BlockState, x) -> BlockState:
     return _block_update_core(state, x)
 
 
-@functools.partial(jax.jit, static_argnames=("tau_factor", "min_blocks"))
 def _block_select(mean, nblocks, var_blocks, size, tau_factor, min_blocks):
     """Pick per element the smallest level whose block size >= tau_factor * tau(level)."""
     ext = (slice(None),) + (None,) * mean.ndim
@@ -819,6 +830,11 @@ def _block_select(mean, nblocks, var_blocks, size, tau_factor, min_blocks):
 
 def block_finalize(state: BlockState, *, tau_factor=BLOCK_TAU_FACTOR, min_blocks=MIN_BLOCKS) -> BlockEstimate:
     """Mean and error of the samples seen so far (same rule as block_analysis)."""
+    return _block_finalize_core(state, float(tau_factor), int(min_blocks))
+
+
+@functools.partial(jax.jit, static_argnames=("tau_factor", "min_blocks"))
+def _block_finalize_core(state, tau_factor, min_blocks):
     dt = state.total.dtype
     nb = state.nblocks
     ext = (slice(None),) + (None,) * state.total.ndim
@@ -826,7 +842,7 @@ def block_finalize(state: BlockState, *, tau_factor=BLOCK_TAU_FACTOR, min_blocks
     var = jnp.where((nb >= 2)[ext], var, 0.0)
     size = (2 ** jnp.arange(nb.shape[0])).astype(dt)
     mean = state.total / jnp.maximum(state.count, 1).astype(dt)
-    return _block_select(mean, nb.astype(dt), var, size, float(tau_factor), int(min_blocks))
+    return _block_select(mean, nb.astype(dt), var, size, tau_factor, min_blocks)
 
 
 def block_analysis(series, *, tau_factor=BLOCK_TAU_FACTOR, min_blocks=MIN_BLOCKS) -> BlockEstimate:

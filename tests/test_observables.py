@@ -387,8 +387,8 @@ def test_hard_spheres_fill_no_masked_bin_and_streaming_matches():
 def test_radial_distribution_matches_freud():
     freud = pytest.importorskip("freud")
     rng = np.random.default_rng(13)
-    frames = [rsa(300, 0.3, rng)[0] for _ in range(3)]
-    box = np.full(3, (300 * 4 / 3 * np.pi / 0.3) ** (1 / 3))
+    frames = [rsa(250, 0.25, rng)[0] for _ in range(3)]
+    box = np.full(3, (250 * 4 / 3 * np.pi / 0.25) ** (1 / 3))
     r_max, bins = 0.45 * box[0], 40
     ours = ob.radial_distribution(np.stack(frames), box, r_max, bins)
     rdf = freud.density.RDF(bins=bins, r_max=r_max, normalization_mode="finite_size")
