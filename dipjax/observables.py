@@ -15,6 +15,15 @@ target. With walls this is the same periodic treatment the paper gives long-rang
 Streaming: `block_*` (time series with block-averaged error bars), `histogram_*` (g histograms) and
 `correlator_*` (MSD, velocity autocorrelation) are (init, update, finalize) triples whose state is a
 small fixed-size pytree: memory does not grow with the number of frames.
+
+Public functions
+    stress         stresslet_icep, stresslet_h, stresslets (both in one pass), interparticle_stresslet,
+                   isolated_stresslet, particle_stress, particle_pressure, pressure_shares
+    microstructure pair_distribution (sgn(x) r, z), radial_distribution, angular_distribution,
+                   shannon_entropy, normalized_entropy_deviation; histogram_init/update/finalize
+    dynamics       msd, velocity_autocorrelation, relaxation_time, nearest_neighbor_distance,
+                   mean_gap; correlator_init/update/finalize
+    statistics     block_average, block_analysis; block_init/update/finalize
 """
 from __future__ import annotations
 

@@ -251,6 +251,16 @@ def test_jit_and_vmap_over_frames():
                                    rtol=1e-12)
     gaps = jax.vmap(lambda p: ob.mean_gap(p, box))(frames)
     assert gaps.shape == (3,) and np.all(gaps > 0)
+    # an ensemble axis over g: two ensembles of (frames, N, 3)
+    ens = np.stack([frames[:2], frames[1:]])
+    gs = jax.vmap(lambda f: ob.radial_distribution(f, box, 4.0, 8).g)(ens)
+    np.testing.assert_allclose(gs[1], ob.radial_distribution(frames[1:], box, 4.0, 8).g, rtol=1e-12)
+    # relaxation times of the three components at once
+    t = np.linspace(0, 10, 501)
+    c = np.stack([np.exp(-t / w) * np.cos(w * t) for w in (1.0, 2.0, 3.0)], 1)
+    taus = jax.vmap(lambda ci: ob.relaxation_time(t, ci), in_axes=1)(c)
+    for k in range(3):
+        np.testing.assert_allclose(taus[k], ob.relaxation_time(t, c[:, k]), rtol=1e-12)
 
 
 def test_interparticle_stresslet_virial():
