@@ -11,7 +11,7 @@ display needed); save it with `fig.savefig(path)`. Inputs are numpy or JAX array
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import numpy as np
 

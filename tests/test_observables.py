@@ -1,5 +1,4 @@
 """Tests of dipjax.observables against hand values, independent direct sums and synthetic data."""
-import math
 
 import jax
 import jax.numpy as jnp
