@@ -27,17 +27,25 @@ theorems replaced by exact-to-rounding quadrature, which keeps one code path for
 all three Lamb families and all rigid-body motions, and makes the Stokes solver testable on
 classical resistance problems. Why not bispherical coordinates: they are best at contact, but
 the slip-driven m = 1 Stokes problem has no compact bispherical form; the multipole method
-converges geometrically like exp(-L mu0), cosh mu0 = R/2, which reaches R = 2.005 (mu0 = 0.071)
+converges geometrically, like exp(-1.25 L mu0) with cosh mu0 = R/2, which reaches R = 2.005 (mu0 = 0.071)
 with L of a few hundred.
 
-Truncation: L(R) = ceil(L_SCALE / mu0) + L_MIN, quadrature nodes NQ = 2 L + 48. The convergence
-estimate is the change when L grows by 25 %.
+Truncation: L(R) = ceil(L_SCALE / mu0) + L_MIN, quadrature nodes NQ = 2 L + 48. The error
+decays like exp(-1.25 mu0 L) once L mu0 > ~10; with L_SCALE = 14 the estimate (the change when L
+grows by 25 %, relative to max(|A|, |B|, |C|)) is ~1e-11 at R = 2.005 (L = 211) and ~1e-14 at
+R = 2.1 (L = 57). Cost ~ L^3: R = 2.001 needs L ~ 570 (10-30 s); R = 2.0001 (L ~ 1400-1800)
+is out of reach of a dense solve, so the tables stop at R = 2.001.
 
-Lubrication (gap eps = R - 2 -> 0, measured, see `main`): the electric problem stays regular
-(insulating spheres: finite field in the gap, finite DEP force), so the squeeze resistance
-~ 1/eps makes A and B vanish linearly in eps, while C, resisted only by log(1/eps) terms,
-tends to a finite limit slowly. Below the last tabulated point the interpolant
-(`dipjax.nearfield`) scales A and B linearly to zero at contact and holds C.
+Lubrication (gap eps = R - 2, measured on the tables, 1e-3 <= eps <= 1e-2): the electric
+problem stays regular (insulating spheres: finite field in the gap, finite DEP force).
+  DEP:  A ~ -0.138 eps, B ~ +0.344 eps (squeeze resistance ~ 1/eps), C -> -0.0556 (finite).
+  ICEP: A ~ -5.3 eps; B decreases, slower than linearly (~ eps^0.4 near eps = 1e-3; the
+        contact limit is not resolved); C grows as the gap closes, dC/d ln(1/eps) rising from
+        0.45 (eps = 5e-3) to 0.58 (eps = 1e-3), C = 2.68 at eps = 1e-3. Likely reason: the
+        facing surfaces carry slips of opposite sign (zeta_a - zeta_b = phi0_a - phi0_b = O(1)
+        across the gap); their gap shear exerts a log(1/eps) traction that also drives motions
+        lubrication resists only weakly.
+Below the last tabulated point (R < 2.001) `dipjax.nearfield` holds the R = 2.001 values.
 """
 from __future__ import annotations
 
@@ -440,7 +448,8 @@ def generate_tables(path=DATA_DIR, n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TAB
         "max_error": {m: float(err[m].max()) for m in MECHANISMS},
         "max_error_R_ge_2.1": {m: float(err[m][R >= 2.1].max()) for m in MECHANISMS},
         "columns": "A, B, C of V = U_b - U_a",
-        "below_R_min": "A, B scaled linearly to 0 at R = 2; C held (dipjax.nearfield)",
+        "below_R_min": "values at R_min held (dipjax.nearfield)",
+        "above_R_max": "far-field series to lambda^5 plus c lambda^6 matched at R_max (dipjax.nearfield)",
     }
     with open(os.path.join(path, META_FILE), "w") as fh:
         json.dump(meta, fh, indent=1)

@@ -88,10 +88,14 @@ def _pxa(n, p, q):
         return float(n == 1)
     if p < 0 or q < 0:
         return 0.0
-    return sum(C(n + s, n) * (n * (2 * n + 1) * (2 * n * s - n - s + 2) / (2 * (n + 1) * (2 * s - 1) * (n + s))
-                              * _pxa(s, q - s, p - n + 1) - n * (2 * n - 1) / (2 * (n + 1)) * _pxa(s, q - s, p - n - 1)
-                              - n * (4 * n * n - 1) / (2 * (n + 1) * (2 * s + 1)) * _vxa(s, q - s - 2, p - n + 1))
-               for s in range(1, q + 1))
+    total = 0.0
+    for s in range(1, q + 1):
+        a1 = n * (2 * n + 1) * (2 * n * s - n - s + 2) / (2 * (n + 1) * (2 * s - 1) * (n + s))
+        a2 = n * (2 * n - 1) / (2 * (n + 1))
+        a3 = n * (4 * n * n - 1) / (2 * (n + 1) * (2 * s + 1))
+        total += C(n + s, n) * (a1 * _pxa(s, q - s, p - n + 1) - a2 * _pxa(s, q - s, p - n - 1)
+                                - a3 * _vxa(s, q - s - 2, p - n + 1))
+    return total
 
 
 @functools.lru_cache(None)
@@ -112,11 +116,16 @@ def _y_family(start_p):
             return float(n == 1 and start_p)
         if p < 0 or q < 0:
             return 0.0
-        return sum(C(n + s, n + 1) * (
-            (2 * n + 1) / (2 * (n + 1)) * (3 * (n + s) - (n * s + 1) * (2 * n * s - s - n + 2)) / (s * (n + s) * (2 * s - 1))
-            * P(s, q - s, p - n + 1) + n * (2 * n - 1) / (2 * (n + 1)) * P(s, q - s, p - n - 1)
-            + n * (4 * n * n - 1) / (2 * (n + 1) * (2 * s + 1)) * V(s, q - s - 2, p - n + 1)
-            - 2 * (4 * n * n - 1) / (3 * (n + 1)) * Q(s, q - s - 1, p - n + 1)) for s in range(1, q + 1))
+        total = 0.0
+        for s in range(1, q + 1):
+            a1 = ((2 * n + 1) / (2 * (n + 1)) * (3 * (n + s) - (n * s + 1) * (2 * n * s - s - n + 2))
+                  / (s * (n + s) * (2 * s - 1)))
+            a2 = n * (2 * n - 1) / (2 * (n + 1))
+            a3 = n * (4 * n * n - 1) / (2 * (n + 1) * (2 * s + 1))
+            a4 = 2 * (4 * n * n - 1) / (3 * (n + 1))
+            total += C(n + s, n + 1) * (a1 * P(s, q - s, p - n + 1) + a2 * P(s, q - s, p - n - 1)
+                                        + a3 * V(s, q - s - 2, p - n + 1) - a4 * Q(s, q - s - 1, p - n + 1))
+        return total
 
     @functools.lru_cache(None)
     def Q(n, p, q):
@@ -124,7 +133,8 @@ def _y_family(start_p):
             return float(n == 1 and not start_p)
         if p < 0 or q < 0:
             return 0.0
-        return sum(C(n + s, n + 1) * (s / (n + 1) * Q(s, q - s - 1, p - n) - 3 / (2 * n * s * (n + 1)) * P(s, q - s, p - n))
+        return sum(C(n + s, n + 1) * (s / (n + 1) * Q(s, q - s - 1, p - n)
+                                      - 3 / (2 * n * s * (n + 1)) * P(s, q - s, p - n))
                    for s in range(1, q + 1))
 
     @functools.lru_cache(None)
