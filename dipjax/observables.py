@@ -360,19 +360,23 @@ def pressure_shares(**sigmas):
 # microstructure
 # ----------------------------------------------------------------------------------------------
 class Histogram(NamedTuple):
-    """Streaming pair histogram: counts (bins...) of ordered pairs summed over frames and the
-    ideal-gas normaliser sum_frames N (N - 1) / V (1/a^3)."""
+    """Streaming pair histogram: counts (bins...) of ordered pairs summed over frames, the
+    ideal-gas normaliser sum_frames N (N - 1) / V (1/a^3), the number of frames, and optionally
+    (errors=True) a BlockState over the per-frame counts / (N (N - 1) / V) for error bars."""
     counts: jax.Array
     pair_density: jax.Array
     frames: jax.Array
+    blocks: "BlockState | None" = None
 
 
 class Distribution(NamedTuple):
     """g on a grid: g (bins...) (NaN where masked), valid (bins...) bool (False: excluded volume),
-    edges: one bin-edge array per axis."""
+    edges: one bin-edge array per axis; error (bins...): block-averaged standard error of g over
+    frames when it was tracked (errors=True), else None."""
     g: jax.Array
     valid: jax.Array
     edges: tuple
+    error: "jax.Array | None" = None
 
 
 GEOMETRIES = ("cylindrical", "radial", "angular")
@@ -429,13 +433,22 @@ def _bin_index(geometry, R, r_max, bins):
     return jnp.where(inside, flat, total)
 
 
-def histogram_init(geometry="cylindrical", bins=(40, 40), dtype=None) -> Histogram:
-    """Empty streaming pair histogram for `geometry` in GEOMETRIES with the given bins."""
+#: Blocking levels of a histogram's error tracker (block sizes up to 2^23 frames).
+HISTOGRAM_LEVELS = 24
+
+
+def histogram_init(geometry="cylindrical", bins=(40, 40), dtype=None, *, errors=False) -> Histogram:
+    """Empty streaming pair histogram for `geometry` in GEOMETRIES with the given bins.
+
+    errors=True also block-averages the per-frame histogram (memory 3 * HISTOGRAM_LEVELS * bins
+    numbers, still independent of the number of frames) so that finalize gives g's error bars.
+    """
     if geometry not in GEOMETRIES:
         raise ValueError(f"geometry={geometry!r}: choose one of {GEOMETRIES}")
     bins = _check_bins(bins, 1 if geometry == "radial" else 2)
     dtype = jnp.result_type(float) if dtype is None else dtype
-    return Histogram(jnp.zeros(bins, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+    blocks = block_init(bins, dtype, HISTOGRAM_LEVELS) if errors else None
+    return Histogram(jnp.zeros(bins, dtype), jnp.zeros((), dtype), jnp.zeros((), jnp.int32), blocks)
 
 
 @functools.partial(jax.jit, static_argnames=("geometry", "r_max", "chunk"))
@@ -450,8 +463,10 @@ def _histogram_update_core(state, positions, box, geometry, r_max, chunk):
     hist, _ = _scan_targets(body, jnp.zeros(total + 1, state.counts.dtype), positions, box, chunk)
     n = positions.shape[0]
     volume = box[0] * box[1] * box[2]
-    return Histogram(state.counts + hist[:total].reshape(bins), state.pair_density + n * (n - 1) / volume,
-                     state.frames + 1)
+    frame = hist[:total].reshape(bins)
+    density = n * (n - 1) / volume
+    blocks = None if state.blocks is None else _block_update_core(state.blocks, frame / density)
+    return Histogram(state.counts + frame, state.pair_density + density, state.frames + 1, blocks)
 
 
 def histogram_update(state: Histogram, positions, box, geometry="cylindrical", r_max=None, *, chunk=None):
@@ -478,26 +493,32 @@ def histogram_finalize(state: Histogram, geometry="cylindrical", r_max=None, exc
 
     Bins lying entirely inside |R| < exclusion (default 2, contact) are masked: valid False, g NaN.
     Bins that straddle contact keep their full volume in the normaliser (no counts are discarded).
+    With errors tracked, Distribution.error is the block-averaged standard error of g (frames are
+    correlated in time; see block_analysis for the block-size rule).
     """
     if r_max is None:
         raise ValueError("r_max is required")
     bins = state.counts.shape
     edges = _edges(geometry, float(r_max), bins)
     vol, valid = _bin_volumes_and_valid(geometry, edges, float(exclusion))
-    norm = state.pair_density * jnp.asarray(vol, state.counts.dtype)
+    vol = jnp.asarray(vol, state.counts.dtype)
+    norm = state.pair_density * vol
     g = state.counts / jnp.where(norm > 0, norm, jnp.nan)
     valid = jnp.asarray(valid)
-    return Distribution(jnp.where(valid, g, jnp.nan), valid, tuple(jnp.asarray(x) for x in edges))
+    error = None
+    if state.blocks is not None:
+        error = jnp.where(valid, block_finalize(state.blocks).error / vol, jnp.nan)
+    return Distribution(jnp.where(valid, g, jnp.nan), valid, tuple(jnp.asarray(x) for x in edges), error)
 
 
-def _distribution(geometry, positions_frames, box, r_max, bins, exclusion, chunk):
+def _distribution(geometry, positions_frames, box, r_max, bins, exclusion, chunk, errors=False):
     pf = jnp.asarray(positions_frames)
     if pf.ndim == 2:
         pf = pf[None]
     pf = _check_positions(pf, "positions_frames", frames=True)
     box = _check_box(box, pf.dtype)
     r_max = _check_r_max(r_max, box)
-    state = histogram_init(geometry, bins)
+    state = histogram_init(geometry, bins, errors=errors)
     chunk = _default_chunk(pf.shape[1], chunk)
     state = _histogram_frames(state, pf, box, geometry, r_max, chunk)
     return histogram_finalize(state, geometry, r_max, exclusion)
@@ -510,31 +531,38 @@ def _histogram_frames(state, pf, box, geometry, r_max, chunk):
     return lax.scan(step, state, pf)[0]
 
 
-def pair_distribution(positions_frames, box, r_max, bins=(40, 40), *, exclusion=CONTACT, chunk=None):
+def pair_distribution(positions_frames, box, r_max, bins=(40, 40), *, exclusion=CONTACT, chunk=None,
+                      errors=False):
     """Pair distribution g(sgn(x) r, z), r^2 = x^2 + y^2, as in the paper's Fig. 5, averaged over frames.
 
     positions_frames (F, N, 3) or (N, 3) in a; box (3,); r_max <= min(box)/2; bins (n_s, n_z) over
     s, z in [-r_max, r_max]. Each bin [s0, s1] x [z0, z1] covers half an annulus, volume
-    (pi/2) (sgn(s1) s1^2 - sgn(s0) s0^2)(z1 - z0). -> Distribution(g (n_s, n_z), valid, (s_edges, z_edges)).
+    (pi/2) (sgn(s1) s1^2 - sgn(s0) s0^2)(z1 - z0). -> Distribution(g (n_s, n_z), valid, (s_edges, z_edges),
+    error) with error (block-averaged over frames) only if errors=True.
     """
-    return _distribution("cylindrical", positions_frames, box, r_max, _check_bins(bins, 2), exclusion, chunk)
+    return _distribution("cylindrical", positions_frames, box, r_max, _check_bins(bins, 2), exclusion, chunk,
+                         errors)
 
 
-def radial_distribution(positions_frames, box, r_max, bins=100, *, exclusion=CONTACT, chunk=None):
+def radial_distribution(positions_frames, box, r_max, bins=100, *, exclusion=CONTACT, chunk=None,
+                        errors=False):
     """Isotropic g(r) over shells [r0, r1) of volume (4/3) pi (r1^3 - r0^3), averaged over frames.
 
     positions_frames (F, N, 3) or (N, 3); -> Distribution(g (bins,), valid, (r_edges,)).
     """
-    return _distribution("radial", positions_frames, box, r_max, _check_bins(bins, 1), exclusion, chunk)
+    return _distribution("radial", positions_frames, box, r_max, _check_bins(bins, 1), exclusion, chunk,
+                         errors)
 
 
-def angular_distribution(positions_frames, box, r_max, bins=(50, 36), *, exclusion=CONTACT, chunk=None):
+def angular_distribution(positions_frames, box, r_max, bins=(50, 36), *, exclusion=CONTACT, chunk=None,
+                         errors=False):
     """g(r, theta), theta in [0, pi] the angle between R and +z (the field axis), averaged over frames.
 
     Bin volume (2 pi / 3)(r1^3 - r0^3)(cos theta0 - cos theta1).
     -> Distribution(g (n_r, n_theta), valid, (r_edges, theta_edges)).
     """
-    return _distribution("angular", positions_frames, box, r_max, _check_bins(bins, 2), exclusion, chunk)
+    return _distribution("angular", positions_frames, box, r_max, _check_bins(bins, 2), exclusion, chunk,
+                         errors)
 
 
 def _entropy_args(g, mask):

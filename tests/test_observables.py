@@ -363,6 +363,27 @@ def test_ideal_gas_gives_g_one():
     assert abs(np.nanmean(a.g) - 1) < 0.02                # ~ 1e5 pairs per bin: 1/sqrt(1e4) = 1%
 
 
+def test_g_error_bars_of_an_ideal_gas():
+    """Independent frames of an ideal gas: the block error of g is the counting error of each bin.
+
+    The pair indicators of independent uniform points are pairwise independent, so the count of
+    unordered pairs in a shell of volume fraction p = v / V is binomial: sigma_g = sqrt(2 (1 - p) / E)
+    with E the expected ordered pairs over all frames."""
+    rng = np.random.default_rng(18)
+    L, n, frames = 10.0, 120, 128
+    x = rng.uniform(0, L, (frames, n, 3))
+    d = ob.radial_distribution(x, np.full(3, L), r_max=5.0, bins=5, errors=True)
+    plain = ob.radial_distribution(x, np.full(3, L), r_max=5.0, bins=5)
+    assert plain.error is None
+    np.testing.assert_allclose(d.g, plain.g, rtol=1e-12)        # same g with and without errors
+    shell = n * (n - 1) / L**3 * 4 / 3 * np.pi * np.diff(np.linspace(0, 5, 6) ** 3)
+    p = 4 / 3 * np.pi * np.diff(np.linspace(0, 5, 6) ** 3) / L**3
+    counting = np.sqrt(2 * (1 - p) / (shell * frames))
+    ratio = np.asarray(d.error)[np.asarray(d.valid)] / counting[np.asarray(d.valid)]
+    # each error rests on >= 16 blocks: its own relative scatter is <= 1/sqrt(2 * 16) = 18%
+    assert np.all((ratio > 0.55) & (ratio < 1.45)) and 0.75 < np.mean(ratio) < 1.25
+
+
 def test_angular_sums_to_radial():
     """Summing g(r, theta) V(r, theta) over theta gives g(r) V(r) exactly (same pair counts)."""
     rng = np.random.default_rng(9)
