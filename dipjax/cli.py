@@ -1,4 +1,5 @@
-"""The `dipjax` command: `dipjax run ...` simulates a suspension and writes an H5MD file.
+"""The `dipjax` command: `dipjax run ...` simulates a suspension and writes an H5MD file;
+`dipjax analyze run.h5 [--observables ...] [--skip N]` computes the observables into it.
 
     dipjax run --phi 0.3 --n 400 --steps 2000 --out run.h5 [--walls --chi 0.1] [--dt 0.005]
                [--tol 1e-4] [--seed 0] [--save-every 50] [--near-field] [--resume]
@@ -34,6 +35,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="run.h5", help="output H5MD file")
     run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    ana = sub.add_parser("analyze", help="observables of a finished or interrupted run, written into its file")
+    ana.add_argument("path", help="the run's H5MD file")
+    ana.add_argument("--observables", nargs="+", default=None, help="names (default: all)")
+    ana.add_argument("--skip", type=int, default=100, help="transient steps to discard")
+    ana.add_argument("--bins", type=int, nargs=2, default=(40, 40), help="g grid (s, z)")
     return p
 
 
@@ -87,12 +93,40 @@ def run(args) -> int:
     return 0
 
 
+def analyze(args) -> int:
+    import os
+
+    import numpy as np
+
+    from dipjax import analysis
+
+    if not os.path.exists(args.path):
+        raise FileNotFoundError(f"no such run file: {args.path}")
+    names = tuple(args.observables) if args.observables else analysis.OBSERVABLES
+    res = analysis.analyze(args.path, observables=names, skip=args.skip, bins=tuple(args.bins))
+    print(f"dipjax analyze {args.path} (skip {args.skip} steps): written to /observables")
+    for name, r in res.items():
+        v = np.asarray(r["value"])
+        if v.size == 1:
+            err = "" if r.get("error") is None else f" +- {float(np.asarray(r['error'])):.3g}"
+            print(f"  {name:16s} {float(v):.6g}{err}")
+        elif v.shape == (3, 3):
+            e = np.asarray(r["error"])
+            diag = "  ".join(f"{v[i, i]:.4g}+-{e[i, i]:.2g}" for i in range(3))
+            print(f"  {name:16s} diag {diag}")
+        else:
+            print(f"  {name:16s} array {v.shape}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
     try:
         if args.command == "run":
             return run(args)
+        if args.command == "analyze":
+            return analyze(args)
     except (ValueError, FileNotFoundError, FloatingPointError, OSError) as exc:
         print(f"dipjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
