@@ -68,10 +68,10 @@ def _mesh_constants(grid: tuple, order: int):
 
 
 def _wave_numbers(grid, box):
-    """k-vectors of the rfft layout: three arrays broadcasting to (Kx, Ky, Kz//2+1)."""
-    kx = 2 * jnp.pi * jnp.fft.fftfreq(grid[0], d=1.0 / grid[0]) / box[0]
-    ky = 2 * jnp.pi * jnp.fft.fftfreq(grid[1], d=1.0 / grid[1]) / box[1]
-    kz = 2 * jnp.pi * jnp.fft.rfftfreq(grid[2], d=1.0 / grid[2]) / box[2]
+    """k-vectors of the rfft layout: three arrays broadcasting to (Kx, Ky, Kz//2+1), box's dtype."""
+    m = [np.fft.fftfreq(grid[0], d=1.0 / grid[0]), np.fft.fftfreq(grid[1], d=1.0 / grid[1]),
+         np.fft.rfftfreq(grid[2], d=1.0 / grid[2])]
+    kx, ky, kz = (2 * np.pi * jnp.asarray(mi, box.dtype) / box[i] for i, mi in enumerate(m))
     return kx[:, None, None], ky[None, :, None], kz[None, None, :]
 
 
@@ -87,8 +87,8 @@ def influence_function(grid, order, box, xi, field, c_s, c_t, dtype):
 
 def _stencil(positions, box, grid, order):
     """Flat grid indices (N, p^3) and weights (N, p^3) of each sphere's B-spline stencil."""
-    grid_arr = jnp.asarray(grid)
-    u = positions / box * grid_arr  # grid coordinates
+    grid_arr = jnp.asarray(grid, jnp.int32)
+    u = positions / box * grid_arr.astype(positions.dtype)  # grid coordinates
     base = jnp.floor(u)
     w = bspline_weights(u - base, order)  # (N, 3, p)
     offsets = jnp.arange(order)

@@ -27,7 +27,26 @@ from scipy.special import erfc
 SPLINE_ORDERS = (4, 5, 6, 7, 8)
 #: Estimates are multiplied by this before they are compared with the tolerance; the tests show the
 #: achieved error stays below the tolerance with this margin.
-SAFETY = 2.0
+SAFETY = 1.5
+
+#: Hard-sphere velocity scale: RMS far-field velocity of equilibrium/jammed hard-sphere packings
+#: divided by the uncorrelated estimate `velocity_scale`, at these volume fractions (lowest of three
+#: seeds, N = 600; benchmarks/velocity_scale.py regenerates it, tests/test_tuning.py re-measures one
+#: point). Correlations suppress the long-wavelength density modes that dominate the sums, so the
+#: uncorrelated scale overstates the velocity by up to ~10x near close packing; relative errors must be
+#: measured against the real one.
+HS_PHI = (0.01, 0.05, 0.15, 0.3, 0.45, 0.55, 0.64)
+HS_FACTOR = {
+    "mixed": (0.886, 0.727, 0.532, 0.310, 0.229, 0.106, 0.088),  # S and T together (ICEP, ICEP + DEP)
+    "T": (0.974, 0.966, 0.935, 0.883, 0.758, 0.536, 0.538),      # T alone (DEP)
+    "S": (0.899, 0.788, 0.622, 0.428, 0.317, 0.184, 0.163),      # S alone
+}
+
+
+def hard_sphere_factor(phi, c_s, c_t):
+    """HS_FACTOR for the kernel c_S S + c_T T, interpolated in phi (held beyond the table's ends)."""
+    kind = "T" if c_s == 0 else ("S" if c_t == 0 else "mixed")
+    return float(np.interp(phi, HS_PHI, HS_FACTOR[kind]))
 _C = 2.0 / math.sqrt(math.pi)
 
 
@@ -215,7 +234,7 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
     """
     volume = box[0] * box[1] * box[2]
     n_density = n / volume
-    scale = velocity_scale(n_density, c_s, c_t)
+    scale = _scale(n_density, c_s, c_t)
     budget = tol * scale / (SAFETY * math.sqrt(2.0))
     orders = (order,) if order is not None else (4, 6, 8)
     best = None
@@ -238,10 +257,16 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
     return evaluate_choice(n, box, xi, r_cut, grid, p, c_s, c_t, cost=cost)
 
 
+def _scale(n_density, c_s, c_t):
+    """Velocity scale of a hard-sphere suspension at number density n (relative errors divide by it)."""
+    phi = n_density * 4.0 / 3.0 * math.pi
+    return velocity_scale(n_density, c_s, c_t) * hard_sphere_factor(phi, c_s, c_t)
+
+
 def evaluate_choice(n, box, xi, r_cut, grid, order, c_s, c_t, cost=float("nan")):
     """Predicted errors of given Ewald parameters, as an EwaldChoice."""
     n_density = n / (box[0] * box[1] * box[2])
-    scale = velocity_scale(n_density, c_s, c_t)
+    scale = _scale(n_density, c_s, c_t)
     real = real_space_error(xi, r_cut, n_density, c_s, c_t) / scale * SAFETY
     mesh = mesh_error(xi, [L / k for L, k in zip(box, grid)], order, n_density, c_s, c_t) / scale * SAFETY
     return EwaldChoice(xi=float(xi), r_cut=float(r_cut), grid=tuple(int(g) for g in grid), order=int(order),

@@ -155,3 +155,35 @@ def test_dense_suspension_keeps_overlaps_below_1e6():
     idx = _idx(scene, traj.positions[-1])
     worst = max(float(contact.max_overlap(jnp.asarray(p), _idx(scene, p), scene)) for p in traj.positions[-5:])
     assert worst < 1e-6
+
+
+def test_near_field_pair_matches_two_sphere_solution():
+    """The scene's velocity of an isolated pair in a periodic box is the exact two-sphere velocity
+    plus the periodic images' far field: periodic sum (structure-factor reference) minus free pair."""
+    from dipjax import nearfield, tensors
+    from ewald_reference import ewald_reference
+    L = 60.0
+    theta = 0.7
+    R = 2.5 * np.array([np.sin(theta), 0.0, np.cos(theta)])
+    x = np.array([[30.0, 30.0, 30.0], 30.0 + R])
+    scene = Scene.create(2, (L, L, L), tol=1e-8, near_field=True)
+    u = np.asarray(mobility.velocity(jnp.asarray(x), _idx(scene, x), scene))
+    exact = np.asarray(sum(nearfield.two_sphere_velocity(jnp.asarray(R), scene.field, m) for m in ("dep", "icep")))
+    c_s, c_t = scene.kernel_coefficients
+    images = ewald_reference(x, (L, L, L), c_s=c_s, c_t=c_t, s=7.0)[0] - np.asarray(
+        tensors.far_field_velocity(jnp.asarray(R), scene.field, c_s, c_t))
+    # SPME at tol 1e-8 and the tables' 1e-10 interpolation: agreement to ~1e-8 of |u|
+    np.testing.assert_allclose(u[0], exact + images, atol=1e-7 * np.linalg.norm(exact))
+    np.testing.assert_allclose(u[1], -(exact + images), atol=1e-7 * np.linalg.norm(exact))
+    far = Scene.create(2, (L, L, L), tol=1e-8, near_field=False)
+    u_far = np.asarray(mobility.velocity(jnp.asarray(x), _idx(far, x), far))
+    assert np.linalg.norm(u_far[0] - exact) > 1e-2 * np.linalg.norm(exact)  # the correction matters at R = 2.5
+
+
+def test_near_field_cost_is_zero_when_off():
+    scene = Scene.from_phi(50, 0.2, near_field=False)
+    x = packing.pack(scene, seed=0)
+    jaxpr = str(jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(scene, x), scene))
+    on = Scene.from_phi(50, 0.2, near_field=True)
+    jaxpr_on = str(jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(on, x), on))
+    assert len(jaxpr_on) > len(jaxpr) and "scan" in jaxpr_on and "scan" not in jaxpr

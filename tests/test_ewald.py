@@ -52,21 +52,18 @@ def test_reference_independent_of_xi():
         assert np.max(np.abs(a - b)) / np.max(np.abs(a)) < 1e-12
 
 
-def test_reference_T_matches_extrapolated_image_sum():
-    """T's direct sum over spheres of whole cells converges (absolutely, as radius^-2 in the
-    truncation); a Richardson extrapolation in the radius must agree with the Ewald value."""
+def test_reference_T_matches_image_sum_limit():
+    """T's direct sum over spheres of whole cells converges absolutely (S's does not); it must tend to
+    the Ewald value with no plateau: a wrong reference would leave the error stuck at its own error."""
     rng = np.random.default_rng(1)
     box = np.array([6.0, 6.0, 6.0])
     x = rng.random((8, 3)) * box
     ref = ewald_reference(x, box, c_s=0.0, c_t=1.0, s=7.0)
-    radii = (6.0, 9.0, 12.0)
-    sums = [brute_force_images(x, box, radius=r) for r in radii]
-    errs = [rel_rms(s, ref) for s in sums]
-    assert errs[2] < errs[1] < errs[0]  # converging towards the reference
-    # fit u(R) = u_inf + c / R^2 through the two largest radii
-    r1, r2 = radii[1], radii[2]
-    u_inf = (sums[2] * r2**2 - sums[1] * r1**2) / (r2**2 - r1**2)
-    assert rel_rms(u_inf, ref) < 0.2 * errs[2]
+    errs = [rel_rms(brute_force_images(x, box, radius=r), ref) for r in (6.0, 10.0, 14.0)]
+    assert errs[0] > errs[1] > errs[2]
+    # the truncation error falls faster than radius^-3 (measured ~radius^-4.6): 14 cells -> < 5e-6
+    assert math.log(errs[0] / errs[2]) / math.log(14 / 6) > 3.0
+    assert errs[2] < 5e-6
 
 
 def test_reference_self_images_vanish():
