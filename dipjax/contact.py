@@ -2,9 +2,13 @@
 
 The paper's excluded-volume potential U = k (2 - R)^2 / 2 with k = 3 pi eta a / dt and the
 single-sphere mobility M0 = 1 / (6 pi eta a) moves each sphere of an overlapping pair by
-(2 - R) / 2 along the line of centres in one step: exactly back to contact. Dense clusters
-(phi ~ 0.64) need repeated sweeps, because resolving one contact can create another; `project`
-sweeps (Jacobi) until the deepest overlap is below `overlap_tol` or `max_sweeps` is reached.
+(2 - R) / 2 along the line of centres in one step: exactly back to contact. That is the first
+sweep. Dense clusters (phi ~ 0.64) need more, because resolving one contact can create another;
+later sweeps are over-relaxed (factor OVER_RELAXATION: plain Jacobi needs ~60 sweeps to reach
+1e-10 at phi = 0.52, over-relaxed ~10) and run until the deepest overlap is below `overlap_tol`
+or `max_sweeps` is reached. Sweeps run over a compact list of the pairs that can touch (closer
+than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
+cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list.
 Walls normal to z at z = 0 and z = Lz get the same treatment against the sphere surfaces
 (centres kept in [1, Lz - 1]). Nothing acts across a wall: pairs whose minimum image wraps
 through z are ignored when the Scene has walls.
@@ -22,6 +26,9 @@ from dipjax.scene import Scene
 
 #: Stokes drag 6 pi eta a: force = DRAG * displacement / dt.
 DRAG = 6.0 * jnp.pi
+OVER_RELAXATION = 1.5
+CANDIDATES = 16
+CANDIDATE_MARGIN = 0.1
 
 
 def _pair_pushes(positions, idx, scene: Scene):
@@ -60,12 +67,25 @@ def project(positions, idx, scene: Scene, *, overlap_tol=1e-10, max_sweeps=64, w
     Returns the new positions (N, 3); with `with_displacements`, also the total displacement
     (N, M, 3) of each sphere a caused by each listed neighbour b (for the contact forces).
     """
+    if with_displacements:  # per-slot bookkeeping on the full list (analysis only)
+        return _sweeps(positions, idx, scene, overlap_tol, max_sweeps, True)
+    R, valid = neighbors.pair_displacements(positions, idx, scene.box)
+    near = valid & (jnp.sum(R * R, axis=-1) < (2.0 + CANDIDATE_MARGIN) ** 2)
+    k = min(CANDIDATES, idx.shape[1])
+    close, overflow = neighbors.compact(idx, near, k)
+    return jax.lax.cond(overflow, lambda: _sweeps(positions, idx, scene, overlap_tol, max_sweeps, False),
+                        lambda: _sweeps(positions, close, scene, overlap_tol, max_sweeps, False))
+
+
+def _sweeps(positions, idx, scene, overlap_tol, max_sweeps, with_displacements):
     def sweep(carry):
         x, acc, _, k = carry
         push, _ = _pair_pushes(x, idx, scene)
+        relax = jnp.where(k == 0, 1.0, OVER_RELAXATION).astype(x.dtype)
+        push = relax * push
         x_new = x + jnp.sum(push, axis=1)
         x_new = x_new + _wall_push(x_new, scene)
-        depth = 2.0 * jnp.max(jnp.linalg.norm(push, axis=-1))
+        depth = 2.0 * jnp.max(jnp.linalg.norm(push, axis=-1)) / relax
         return x_new, (acc + push if with_displacements else acc), depth, k + 1
 
     def not_done(carry):

@@ -78,11 +78,10 @@ def _wave_numbers(grid, box):
 def influence_function(grid, order, box, xi, field, c_s, c_t, dtype):
     """-i B(k) |b(k)|^2 on the rfft grid, shape (3, Kx, Ky, Kz//2+1) complex."""
     kx, ky, kz = _wave_numbers(grid, box)
-    k = jnp.stack(jnp.broadcast_arrays(kx, ky, kz), axis=-1)
-    B = tensors.fourier_ee(k, field, xi, c_s, c_t)
     bx, by, bz = (jnp.asarray(b, dtype) for b in _mesh_constants(tuple(grid), order))
     euler = bx[:, None, None] * by[None, :, None] * bz[None, None, :]
-    return jnp.moveaxis(B * euler[..., None], -1, 0) * (-1j)
+    B = tensors.fourier_components(kx, ky, kz, field, xi, c_s, c_t)
+    return jnp.stack([jnp.broadcast_to(b * euler, euler.shape) for b in B]) * (-1j)
 
 
 def _stencil(positions, box, grid, order):
@@ -115,12 +114,14 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
     """Real-space part over a Dense neighbour list idx (N, M); positions (N, 3) -> (N, 3)."""
-    R, valid = neighbors.pair_displacements(positions, idx, box)
-    r2 = jnp.sum(R * R, axis=-1)
-    mask = valid & (r2 < r_cut**2) & (r2 > 0)
-    safe = neighbors.safe_separation(R, mask, jnp.asarray([r_cut, 0.0, 0.0], R.dtype))
-    contrib = tensors.real_space_ee(safe, field, xi, c_s, c_t)
-    return jnp.sum(jnp.where(mask[..., None], contrib, 0.0), axis=1)
+    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, box)
+    mask = valid & (Rx * Rx + Ry * Ry + Rz * Rz < r_cut**2)
+    # harmless filler where masked, so the kernel and its gradient stay finite
+    Rx = jnp.where(mask, Rx, r_cut)
+    Ry = jnp.where(mask, Ry, 0.0)
+    Rz = jnp.where(mask, Rz, 0.0)
+    u = tensors.real_space_components(Rx, Ry, Rz, field, xi, c_s, c_t)
+    return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=1) for c in u], axis=-1)
 
 
 def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t):

@@ -11,24 +11,39 @@ Every pair term is odd in R_ab, so the mean velocity is zero to round-off.
 """
 from __future__ import annotations
 
+import math
+
+import jax
 import jax.numpy as jnp
 
-from dipjax import ewald, neighbors
+from dipjax import ewald, nearfield, neighbors
 from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
 def near_field_velocity(positions, idx, scene: Scene):
-    """Sum over listed pairs closer than 4 of the two-sphere correction M_TM - M_FF; (N, 3)."""
-    from dipjax import nearfield  # the tables load on first use
+    """Sum over listed pairs closer than 4 of the two-sphere correction M_TM - M_FF; (N, 3).
 
-    R, valid = neighbors.pair_displacements(positions, idx, scene.box)
+    The pairs closer than 4 are first packed into a compact list (about (4 / list cutoff)^3 of the
+    slots), so the tabulated functions are evaluated only where they act; a row with more such
+    pairs than the compact width falls back to the full list (lax.cond), so none is dropped.
+    """
+    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, scene.box)
     if scene.walls:
         valid = valid & neighbors.same_side_of_walls(positions, idx, scene.box)
-    r2 = jnp.sum(R * R, axis=-1)
-    close = valid & (r2 < NEAR_FIELD_CUTOFF**2)
-    safe = neighbors.safe_separation(R, close, jnp.asarray([NEAR_FIELD_CUTOFF + 1.0, 0.0, 0.0], R.dtype))
-    corr = nearfield.pair_correction(safe, scene.field, scene.dep, scene.icep)
-    return jnp.sum(jnp.where(close[..., None], corr, 0.0), axis=1)
+    close = valid & (Rx * Rx + Ry * Ry + Rz * Rz < NEAR_FIELD_CUTOFF**2)
+    width = min(idx.shape[1], int(math.ceil(1.3 * idx.shape[1] * (NEAR_FIELD_CUTOFF / scene.list_cutoff) ** 3)) + 4)
+
+    def summed(near_idx, mask):
+        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box)
+        ok = ok & mask
+        u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0),
+                                                 jnp.where(ok, Z, 0.0), scene.field, scene.dep, scene.icep)
+        return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
+
+    if width >= idx.shape[1]:
+        return summed(idx, close)
+    compact, overflow = neighbors.compact(idx, close, width)
+    return jax.lax.cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < idx.shape[0]))
 
 
 def velocity(positions, idx, scene: Scene):

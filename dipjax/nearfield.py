@@ -138,6 +138,73 @@ def two_sphere_velocity(Rvec, e, mechanism):
     return -0.5 * relative_velocity(Rvec, e, mechanism)
 
 
+def _near_series(max_degree=48, rel_tol=1e-10):
+    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the summed A, B, C of each
+    combination of mechanisms, re-fitted from the full table series (exact to its 1e-10 accuracy)
+    and truncated where the coefficients fall below rel_tol: far fewer terms than the table's 64,
+    for the hot loop of the dynamics."""
+    s0, s1 = float(np.log(R_MIN - 2.0)), float(np.log(CUTOFF - 2.0))
+    nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
+    R = 2.0 + np.exp(0.5 * (nodes + 1.0) * (s1 - s0) + s0)
+    values = {m: np.stack([np.asarray(f) for f in _pair_functions(jnp.asarray(R), m)], axis=1) for m in MECHANISMS}
+    series = {}
+    for dep, icep in ((True, False), (False, True), (True, True)):
+        v = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
+        c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(3)], axis=1)
+        big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
+        series[(dep, icep)] = c[: int(np.nonzero(big)[0].max()) + 1]
+    return (s0, s1), series
+
+
+with jax.ensure_compile_time_eval():  # also when first imported inside a trace
+    _NEAR_RANGE, _NEAR_SERIES = _near_series()
+
+
+def _near_functions(r, dep, icep):
+    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
+    that XLA fuses into one elementwise kernel."""
+    s0, s1 = _NEAR_RANGE
+    c = _NEAR_SERIES[(dep, icep)]
+    t = (2.0 * jnp.log(jnp.maximum(r, R_MIN) - 2.0) - (s0 + s1)) / (s1 - s0)
+    t = jnp.clip(t, -1.0, 1.0)
+    out = []
+    for j in range(3):
+        b1 = b2 = jnp.zeros_like(t)
+        for ck in c[:0:-1, j]:
+            b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
+        out.append(t * b1 - b2 + float(c[0, j]))
+    return out
+
+
+def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool):
+    """Component-major pair_correction: (Rx, Ry, Rz) arrays of equal shape -> (ux, uy, uz).
+
+    For the mobility's hot loop; entries with |R| >= CUTOFF or R = 0 give 0, with finite gradients.
+    """
+    c_s, c_t = tensors.kernel_coefficients(dep, icep)
+    r2 = Rx * Rx + Ry * Ry + Rz * Rz
+    near = (r2 < CUTOFF**2) & (r2 > 0)
+    Rx, Ry, Rz = jnp.where(near, Rx, 3.0 * e[0]), jnp.where(near, Ry, 3.0 * e[1]), jnp.where(near, Rz, 3.0 * e[2])
+    r2 = Rx * Rx + Ry * Ry + Rz * Rz
+    inv_r = 1.0 / jnp.sqrt(r2)
+    r = r2 * inv_r
+    c = (Rx * e[0] + Ry * e[1] + Rz * e[2]) * inv_r  # cos(theta)
+    A, B, C = _near_functions(r, dep, icep)
+    radial = -0.5 * (A * c * c + B * (1.0 - c * c) + C * c * c) * inv_r  # U_a = -V/2
+    along_e = 0.5 * C * c
+    inv_r2 = inv_r * inv_r
+    inv_r5 = inv_r2 * inv_r2 * inv_r
+    Z = c * r
+    alpha = c_s * (r2 - 3.0 * Z * Z) * inv_r5 - 6.0 * c_t * inv_r5 + 30.0 * c_t * Z * Z * inv_r5 * inv_r2
+    beta = -12.0 * c_t * Z * inv_r5
+    comps = []
+    for R_d, e_d in ((Rx, e[0]), (Ry, e[1]), (Rz, e[2])):
+        exact = radial * R_d + along_e * e_d
+        far = alpha * R_d + beta * e_d
+        comps.append(jnp.where(near, exact - far, 0.0))
+    return tuple(comps)
+
+
 @functools.partial(jax.jit, static_argnames=("dep", "icep"))
 def pair_correction(Rvec, e, dep: bool, icep: bool):
     """(two-sphere U_a) - (far-field U_a) summed over the mechanisms on, for |Rvec| < 4; else 0.
@@ -147,12 +214,6 @@ def pair_correction(Rvec, e, dep: bool, icep: bool):
     """
     Rvec = jnp.asarray(Rvec)
     e = jnp.asarray(e, Rvec.dtype)
-    r2 = jnp.sum(Rvec * Rvec, axis=-1, keepdims=True)
-    near = (r2 < CUTOFF**2) & (r2 > 0)
-    safe = jnp.where(near, Rvec, 3.0 * e)
-    out = jnp.zeros_like(Rvec)
-    if dep:
-        out = out + two_sphere_velocity(safe, e, "dep") - tensors.dep_far_field(safe, e)
-    if icep:
-        out = out + two_sphere_velocity(safe, e, "icep") - tensors.icep_far_field(safe, e)
-    return jnp.where(near, out, 0.0)
+    if not (dep or icep):
+        return jnp.zeros_like(Rvec)
+    return jnp.stack(pair_correction_components(Rvec[..., 0], Rvec[..., 1], Rvec[..., 2], e, dep, icep), axis=-1)

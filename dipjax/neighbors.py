@@ -49,6 +49,19 @@ def pair_displacements(positions, idx, box):
     return R, valid
 
 
+def pair_components(positions, idx, box):
+    """Minimum-image components (Rx, Ry, Rz), each (N, M), and valid (N, M), as pair_displacements
+    but component-major (vectorises on CPU)."""
+    n = positions.shape[0]
+    valid = idx < n
+    j = jnp.minimum(idx, n - 1)
+    comps = []
+    for d in range(3):
+        dd = positions[j, d] - positions[:, d][:, None]
+        comps.append(dd - box[d] * jnp.round(dd / box[d]))
+    return tuple(comps), valid
+
+
 def same_side_of_walls(positions, idx, box):
     """(N, M) bool: the minimum image of the pair does not wrap through z (with walls at z=0, Lz,
     short-range physics never acts across a wall)."""
@@ -60,3 +73,19 @@ def same_side_of_walls(positions, idx, box):
 def safe_separation(R, mask, filler):
     """Replace masked-out separations by a harmless constant so kernels and their gradients stay finite."""
     return jnp.where(mask[..., None], R, filler)
+
+
+def compact(idx, mask, k: int):
+    """The listed neighbours where `mask` holds, packed into the first k slots of each row.
+
+    idx (N, M) Dense indices, mask (N, M) bool, k static. Returns (idx_k (N, k) with N marking an
+    empty slot, overflow bool: some row had more than k). A cumulative-sum scatter, O(N M).
+    """
+    n = idx.shape[0]
+    position = jnp.cumsum(mask, axis=1) - 1
+    target = jnp.where(mask, jnp.minimum(position, k), k)  # slot k collects the unused and the excess
+    out = jnp.full((n, k + 1), n, idx.dtype)
+    rows = jnp.arange(n)[:, None]
+    out = out.at[rows, target].set(jnp.where(mask, idx, n), mode="drop")
+    overflow = jnp.any(position[:, -1] >= k)
+    return out[:, :k], overflow

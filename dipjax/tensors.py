@@ -92,48 +92,64 @@ def icep_far_field(R, e):
 _TWO_OVER_SQRT_PI = 1.1283791670955126  # 2 / sqrt(pi)
 
 
-def real_space_ee(R, e, xi, c_s, c_t):
-    """Real-space Ewald kernel (c_S A_s + c_T A_t):ee at separation R, splitting parameter xi.
+def real_space_components(Rx, Ry, Rz, e, xi, c_s, c_t):
+    """Real-space Ewald kernel (c_S A_s + c_T A_t):ee on separate components (any equal shapes).
 
-    R (..., 3), e (3,) unit, xi scalar (1/length) -> (..., 3). Tends to far_field_velocity as xi -> 0
-    and decays like exp(-xi^2 r^2). Not defined at R = 0 (the self term is excluded by the caller).
-    With E = erfc(xi r), G = (2/sqrt(pi)) exp(-xi^2 r^2) (PHYSICS-NOTES.md):
+    Rx, Ry, Rz arrays, e (3,) unit, xi scalar (1/length) -> (ux, uy, uz). With E = erfc(xi r),
+    G = (2/sqrt(pi)) exp(-xi^2 r^2), Z = R.e (PHYSICS-NOTES.md):
         A_s = R [E/r^3 + xi G/r^2] - R Z^2 b + e Z (2 xi^3 G)
         A_t = -2 b (2 e Z + R) - 2 (b'/r) R Z^2
         b = 3E/r^5 + 3 xi G/r^4 + 2 xi^3 G/r^2,
         b'/r = -15E/r^7 - 15 xi G/r^6 - 10 xi^3 G/r^4 - 4 xi^5 G/r^2
-    evaluated as alpha R + beta Z e with integer powers only (pow is slow on CPU).
+    evaluated as alpha R + beta e with integer powers only. Component-major arrays vectorise on
+    CPU (a trailing axis of 3 does not). Tends to the bare kernel as xi -> 0; undefined at R = 0.
     """
-    r2 = jnp.sum(R * R, axis=-1, keepdims=True)
+    r2 = Rx * Rx + Ry * Ry + Rz * Rz
     inv_r2 = 1.0 / r2
     inv_r = jnp.sqrt(inv_r2)
-    Z = jnp.sum(R * e, axis=-1, keepdims=True)
+    Z = Rx * e[0] + Ry * e[1] + Rz * e[2]
     E = erfc(xi * r2 * inv_r)
     G = _TWO_OVER_SQRT_PI * jnp.exp(-(xi * xi) * r2)
     xiG = xi * G
     xi3G = xi * xi * xiG
     E_r3 = E * inv_r * inv_r2
-    b = (3.0 * E_r3 * inv_r2 + 3.0 * xiG * inv_r2 * inv_r2 + 2.0 * xi3G * inv_r2)
+    b = 3.0 * E_r3 * inv_r2 + 3.0 * xiG * inv_r2 * inv_r2 + 2.0 * xi3G * inv_r2
     b_prime_over_r = -(15.0 * E_r3 * inv_r2 * inv_r2 + 15.0 * xiG * inv_r2 * inv_r2 * inv_r2
                        + 10.0 * xi3G * inv_r2 * inv_r2 + 4.0 * xi * xi * xi3G * inv_r2)
     Z2 = Z * Z
     alpha = c_s * (E_r3 + xiG * inv_r2 - Z2 * b) - 2.0 * c_t * (b + b_prime_over_r * Z2)
-    beta = 2.0 * c_s * xi3G - 4.0 * c_t * b
-    return alpha * R + beta * Z * e
+    beta = (2.0 * c_s * xi3G - 4.0 * c_t * b) * Z
+    return alpha * Rx + beta * e[0], alpha * Ry + beta * e[1], alpha * Rz + beta * e[2]
+
+
+def real_space_ee(R, e, xi, c_s, c_t):
+    """real_space_components on a stacked separation R (..., 3) -> (..., 3)."""
+    return jnp.stack(real_space_components(R[..., 0], R[..., 1], R[..., 2], e, xi, c_s, c_t), axis=-1)
+
+
+def fourier_components(kx, ky, kz, e, xi, c_s, c_t):
+    """Fourier-space Ewald multiplier (c_S B_s + c_T B_t):ee on separate components (broadcasting).
+
+        B_s = 8 pi (k.e) (e - k (k.e)/k^2) (1 + k^2/(4 xi^2)) exp(-k^2/(4 xi^2)) / k^2
+        B_t = 8 pi k (k.e)^2 exp(-k^2/(4 xi^2)) / k^2
+    The periodic velocity is u(x_a) = sum_real A - (1/V) sum_{k != 0} B(k) Im[rho(k) exp(-i k.x_a)],
+    rho(k) = sum_b exp(i k.x_b). At k = 0 it returns 0 (the mode is removed: zero mean velocity).
+    The Gaussian is evaluated as a product of three 1-D exponentials (separable in k).
+    """
+    k2 = kx * kx + ky * ky + kz * kz
+    nonzero = k2 > 0
+    inv_k2 = 1.0 / jnp.where(nonzero, k2, 1.0)
+    q = -0.25 / (xi * xi)
+    gauss = jnp.exp(q * kx * kx) * jnp.exp(q * ky * ky) * jnp.exp(q * kz * kz)
+    kz_e = kx * e[0] + ky * e[1] + kz * e[2]
+    pref = jnp.where(nonzero, 8.0 * jnp.pi * gauss * inv_k2, 0.0)
+    s_part = c_s * kz_e * (1.0 - q * k2)  # (1 + k^2 / (4 xi^2)) = 1 - q k^2
+    t_part = c_t * kz_e * kz_e
+    along_k = (t_part - s_part * kz_e * inv_k2) * pref
+    along_e = s_part * pref
+    return along_k * kx + along_e * e[0], along_k * ky + along_e * e[1], along_k * kz + along_e * e[2]
 
 
 def fourier_ee(k, e, xi, c_s, c_t):
-    """Fourier-space Ewald multiplier (c_S B_s + c_T B_t):ee at wave vectors k (..., 3) -> (..., 3).
-
-    The periodic velocity is u(x_a) = sum_real A - (1/V) sum_{k != 0} B(k) Im[rho(k) exp(-i k.x_a)],
-    rho(k) = sum_b exp(i k.x_b). At k = 0 this returns 0 (the mode is removed: zero mean velocity).
-    """
-    k2 = jnp.sum(k * k, axis=-1, keepdims=True)
-    safe_k2 = jnp.where(k2 > 0, k2, 1.0)
-    kz = jnp.sum(k * e, axis=-1, keepdims=True)
-    x = safe_k2 / (4.0 * xi**2)
-    pref = 8.0 * jnp.pi * jnp.exp(-x) / safe_k2
-    b_s = kz * (e - k * kz / safe_k2) * (1.0 + x)
-    b_t = k * kz**2
-    return jnp.where(k2 > 0, pref * (c_s * b_s + c_t * b_t), 0.0)
-
+    """fourier_components on stacked wave vectors k (..., 3) -> (..., 3)."""
+    return jnp.stack(fourier_components(k[..., 0], k[..., 1], k[..., 2], e, xi, c_s, c_t), axis=-1)

@@ -174,7 +174,7 @@ def fft_size(n: int) -> int:
 #: neighbour list (kernel evaluation; padding included), one B-spline stencil point (weights,
 #: spreading and the three-component gather together), one mesh point (influence function, one
 #: rfftn and three irfftn). See benchmarks/ewald_time_vs_error.py.
-COST_PAIR_NS, COST_STENCIL_NS, COST_GRID_NS = 85.0, 12.5, 40.0
+COST_PAIR_NS, COST_STENCIL_NS, COST_GRID_NS = 46.0, 7.2, 22.0
 
 
 def cost_model(n, n_density, list_cutoff, grid, order):

@@ -186,4 +186,5 @@ def test_near_field_cost_is_zero_when_off():
     jaxpr = str(jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(scene, x), scene))
     on = Scene.from_phi(50, 0.2, near_field=True)
     jaxpr_on = str(jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(on, x), on))
-    assert len(jaxpr_on) > len(jaxpr) and "scan" in jaxpr_on and "scan" not in jaxpr
+    # the tables are evaluated in log(R - 2): a `log` appears only when the near field is on
+    assert len(jaxpr_on) > len(jaxpr) and " log " in jaxpr_on and " log " not in jaxpr
