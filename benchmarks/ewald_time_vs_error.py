@@ -76,7 +76,7 @@ def part_a(quick):
         tols = [1e-2, 1e-4, 1e-6]
     for dtype in ("float64", "float32"):
         for tol in tols:
-            if dtype == "float32" and tol < 1e-6:
+            if dtype == "float32" and tol < 1e-5:
                 continue
             scene = Scene.create(n, (L, L, L), tol=tol, dtype=dtype)
             u, t_eval, t_rebuild = evaluation(scene, x)

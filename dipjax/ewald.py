@@ -98,18 +98,60 @@ def _stencil(positions, box, grid, order):
     return flat.reshape(n, -1), weight.reshape(n, -1)
 
 
+#: Spheres per block of spreading and interpolation: bounds the stencil arrays (N p^3 indices and
+#: weights) so that memory stays linear in the mesh, not in N p^3, for N ~ 1e5.
+STENCIL_BLOCK = 8192
+
+
+def _blocks(positions):
+    """positions (N, 3) -> (B, block, 3) padded with copies of sphere 0, and the pad mask (B, block)."""
+    n = positions.shape[0]
+    nb = -(-n // STENCIL_BLOCK)
+    pad = nb * STENCIL_BLOCK - n
+    padded = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
+    real = jnp.arange(nb * STENCIL_BLOCK) < n
+    return padded.reshape(nb, STENCIL_BLOCK, 3), real.reshape(nb, STENCIL_BLOCK)
+
+
+def _spread(positions, box, grid, order, dtype):
+    """Unit charges spread onto the flat mesh (K^3,) with B-spline weights."""
+    total = grid[0] * grid[1] * grid[2]
+    if positions.shape[0] <= STENCIL_BLOCK:
+        flat, weight = _stencil(positions, box, grid, order)
+        return jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1))
+
+    def add_block(charge, block):
+        x, real = block
+        flat, weight = _stencil(x, box, grid, order)
+        return charge.at[flat.reshape(-1)].add((weight * real[:, None]).reshape(-1)), None
+
+    return jax.lax.scan(add_block, jnp.zeros(total, dtype), _blocks(positions))[0]
+
+
+def _interpolate(fields, positions, box, grid, order):
+    """Mesh fields (3, K^3) interpolated back to the spheres with the same splines; -> (N, 3)."""
+    def gather(x):
+        flat, weight = _stencil(x, box, grid, order)
+        # one fused gather-multiply-reduce per component: no (3, N, p^3) temporary
+        return jnp.stack([jnp.sum(weight * fields[c][flat], axis=1) for c in range(3)], axis=-1)
+
+    n = positions.shape[0]
+    if n <= STENCIL_BLOCK:
+        return gather(positions)
+    xs, _ = _blocks(positions)
+    return jax.lax.map(gather, xs).reshape(-1, 3)[:n]
+
+
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3)."""
     dtype = positions.dtype
-    flat, weight = _stencil(positions, box, grid, order)
     total = grid[0] * grid[1] * grid[2]
-    charge = jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1)).reshape(grid)
+    charge = _spread(positions, box, grid, order, dtype).reshape(grid)
     spectrum = jnp.fft.rfftn(charge)
     influence = influence_function(grid, order, box, xi, field, c_s, c_t, dtype)
     fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)).reshape(3, total)
-    gathered = jnp.einsum("np,inp->ni", weight, fields[:, flat])
     volume = box[0] * box[1] * box[2]
-    return gathered * (total / volume)
+    return _interpolate(fields, positions, box, grid, order) * (total / volume)
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):

@@ -20,6 +20,10 @@ from dipjax.scene import Scene
 warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
 
 
+#: Boxes narrower than this many list cutoffs build the list without cells.
+CELLS_PER_SIDE = 5
+
+
 def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25) -> partition.NeighborFn:
     """jax-md neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
 
@@ -27,8 +31,12 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25) -> partition.Ne
     """
     box = np.asarray(scene.box, dtype=float)
     displacement, _ = space.periodic(box)
+    # With fewer than CELLS_PER_SIDE cells a side, the 27-cell stencil covers most of the box and an
+    # all-pairs build is faster (N = 1000, L = 20: 44 ms against 130 ms per rebuild).
+    few_cells = bool(np.min(box) / scene.list_cutoff < CELLS_PER_SIDE)
     return partition.neighbor_list(displacement, box, r_cutoff=scene.list_cutoff, dr_threshold=scene.skin,
-                                   capacity_multiplier=capacity_multiplier, format=partition.Dense)
+                                   capacity_multiplier=capacity_multiplier, format=partition.Dense,
+                                   disable_cell_list=few_cells)
 
 
 def minimum_image(dR, box):

@@ -172,3 +172,14 @@ def test_vmap_over_boxes():
     batched = jax.vmap(lambda b: ewald.velocity(x * b / scene.box, idx, scene.replace(box=b)))(boxes)
     single = ewald.velocity(x * boxes[1] / scene.box, idx, scene.replace(box=boxes[1]))
     np.testing.assert_allclose(batched[1], single, rtol=1e-12, atol=1e-14)
+
+
+def test_blocked_spreading_matches_single_block(monkeypatch):
+    """Large N spreads and interpolates in blocks of spheres (bounded memory): same sums."""
+    x = jnp.asarray(configuration(0.3))
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-5)
+    args = (scene.box, scene.xi, scene.field, scene.grid, scene.order, *scene.kernel_coefficients)
+    whole = ewald.reciprocal_velocity(x, *args)
+    monkeypatch.setattr(ewald, "STENCIL_BLOCK", 100)  # 573 spheres -> 6 blocks, the last padded
+    blocked = ewald.reciprocal_velocity(x, *args)
+    np.testing.assert_allclose(blocked, whole, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(whole))))

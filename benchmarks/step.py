@@ -1,0 +1,92 @@
+"""Steps per second of the full simulator, with each physics switch, float64 and float32.
+
+N = 200 and 1000 at phi = 0.3, and N = 1222 at phi = 0.64 (L = 20); Ewald tolerance 1e-4.
+Also the rollout overhead of `simulate` (host round trips, saving to H5MD, checkpoints) at
+save_every = 50 against a bare jitted lax.scan rollout. Writes benchmarks/results/step.json and a
+plot. Run: python benchmarks/step.py [--quick]
+"""
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+import dipjax
+from dipjax import Scene, integrate, packing
+
+CONFIGS = [
+    ("far field + contact", dict()),
+    ("far field + near field + contact", dict(near_field=True)),
+    ("ICEP only + contact", dict(dep=False)),
+    ("contact only", dict(dep=False, icep=False)),
+]
+
+
+def steps_per_second(scene, x, steps):
+    state = integrate.init_state(scene, x)
+    run = jax.jit(lambda s: integrate.rollout(s, scene, steps))
+    jax.block_until_ready(run(state))  # compile
+    t = time.perf_counter()
+    jax.block_until_ready(run(state))
+    return steps / (time.perf_counter() - t)
+
+
+def overhead(scene, x, steps, save_every):
+    bare = steps_per_second(scene, x, steps)
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, "run.h5")
+        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=steps)  # compile
+        t = time.perf_counter()
+        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250)
+        full = steps / (time.perf_counter() - t)
+    return dict(bare_steps_per_s=bare, simulate_steps_per_s=full, overhead=bare / full - 1.0)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    cases = [(200, 0.3), (1000, 0.3), (1222, 0.64)]
+    steps = 50 if args.quick else 200
+    rows = []
+    for n, phi in cases:
+        L = 20.0 if n == 1222 else (n * 4 / 3 * math.pi / phi) ** (1 / 3)
+        x = packing.random_packing(n, (L, L, L), seed=0)
+        for label, kw in CONFIGS:
+            for dtype in ("float64", "float32"):
+                scene = Scene.create(n, (L, L, L), tol=1e-4, dtype=dtype, **kw)
+                sps = steps_per_second(scene, x, steps)
+                rows.append(dict(n=n, phi=round(n * 4 / 3 * math.pi / L**3, 4), physics=label, dtype=dtype,
+                                 steps_per_s=sps, grid=scene.grid, order=scene.order, r_cut=scene.r_cut))
+                print(f"N={n} phi={rows[-1]['phi']} {label:34s} {dtype}: {sps:7.1f} steps/s", flush=True)
+    n = 1000
+    L = (n * 4 / 3 * math.pi / 0.3) ** (1 / 3)
+    ov = overhead(Scene.create(n, (L, L, L), tol=1e-4), packing.random_packing(n, (L, L, L), seed=0),
+                  500 if not args.quick else 100, 50)
+    print(f"simulate overhead at save_every=50 (N=1000): {100 * ov['overhead']:.1f}%")
+    out = dict(rows=rows, overhead=ov)
+    here = os.path.dirname(os.path.abspath(__file__))
+    os.makedirs(os.path.join(here, "results"), exist_ok=True)
+    with open(os.path.join(here, "results", "step.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 4))
+    labels = [f"{r['physics']}\n{r['dtype']}" for r in rows if r["n"] == 1000]
+    for n_, mk in ((200, "o"), (1000, "s"), (1222, "^")):
+        ax.plot(range(len(labels)), [r["steps_per_s"] for r in rows if r["n"] == n_], mk + "-", label=f"N={n_}")
+    ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("steps / s")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(here, "results", "step.png"), dpi=120)
+
+
+if __name__ == "__main__":
+    main()
