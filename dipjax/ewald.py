@@ -132,8 +132,7 @@ def _interpolate(fields, positions, box, grid, order):
     """Mesh fields (3, K^3) interpolated back to the spheres with the same splines; -> (N, 3)."""
     def gather(x):
         flat, weight = _stencil(x, box, grid, order)
-        # one fused gather-multiply-reduce per component: no (3, N, p^3) temporary
-        return jnp.stack([jnp.sum(weight * fields[c][flat], axis=1) for c in range(3)], axis=-1)
+        return jnp.einsum("np,inp->ni", weight, fields[:, flat])  # (3, block, p^3) temporary
 
     n = positions.shape[0]
     if n <= STENCIL_BLOCK:
