@@ -39,7 +39,7 @@ def overhead(scene, x, steps, save_every):
     bare = steps_per_second(scene, x, steps)
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "run.h5")
-        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=steps)  # compile
+        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250)  # compile
         t = time.perf_counter()
         dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250)
         full = steps / (time.perf_counter() - t)
@@ -49,7 +49,20 @@ def overhead(scene, x, steps, save_every):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--overhead-only", action="store_true")
     args = ap.parse_args()
+    here = os.path.dirname(os.path.abspath(__file__))
+    if args.overhead_only:  # refresh only the simulate-overhead entry of an existing step.json
+        n = 1000
+        L = (n * 4 / 3 * math.pi / 0.3) ** (1 / 3)
+        ov = overhead(Scene.create(n, (L, L, L), tol=1e-4), packing.random_packing(n, (L, L, L), seed=0), 500, 50)
+        print(f"simulate overhead at save_every=50 (N=1000): {100 * ov['overhead']:.1f}%")
+        with open(os.path.join(here, "results", "step.json")) as f:
+            out = json.load(f)
+        out["overhead"] = ov
+        with open(os.path.join(here, "results", "step.json"), "w") as f:
+            json.dump(out, f, indent=1)
+        return
     cases = [(200, 0.3), (1000, 0.3), (1222, 0.64)]
     steps = 50 if args.quick else 200
     rows = []
@@ -69,7 +82,6 @@ def main():
                   500 if not args.quick else 100, 50)
     print(f"simulate overhead at save_every=50 (N=1000): {100 * ov['overhead']:.1f}%")
     out = dict(rows=rows, overhead=ov)
-    here = os.path.dirname(os.path.abspath(__file__))
     os.makedirs(os.path.join(here, "results"), exist_ok=True)
     with open(os.path.join(here, "results", "step.json"), "w") as f:
         json.dump(out, f, indent=1)

@@ -60,13 +60,17 @@ def max_overlap(positions, idx, scene: Scene):
     return jnp.maximum(pair, wall)
 
 
-def project(positions, idx, scene: Scene, *, overlap_tol=1e-10, max_sweeps=64, with_displacements=False):
+def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=64, with_displacements=False):
     """Move overlapping spheres back to contact (and inside the walls).
 
-    positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M).
+    positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M); overlap_tol the
+    deepest overlap left (default 1e-10 in float64, 1e-5 in float32, whose positions in a box of
+    ~20 resolve only ~2e-6).
     Returns the new positions (N, 3); with `with_displacements`, also the total displacement
     (N, M, 3) of each sphere a caused by each listed neighbour b (for the contact forces).
     """
+    if overlap_tol is None:
+        overlap_tol = 1e-10 if positions.dtype == jnp.float64 else 1e-5
     if with_displacements:  # per-slot bookkeeping on the full list (analysis only)
         return _sweeps(positions, idx, scene, overlap_tol, max_sweeps, True)
     R, valid = neighbors.pair_displacements(positions, idx, scene.box)

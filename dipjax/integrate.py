@@ -49,17 +49,22 @@ def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity: in
     """A fresh state at step 0 (host side: allocates the neighbour list)."""
     positions = jnp.asarray(positions, scene.real_dtype)
     nf = neighbor_fn or neighbors.neighbor_fn(scene)
-    nbrs = allocate(nf, wrap(positions, scene), capacity)
+    nbrs = allocate(nf, wrap(positions, scene), capacity, scene.box)
     key = jax.random.PRNGKey(0) if key is None else key
     return State(positions, jnp.zeros_like(positions), nbrs, jnp.asarray(0, jnp.int32), key)
 
 
-def allocate(nf, wrapped, capacity: int | None = None):
-    """Allocate a Dense neighbour list with at least `capacity` slots per sphere (deterministic)."""
+def allocate(nf, wrapped, capacity: int | None = None, box=None):
+    """Allocate a Dense neighbour list; with `capacity` (and the box), exactly that many slots per
+    sphere, rebuilt from the positions (so its content is a pure function of them)."""
     nbrs = nf.allocate(wrapped)
-    if capacity is not None and nbrs.max_occupancy < capacity:
+    if capacity is None:
+        return nbrs
+    if nbrs.max_occupancy < capacity:
         nbrs = nf.allocate(wrapped, extra_capacity=capacity - nbrs.max_occupancy)
-    return nbrs
+    if nbrs.max_occupancy != capacity:
+        nbrs = dataclasses.replace(nbrs, idx=nbrs.idx[:, :capacity], max_occupancy=capacity)
+    return rebuild(nbrs, wrapped, jnp.asarray(box, wrapped.dtype))
 
 
 def init_batch(scene: Scene, positions_batch, keys=None) -> State:
@@ -71,9 +76,7 @@ def init_batch(scene: Scene, positions_batch, keys=None) -> State:
     nf = neighbors.neighbor_fn(scene)
     wrapped = [wrap(jnp.asarray(x, scene.real_dtype), scene) for x in positions_batch]
     capacity = max(int(nf.allocate(w).max_occupancy) for w in wrapped)
-    lists = [allocate(nf, w, capacity) for w in wrapped]
-    capacity = max(int(nb.max_occupancy) for nb in lists)
-    lists = [allocate(nf, w, capacity) for w in wrapped]
+    lists = [allocate(nf, w, capacity, scene.box) for w in wrapped]
     template = lists[0]
     nbrs = dataclasses.replace(template, idx=jnp.stack([nb.idx for nb in lists]),
                                reference_position=jnp.stack([nb.reference_position for nb in lists]),
@@ -82,6 +85,19 @@ def init_batch(scene: Scene, positions_batch, keys=None) -> State:
     b = positions.shape[0]
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)
     return State(positions, jnp.zeros_like(positions), nbrs, jnp.zeros(b, jnp.int32), keys)
+
+
+@jax.jit
+def rebuild(nbrs, wrapped, box):
+    """Rebuild the list from `wrapped` positions now, keeping its capacity (jitted once per layout):
+    the list becomes a pure function of the positions, whatever its history. (The reference is
+    moved half a box away, beyond any skin, so jax-md's update takes its rebuild branch.)"""
+    far = dataclasses.replace(nbrs, reference_position=jnp.mod(wrapped + 0.5 * box, box))
+    return far.update(wrapped)
+
+
+_velocity = jax.jit(mobility.velocity)
+_max_overlap = jax.jit(contact.max_overlap)
 
 
 def step(state: State, scene: Scene):
@@ -157,7 +173,7 @@ def check_positions(scene: Scene, positions) -> np.ndarray:
                              f"found z in [{z.min():g}, {z.max():g}]")
     nf = neighbors.neighbor_fn(scene)
     nbrs = nf.allocate(jnp.asarray(np.mod(x, np.asarray(scene.box))))
-    depth = float(contact.max_overlap(jnp.asarray(x), nbrs.idx, scene))
+    depth = float(_max_overlap(jnp.asarray(x), nbrs.idx, scene))
     if depth > 1e-6:
         raise ValueError(f"initial spheres overlap by up to {depth:.3g} radii: overlaps deeper than 1e-6 are not "
                          "allowed (use dipjax.packing.pack for a hard-sphere configuration)")
@@ -248,7 +264,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
             new, frames, overflow, bad = advance_frames(state, scene, n_frames, save_every)
             while bool(overflow):  # rebuild with more room and recompute the chunk
                 capacity = int(math.ceil(capacity * 1.5)) + 1
-                state = dataclasses.replace(state, nbrs=allocate(nf, wrap(state.positions, scene), capacity))
+                state = dataclasses.replace(state, nbrs=allocate(nf, wrap(state.positions, scene), capacity,
+                                                                 scene.box))
                 new, frames, overflow, bad = advance_frames(state, scene, n_frames, save_every)
             pos, vel, stp = (np.asarray(f) for f in frames)
             bad = int(bad)
@@ -261,14 +278,13 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                     + (f" in {checkpoint}" if checkpoint else "")
                     + ". Reduce dt or check the input.")
             _store(writer, frames_pos, frames_vel, frames_step, pos, vel, stp, dt)
-            # Reallocating at every chunk boundary makes the list a pure function of the positions,
+            # Rebuilding at every chunk boundary makes the list a pure function of the positions,
             # so a resumed run is bit-identical to an uninterrupted one.
-            state = dataclasses.replace(new, nbrs=allocate(nf, wrap(new.positions, scene), capacity))
-            capacity = int(state.nbrs.max_occupancy)
+            state = dataclasses.replace(new, nbrs=rebuild(new.nbrs, wrap(new.positions, scene), scene.box))
             if checkpoint:
                 _save_state(checkpoint, state, scene, capacity)
             bar.update(n_frames * save_every)
-        final_u = np.asarray(jax.jit(mobility.velocity)(state.positions, state.nbrs.idx, scene))
+        final_u = np.asarray(_velocity(state.positions, state.nbrs.idx, scene))
         _store(writer, frames_pos, frames_vel, frames_step, np.asarray(state.positions)[None], final_u[None],
                np.asarray([int(state.step)]), dt)
     finally:
@@ -310,5 +326,5 @@ def _load_state(path, scene: Scene, nf) -> State:
         raise ValueError(f"the checkpoint {path} was written for a different scene; resume with the same scene")
     positions = jnp.asarray(arrays["positions"])
     key = jnp.asarray(arrays["key"])
-    nbrs = allocate(nf, wrap(positions, scene), int(attrs["capacity"]))
+    nbrs = allocate(nf, wrap(positions, scene), int(attrs["capacity"]), scene.box)
     return State(positions, jnp.asarray(arrays["velocity"]), nbrs, jnp.asarray(arrays["step"], jnp.int32), key)

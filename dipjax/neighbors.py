@@ -7,6 +7,7 @@ here from the *traced* box, so they are differentiable in the box lengths and co
 """
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax.numpy as jnp
@@ -27,14 +28,21 @@ CELLS_PER_SIDE = 5
 def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25) -> partition.NeighborFn:
     """jax-md neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
 
-    The cell list is laid out for the scene's (concrete) box at construction.
+    The cell list is laid out for the scene's (concrete) box at construction. The functions are
+    cached per (box, cutoff, skin, multiplier), so repeated runs reuse jax-md's compiled builders.
     """
-    box = np.asarray(scene.box, dtype=float)
+    box = tuple(float(b) for b in np.asarray(scene.box, dtype=float))
+    return _neighbor_fn(box, float(scene.list_cutoff), float(scene.skin), float(capacity_multiplier))
+
+
+@functools.lru_cache(maxsize=32)
+def _neighbor_fn(box, list_cutoff, skin, capacity_multiplier):
+    box = np.asarray(box)
     displacement, _ = space.periodic(box)
     # With fewer than CELLS_PER_SIDE cells a side, the 27-cell stencil covers most of the box and an
     # all-pairs build is faster (N = 1000, L = 20: 44 ms against 130 ms per rebuild).
-    few_cells = bool(np.min(box) / scene.list_cutoff < CELLS_PER_SIDE)
-    return partition.neighbor_list(displacement, box, r_cutoff=scene.list_cutoff, dr_threshold=scene.skin,
+    few_cells = bool(np.min(box) / list_cutoff < CELLS_PER_SIDE)
+    return partition.neighbor_list(displacement, box, r_cutoff=list_cutoff, dr_threshold=skin,
                                    capacity_multiplier=capacity_multiplier, format=partition.Dense,
                                    disable_cell_list=few_cells)
 

@@ -188,3 +188,17 @@ def test_near_field_cost_is_zero_when_off():
     jaxpr_on = str(jax.make_jaxpr(mobility.velocity)(jnp.asarray(x), _idx(on, x), on))
     # the tables are evaluated in log(R - 2): a `log` appears only when the near field is on
     assert len(jaxpr_on) > len(jaxpr) and " log " in jaxpr_on and " log " not in jaxpr
+
+
+def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch):
+    """A list allocated too small overflows on the first step; simulate must grow it and recompute the
+    chunk, giving the same trajectory as a run whose list was large enough (no pair dropped)."""
+    scene = Scene.from_phi(80, 0.3, tol=1e-4)
+    x = packing.pack(scene, seed=4)
+    good = dipjax.simulate(scene, x, 40, save_every=10)
+    original = neighbors.neighbor_fn
+    monkeypatch.setattr(neighbors, "neighbor_fn", lambda s: original(s, capacity_multiplier=0.3))
+    grown = dipjax.simulate(scene, x, 40, save_every=10)
+    assert grown.final_state.nbrs.max_occupancy > 0.3 * good.final_state.nbrs.max_occupancy
+    # same pairs; only the padding (summation order) differs
+    np.testing.assert_allclose(grown.positions, good.positions, rtol=0, atol=1e-11)
