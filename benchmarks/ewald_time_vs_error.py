@@ -125,13 +125,18 @@ def part_b(quick):
     sizes = [1000, 3000, 10000] if quick else [1000, 3000, 10000, 30000, 100000]
     rows = []
     for n in sizes:
-        out = subprocess.run([sys.executable, __file__, "--size", str(n)], capture_output=True, text=True, check=True)
+        out = subprocess.run([sys.executable, __file__, "--size", str(n)], capture_output=True, text=True)
+        if out.returncode != 0:
+            print(f"(b) N={n}: failed (exit {out.returncode}): {out.stderr.strip().splitlines()[-1:]}", flush=True)
+            rows.append(dict(n=n, failed=out.returncode, stderr_tail=out.stderr[-2000:]))
+            continue
         row = json.loads(out.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"(b) N={n}: {row['seconds'] * 1e3:.1f} ms, peak {row['peak_rss_mb']:.0f} MB, grid {row['grid']}",
               flush=True)
-    ns = np.array([r["n"] for r in rows], float)
-    ts = np.array([r["seconds"] for r in rows])
+    ok = [r for r in rows if "seconds" in r]
+    ns = np.array([r["n"] for r in ok], float)
+    ts = np.array([r["seconds"] for r in ok])
     slope = float(np.polyfit(np.log(ns), np.log(ts), 1)[0])
     print(f"(b) fitted exponent {slope:.3f}")
     return dict(phi=0.3, tol=1e-4, rows=rows, exponent=slope)
@@ -152,7 +157,7 @@ def plot(result, path):
     ax1.set_title("N = 1000, L = 20")
     ax1.invert_xaxis()
     ax1.legend()
-    b = result["b"]["rows"]
+    b = [r for r in result["b"]["rows"] if "seconds" in r]
     ax2.loglog([r["n"] for r in b], [r["seconds"] * 1e3 for r in b], "o-",
                label=f"SPME tol 1e-4 (exponent {result['b']['exponent']:.2f})")
     ax2.set_xlabel("N")

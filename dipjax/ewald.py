@@ -113,44 +113,45 @@ def _blocks(positions):
     return padded.reshape(nb, STENCIL_BLOCK, 3), real.reshape(nb, STENCIL_BLOCK)
 
 
-def _spread(positions, box, grid, order, dtype):
-    """Unit charges spread onto the flat mesh (K^3,) with B-spline weights."""
-    total = grid[0] * grid[1] * grid[2]
-    if positions.shape[0] <= STENCIL_BLOCK:
-        flat, weight = _stencil(positions, box, grid, order)
-        return jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1))
-
-    def add_block(charge, block):
-        x, real = block
-        flat, weight = _stencil(x, box, grid, order)
-        return charge.at[flat.reshape(-1)].add((weight * real[:, None]).reshape(-1)), None
-
-    return jax.lax.scan(add_block, jnp.zeros(total, dtype), _blocks(positions))[0]
-
-
-def _interpolate(fields, positions, box, grid, order):
-    """Mesh fields (3, K^3) interpolated back to the spheres with the same splines; -> (N, 3)."""
-    def gather(x):
-        flat, weight = _stencil(x, box, grid, order)
-        return jnp.einsum("np,inp->ni", weight, fields[:, flat])  # (3, block, p^3) temporary
-
-    n = positions.shape[0]
-    if n <= STENCIL_BLOCK:
-        return gather(positions)
-    xs, _ = _blocks(positions)
-    return jax.lax.map(gather, xs).reshape(-1, 3)[:n]
+def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
+    """Charge mesh (K^3,) -> the three velocity fields (3, K^3): one rfftn, the combined influence
+    function, three irfftn."""
+    spectrum = jnp.fft.rfftn(charge.reshape(grid))
+    influence = influence_function(grid, order, box, xi, field, c_s, c_t, charge.dtype)
+    return jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)).reshape(3, -1)
 
 
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
-    """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3)."""
+    """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3).
+
+    Up to STENCIL_BLOCK spheres the stencil is computed once and shared by spreading and
+    interpolation; beyond, both run block by block (lax.scan / lax.map) to bound memory.
+    """
     dtype = positions.dtype
     total = grid[0] * grid[1] * grid[2]
-    charge = _spread(positions, box, grid, order, dtype).reshape(grid)
-    spectrum = jnp.fft.rfftn(charge)
-    influence = influence_function(grid, order, box, xi, field, c_s, c_t, dtype)
-    fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)).reshape(3, total)
     volume = box[0] * box[1] * box[2]
-    return _interpolate(fields, positions, box, grid, order) * (total / volume)
+    n = positions.shape[0]
+    if n <= STENCIL_BLOCK:
+        flat, weight = _stencil(positions, box, grid, order)
+        charge = jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1))
+        fields = _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t)
+        return jnp.einsum("np,inp->ni", weight, fields[:, flat]) * (total / volume)
+
+    blocks, real = _blocks(positions)
+
+    def add_block(charge, block):
+        x, mask = block
+        flat, weight = _stencil(x, box, grid, order)
+        return charge.at[flat.reshape(-1)].add((weight * mask[:, None]).reshape(-1)), None
+
+    charge = jax.lax.scan(add_block, jnp.zeros(total, dtype), (blocks, real))[0]
+    fields = _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t)
+
+    def gather(x):
+        flat, weight = _stencil(x, box, grid, order)
+        return jnp.einsum("np,inp->ni", weight, fields[:, flat])
+
+    return jax.lax.map(gather, blocks).reshape(-1, 3)[:n] * (total / volume)
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
