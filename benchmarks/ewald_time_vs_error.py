@@ -142,6 +142,28 @@ def part_b(quick):
     return dict(phi=0.3, tol=1e-4, rows=rows, exponent=slope)
 
 
+def part_crossover(quick):
+    """Direct structure-factor Ewald against SPME at small N (phi = 0.3, ~1e-4 error): the crossover."""
+    from dipjax import Scene, packing
+    from ewald_reference import ewald_reference
+    c = (-9 / 8, -11 / 24 + 1 / 12)
+    rows = []
+    for n in ([30, 100, 300] if quick else [20, 50, 100, 200, 400, 1000]):
+        L = (n * 4 / 3 * math.pi / 0.3) ** (1 / 3)
+        x = packing.random_packing(n, (L, L, L), seed=2)
+        t = time.perf_counter()
+        ewald_reference(x, (L, L, L), c_s=c[0], c_t=c[1], s=3.5)
+        direct = time.perf_counter() - t
+        try:
+            spme = evaluation(Scene.create(n, (L, L, L), tol=1e-4), x)[1]
+        except ValueError as exc:  # box too small for the real-space cutoff at this tolerance
+            spme = None
+            print(f"(c) N={n}: SPME not possible: {exc}")
+        rows.append(dict(n=n, direct_seconds=direct, spme_seconds=spme))
+        print(f"(c) N={n}: direct {direct * 1e3:.1f} ms, SPME {spme and spme * 1e3:.2f} ms", flush=True)
+    return rows
+
+
 def plot(result, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -160,6 +182,11 @@ def plot(result, path):
     b = [r for r in result["b"]["rows"] if "seconds" in r]
     ax2.loglog([r["n"] for r in b], [r["seconds"] * 1e3 for r in b], "o-",
                label=f"SPME tol 1e-4 (exponent {result['b']['exponent']:.2f})")
+    cr = result.get("crossover", [])
+    if cr:
+        ax2.loglog([r["n"] for r in cr], [r["direct_seconds"] * 1e3 for r in cr], "^:", label="direct structure factor")
+        ok = [r for r in cr if r["spme_seconds"]]
+        ax2.loglog([r["n"] for r in ok], [r["spme_seconds"] * 1e3 for r in ok], "s--", label="SPME, small N")
     ax2.set_xlabel("N")
     ax2.set_ylabel("time per evaluation (ms)")
     ax2.set_title("phi = 0.3")
@@ -172,11 +199,22 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--size", type=int)
+    ap.add_argument("--crossover-only", action="store_true")
     args = ap.parse_args()
     if args.size:
         one_size(args.size)
         return
-    result = dict(a=part_a(args.quick), b=part_b(args.quick), machine=dict(cpus=os.cpu_count()))
+    out_path = os.path.join(HERE, "results", "ewald.json")
+    if args.crossover_only:  # add the small-N crossover to an existing ewald.json
+        with open(out_path) as f:
+            result = json.load(f)
+        result["crossover"] = part_crossover(args.quick)
+        with open(out_path, "w") as f:
+            json.dump(result, f, indent=1)
+        plot(result, os.path.join(HERE, "results", "ewald.png"))
+        return
+    result = dict(a=part_a(args.quick), b=part_b(args.quick), crossover=part_crossover(args.quick),
+                  machine=dict(cpus=os.cpu_count()))
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "ewald.json"), "w") as f:
         json.dump(result, f, indent=1)

@@ -5,8 +5,8 @@ single-sphere mobility M0 = 1 / (6 pi eta a) moves each sphere of an overlapping
 (2 - R) / 2 along the line of centres in one step: exactly back to contact. That is the first
 sweep. Dense clusters (phi ~ 0.64) need more, because resolving one contact can create another;
 later sweeps are over-relaxed (factor OVER_RELAXATION: plain Jacobi needs ~60 sweeps to reach
-1e-10 at phi = 0.52, over-relaxed ~10) and run until the deepest overlap is below `overlap_tol`
-or `max_sweeps` is reached. Sweeps run over a compact list of the pairs that can touch (closer
+1e-10 at phi = 0.52, over-relaxed ~10; rare jammed clusters at phi = 0.6 need ~100) and run until the
+deepest overlap is below `overlap_tol` or `max_sweeps` (256) is reached. Sweeps run over a compact list of the pairs that can touch (closer
 than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
 cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list.
 Walls normal to z at z = 0 and z = Lz get the same treatment against the sphere surfaces
@@ -60,7 +60,7 @@ def max_overlap(positions, idx, scene: Scene):
     return jnp.maximum(pair, wall)
 
 
-def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=64, with_displacements=False):
+def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=256, with_displacements=False):
     """Move overlapping spheres back to contact (and inside the walls).
 
     positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M); overlap_tol the
