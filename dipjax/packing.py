@@ -135,6 +135,17 @@ def min_distance(positions, box, walls: bool = False) -> float:
     return float(np.linalg.norm(geo.separation(x, p[:, 0], p[:, 1]), axis=1).min())
 
 
+def _separations(x, geo, i, j, clear):
+    """Pair separations dr (m, 3), distances r (m,), and whether every pair is at least `clear`
+    apart and every centre at least clear / 2 from the walls (the relaxation is done)."""
+    dr = geo.separation(x, i, j)
+    r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
+    ok_pairs = r.size == 0 or r.min() >= clear
+    lz = geo.box[2]
+    ok_walls = (not geo.walls) or (x[:, 2].min() >= clear / 2.0 and x[:, 2].max() <= lz - clear / 2.0)
+    return dr, r, ok_pairs and ok_walls
+
+
 def _fire(x: np.ndarray, geo: _Geometry, d: float, clear: float, max_iter: int) -> tuple[np.ndarray, bool]:
     """FIRE minimisation of harmonic overlaps at diameter d until all pairs are >= clear apart.
 
@@ -156,11 +167,8 @@ def _fire(x: np.ndarray, geo: _Geometry, d: float, clear: float, max_iter: int) 
             pairs = geo.pairs(x, d + skin)
             x_ref = x.copy()
         i, j = pairs[:, 0], pairs[:, 1]
-        dr = geo.separation(x, i, j)
-        r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
-        ok_pairs = r.size == 0 or r.min() >= clear
-        ok_walls = (not geo.walls) or (x[:, 2].min() >= clear / 2.0 and x[:, 2].max() <= lz - clear / 2.0)
-        if ok_pairs and ok_walls:
+        dr, r, done = _separations(x, geo, i, j, clear)
+        if done:
             return x, True
         ov = np.maximum(d - r, 0.0)
         fpair = (ov / np.where(r > 0, r, 1.0))[:, None] * dr  # force on j, along x_j - x_i
@@ -217,11 +225,8 @@ def _decompress(x: np.ndarray, geo: _Geometry, d_start: float, d_end: float, cle
             # incidence matrix: sphere j gets +push of pair (i, j), sphere i gets -push
             incidence = coo_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[j, i], np.r_[np.arange(m), np.arange(m)])),
                                    shape=(n, m)).tocsr()
-        dr = geo.separation(x, i, j)
-        r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
-        ok_pairs = r.size == 0 or r.min() >= clear
-        ok_walls = (not geo.walls) or (x[:, 2].min() >= clear / 2.0 and x[:, 2].max() <= lz - clear / 2.0)
-        if ok_pairs and ok_walls:
+        dr, r, done = _separations(x, geo, i, j, clear)
+        if done:
             return x, True
         push = (0.5 * np.maximum(d - r, 0.0) / np.where(r > 0, r, 1.0))[:, None] * dr
         x += incidence @ push
