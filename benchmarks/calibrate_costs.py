@@ -12,17 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dipjax import Scene, ewald, neighbors, packing
-
-
-def best_time(f, *args, repeat=10):
-    jax.block_until_ready(f(*args))
-    out = []
-    for _ in range(3):
-        t = time.perf_counter()
-        for _ in range(repeat):
-            jax.block_until_ready(f(*args))
-        out.append((time.perf_counter() - t) / repeat)
-    return min(out)
+from ewald_time_vs_error import time_call as best_time  # same best-of-3 timing
 
 
 def main():

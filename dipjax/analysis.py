@@ -109,6 +109,10 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
         keep = stp >= skip
         for x, u in zip(np.asarray(pos)[keep], np.asarray(vel)[keep]):
             xj, uj = jnp.asarray(x), jnp.asarray(u)
+            sig_p = None
+            if "contact" in needs:
+                sig_p = sp_fn(xj, uj, nf.allocate(jnp.mod(xj, box)).idx) / volume
+                acc["p"] = obs.block_update(acc["p"], sig_p)
             if "stress" in needs:
                 s = obs.stresslets(xj, box, field)
                 sig_i, sig_h = obs.particle_stress(s.icep, volume), obs.particle_stress(s.h, volume)
@@ -116,16 +120,8 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
                 acc["h"] = obs.block_update(acc["h"], sig_h)
                 acc["pi_icep"] = obs.block_update(acc["pi_icep"], obs.particle_pressure(sig_i))
                 acc["pi_h"] = obs.block_update(acc["pi_h"], obs.particle_pressure(sig_h))
-                sig_p = None
-                if "contact" in needs:
-                    idx = nf.allocate(jnp.mod(xj, box)).idx
-                    sig_p = sp_fn(xj, uj, idx) / volume
-                    acc["p"] = obs.block_update(acc["p"], sig_p)
                 total = sig_i + sig_h + (sig_p if sig_p is not None else 0.0)
                 acc["pi"] = obs.block_update(acc["pi"], obs.particle_pressure(total))
-            elif "contact" in needs:
-                idx = nf.allocate(jnp.mod(xj, box)).idx
-                acc["p"] = obs.block_update(acc["p"], sp_fn(xj, uj, idx) / volume)
             if "g" in needs:
                 acc["g"] = obs.histogram_update(acc["g"], jnp.mod(xj, box), box, "cylindrical", r_max)
             if "msd" in needs:

@@ -157,8 +157,10 @@ class Trajectory:
     final_state: State | None = None
 
 
-def check_positions(scene: Scene, positions) -> np.ndarray:
-    """Validate initial positions: shape (N, 3), finite, no overlap deeper than 1e-6, inside walls."""
+def check_positions(scene: Scene, positions, nbrs=None) -> np.ndarray:
+    """Validate initial positions: shape (N, 3), finite, no overlap deeper than 1e-6, inside walls.
+
+    nbrs: a neighbour list already built for these positions (else one is allocated)."""
     x = np.asarray(positions, dtype=float)
     if x.shape != (scene.n, 3):
         raise ValueError(f"positions has shape {x.shape}: the scene needs ({scene.n}, 3)")
@@ -171,8 +173,8 @@ def check_positions(scene: Scene, positions) -> np.ndarray:
         if np.any(z < 1 - 1e-6) or np.any(z > lz - 1 + 1e-6):
             raise ValueError(f"sphere centres must lie in [1, Lz - 1] = [1, {lz - 1:g}] between the walls; "
                              f"found z in [{z.min():g}, {z.max():g}]")
-    nf = neighbors.neighbor_fn(scene)
-    nbrs = nf.allocate(jnp.asarray(np.mod(x, np.asarray(scene.box))))
+    if nbrs is None:
+        nbrs = neighbors.neighbor_fn(scene).allocate(jnp.asarray(np.mod(x, np.asarray(scene.box))))
     depth = float(_max_overlap(jnp.asarray(x), nbrs.idx, scene))
     if depth > 1e-6:
         raise ValueError(f"initial spheres overlap by up to {depth:.3g} radii: overlaps deeper than 1e-6 are not "
@@ -245,8 +247,12 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
         io.truncate_to_step(out, int(state.step) - 1)  # frame `step` is written again by the next chunk
         writer = io.TrajectoryWriter(out, scene, parameters=params, mode="a")
     else:
-        x = check_positions(scene, positions)
-        state = init_state(scene, x, key, nf)
+        x = np.asarray(positions, dtype=float)
+        if x.shape == (scene.n, 3) and np.all(np.isfinite(x)):
+            state = init_state(scene, x, key, nf)
+            check_positions(scene, x, state.nbrs)
+        else:
+            check_positions(scene, x)  # raises with the shape / NaN message
         writer = None if out is None else io.TrajectoryWriter(out, scene, parameters=params, mode="w")
     start = int(state.step)
     if start > steps:

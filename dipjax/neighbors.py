@@ -86,11 +86,6 @@ def same_side_of_walls(positions, idx, box):
     return jnp.abs(dz) <= 0.5 * box[2]
 
 
-def safe_separation(R, mask, filler):
-    """Replace masked-out separations by a harmless constant so kernels and their gradients stay finite."""
-    return jnp.where(mask[..., None], R, filler)
-
-
 def compact(idx, mask, k: int):
     """The listed neighbours where `mask` holds, packed into the first k slots of each row.
 
