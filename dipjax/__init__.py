@@ -11,7 +11,7 @@ jax.config.update("jax_enable_x64", True)
 __version__ = "0.1.0"
 
 from dipjax.scene import Scene  # noqa: E402
-from dipjax.integrate import Trajectory, simulate  # noqa: E402
+from dipjax.driver import Trajectory, simulate  # noqa: E402
 from dipjax.analysis import analyze  # noqa: E402
 
 __all__ = ["Scene", "Trajectory", "simulate", "analyze", "__version__"]

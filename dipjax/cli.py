@@ -2,7 +2,7 @@
 `dipjax analyze run.h5 [--observables ...] [--skip N]` computes the observables into it.
 
     dipjax run --phi 0.3 --n 400 --steps 2000 --out run.h5 [--walls --chi 0.1] [--dt 0.005]
-               [--tol 1e-4] [--seed 0] [--save-every 50] [--near-field] [--resume]
+               [--tol 1e-4] [--seed 0] [--save-every 50] [--no-near-field] [--resume]
 
 A bad argument gets a one-line error (exit status 2), never a traceback.
 """
@@ -28,7 +28,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="seed of the initial hard-sphere packing")
     run.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
     run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
-    run.add_argument("--near-field", action="store_true", help="exact two-sphere near field for R < 4")
+    run.add_argument("--near-field", action=argparse.BooleanOptionalAction, default=True,
+                     help="exact two-sphere near field for R < 4 (the paper's method; on by default)")
     run.add_argument("--no-dep", action="store_true", help="switch dielectrophoresis off")
     run.add_argument("--no-icep", action="store_true", help="switch induced-charge electrophoresis off")
     run.add_argument("--float32", action="store_true", help="single precision")
@@ -72,7 +73,7 @@ def _summary(traj, scene, seconds, path) -> str:
         f"  Ewald: xi {float(scene.xi):.4f}, r_cut {scene.r_cut:.3f}, grid {scene.grid}, order {scene.order}, "
         f"predicted error {scene.predicted_error:.2e} (tol {scene.tol:g})",
         f"  steps {int(traj.steps[-1])}   dt {float(scene.dt):g}   t_end {float(traj.times[-1]):g}   frames {len(traj.steps)}",
-        f"  |U| rms {float(np.sqrt(np.mean(v ** 2))):.4g}   U_z rms {float(np.sqrt(np.mean(v[..., 2] ** 2))):.4g}   "
+        f"  |U| rms {float(np.sqrt(np.mean(np.sum(v ** 2, axis=-1)))):.4g}   U_z rms {float(np.sqrt(np.mean(v[..., 2] ** 2))):.4g}   "
         f"U_x rms {float(np.sqrt(np.mean(v[..., 0] ** 2))):.4g}   (units eps a E0^2/eta)",
         f"  wall time {seconds:.1f} s   ({int(traj.steps[-1]) / max(seconds, 1e-9):.1f} steps/s incl. compilation)",
         f"  written to {path}",
@@ -81,12 +82,12 @@ def _summary(traj, scene, seconds, path) -> str:
 
 
 def run(args) -> int:
-    from dipjax import integrate, packing
+    from dipjax import driver, packing
 
     scene = _scene(args)
     positions = None if args.resume else packing.pack(scene, seed=args.seed)
     t0 = time.perf_counter()
-    traj = integrate.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
+    traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
                               resume=args.resume, progress=not args.quiet,
                               parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
     print(_summary(traj, scene, time.perf_counter() - t0, args.out))

@@ -116,7 +116,7 @@ class Scene:
     # ----- constructors -----
     @classmethod
     def create(cls, n: int, box, *, tol: float = 1e-4, dep: bool = True, icep: bool = True,
-               near_field: bool = False, walls: bool = False, dt: float = 0.005, field=(0.0, 0.0, 1.0),
+               near_field: bool = True, walls: bool = False, dt: float = 0.005, field=(0.0, 0.0, 1.0),
                dtype: str = "float64", order: int | None = None, grid=None, xi: float | None = None,
                r_cut: float | None = None, skin: float = 0.5) -> "Scene":
         """Validated Scene for n spheres in box (Lx, Ly, Lz), Ewald parameters chosen from `tol`.
