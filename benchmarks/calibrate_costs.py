@@ -8,6 +8,8 @@ import os
 import time
 
 import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 import jax.numpy as jnp
 import numpy as np
 

@@ -20,7 +20,10 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))

@@ -5,6 +5,10 @@ minimum pair distance for each case. Run: python benchmarks/packing.py [--repeat
 """
 from __future__ import annotations
 
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
+
 import argparse
 import json
 import os

@@ -13,6 +13,8 @@ import tempfile
 import time
 
 import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 import numpy as np
 
 import dipjax

@@ -8,6 +8,10 @@ scale, so the predicted *relative* error holds for the configurations users actu
 
 Writes benchmarks/results/velocity_scale.json. Run: python benchmarks/velocity_scale.py
 """
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
+
 import json
 import math
 import os

@@ -1,17 +1,19 @@
 """dipjax: differentiable simulation of dipolophoresis in suspensions of ideally conductive spheres.
 
 Units: lengths in sphere radius a, velocities in eps a E0^2 / eta, times in eta / (eps E0^2),
-stresses in eps E0^2. The package runs in float64 by default (x64 is enabled here, on import);
-a Scene may select float32.
+stresses in eps E0^2.
+
+Precision: a Scene is float64 by default, which needs JAX's x64 mode. As for any JAX program, the
+user switches it on once, at the start: ``jax.config.update("jax_enable_x64", True)``. dipjax does
+not change that process-wide setting behind the user's back (it would silently change the dtype of
+every other JAX computation in the process); a float64 Scene without it is refused with a one-line
+message saying so, and ``dtype="float32"`` runs without it. The ``dipjax`` command, being the whole
+program, switches x64 on itself.
 """
-import jax
-
-jax.config.update("jax_enable_x64", True)
-
 __version__ = "0.1.0"
 
-from dipjax.scene import Scene  # noqa: E402
-from dipjax.driver import Trajectory, simulate  # noqa: E402
-from dipjax.analysis import analyze  # noqa: E402
+from dipjax.scene import Scene
+from dipjax.driver import Trajectory, simulate
+from dipjax.analysis import analyze
 
 __all__ = ["Scene", "Trajectory", "simulate", "analyze", "__version__"]

@@ -123,6 +123,9 @@ def analyze(args) -> int:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
     try:
         if args.command == "run":
             return run(args)

@@ -135,6 +135,10 @@ class Scene:
             _fail("tol", tol, f"the tolerance must lie in [{TOL_RANGE[0]:g}, {TOL_RANGE[1]:g}]")
         if dtype not in DTYPES:
             _fail("dtype", dtype, f"choose one of {DTYPES}")
+        if dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("dtype='float64' needs JAX's x64 mode, which is off: call "
+                             "jax.config.update('jax_enable_x64', True) at the start of the program, "
+                             "or pass dtype='float32'")
         if dtype == "float32" and tol < FLOAT32_TOL:
             _fail("tol", tol, f"float32 reaches relative errors of about {FLOAT32_TOL:g} (round-off of the mesh "
                               f"sums: 3e-6 measured); use tol >= {FLOAT32_TOL:g} or float64")

@@ -74,3 +74,23 @@ def test_predicted_error_within_tolerance_and_choice_exposed():
     assert s.predicted_error <= 1e-5
     assert s.order in (4, 5, 6, 7, 8) and all(isinstance(k, int) for k in s.grid)
     assert dataclasses.asdict(s)["r_cut"] == s.r_cut
+
+
+def test_import_leaves_x64_alone_and_float64_asks_for_it():
+    """`import dipjax` changes no process-wide JAX setting; a float64 Scene without x64 mode is refused
+    with one line naming the switch, and float32 runs without it (fresh process: conftest enables x64)."""
+    import subprocess
+    import sys
+
+    code = ("import jax, dipjax\n"
+            "assert not jax.config.jax_enable_x64\n"
+            "try:\n"
+            "    dipjax.Scene.from_phi(50, 0.1)\n"
+            "except ValueError as e:\n"
+            "    print('ERR', e)\n"
+            "s = dipjax.Scene.from_phi(50, 0.1, dtype='float32', tol=1e-3)\n"
+            "print('OK', s.box.dtype)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "ERR dtype='float64' needs JAX's x64 mode" in out.stdout and "jax_enable_x64" in out.stdout
+    assert "OK float32" in out.stdout

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import dipjax  # noqa: F401  (x64)
+import dipjax  # noqa: F401
 from dipjax import tensors
 
 E_Z = jnp.array([0.0, 0.0, 1.0])
