@@ -51,11 +51,11 @@ def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity: in
 def allocate(nf, wrapped, capacity: int | None = None, box=None):
     """Allocate a Dense neighbour list; with `capacity` (and the box), exactly that many slots per
     sphere, rebuilt from the positions (so its content is a pure function of them)."""
-    nbrs = nf.allocate(wrapped)
+    nbrs = nf.allocate(wrapped, box=box)
     if capacity is None:
         return nbrs
     if nbrs.max_occupancy < capacity:
-        nbrs = nf.allocate(wrapped, extra_capacity=capacity - nbrs.max_occupancy)
+        nbrs = nf.allocate(wrapped, extra_capacity=capacity - nbrs.max_occupancy, box=box)
     if nbrs.max_occupancy != capacity:
         nbrs = dataclasses.replace(nbrs, idx=nbrs.idx[:, :capacity], max_occupancy=capacity)
     return rebuild(nbrs, wrapped, jnp.asarray(box, wrapped.dtype))
@@ -86,13 +86,12 @@ def rebuild(nbrs, wrapped, box):
     """Rebuild the list from `wrapped` positions now, keeping its capacity (jitted once per layout):
     the list becomes a pure function of the positions, whatever its history. (The reference is
     moved half a box away, beyond any skin, so jax-md's update takes its rebuild branch.)"""
-    far = dataclasses.replace(nbrs, reference_position=jnp.mod(wrapped + 0.5 * box, box))
-    return far.update(wrapped)
+    return nbrs.update(wrapped, box=box, rebuild=True)
 
 
 def step(state: State, scene: Scene):
     """One AB2 step with contact projection. Returns (new state, velocity at the old positions)."""
-    nbrs = state.nbrs.update(wrap(state.positions, scene))
+    nbrs = state.nbrs.update(state.positions, box=scene.box)  # box-scaled: see neighbors
     u = mobility.velocity(state.positions, nbrs.idx, scene)
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
