@@ -50,37 +50,42 @@ def make_tasks(n, box, window):
     pairs = 6 * n                                         # a contact list of ~6 neighbours per sphere
     pidx = jnp.stack([jnp.arange(pairs) % n, (jnp.arange(pairs) * 7 + 1) % n], 1)
     pvec = jnp.ones((pairs, 3))
-    blk = ob.block_init((3, 3))
+    blocker = ob.block_accumulator((3, 3))
+    blk = blocker.init()
+    cyl = ob.histogram_accumulator("cylindrical", (60, 60), r_max)
+    rad = ob.histogram_accumulator("radial", 100, r_max)
+    msd_acc = ob.correlator_accumulator("msd", window, n, 1.0)
+    vacf_acc = ob.correlator_accumulator("vacf", window, n, 1.0)
 
     def stress_both(carry, x):
         s = ob.stresslets(x, box, Z)
         sig = ob.particle_stress(s.icep, volume) + ob.particle_stress(s.h, volume)
-        return ob.block_update(carry, sig), None
+        return blocker.update(carry, sig), None
 
     def stress_icep(carry, x):
-        return ob.block_update(carry, ob.particle_stress(ob.stresslet_icep(x, box, Z), volume)), None
+        return blocker.update(carry, ob.particle_stress(ob.stresslet_icep(x, box, Z), volume)), None
 
     def stress_h(carry, x):
-        return ob.block_update(carry, ob.particle_stress(ob.stresslet_h(x, box, Z), volume)), None
+        return blocker.update(carry, ob.particle_stress(ob.stresslet_h(x, box, Z), volume)), None
 
     def stress_p(carry, x):
         s = ob.interparticle_stresslet(pvec * x[0, 0], pvec, pidx, n)
-        return ob.block_update(carry, ob.particle_stress(s, volume)), None
+        return blocker.update(carry, ob.particle_stress(s, volume)), None
 
     def pair_distribution(carry, x):
-        return ob.histogram_update(carry, x, box, "cylindrical", r_max), None
+        return cyl.update(carry, x, box), None
 
     def radial(carry, x):
-        return ob.histogram_update(carry, x, box, "radial", r_max), None
+        return rad.update(carry, x, box), None
 
     def gap(carry, x):
         return carry + ob.mean_gap(x, box), None
 
     def msd(carry, x):
-        return ob.correlator_update(carry, x, "msd"), None
+        return msd_acc.update(carry, x), None
 
     def vacf(carry, x):
-        return ob.correlator_update(carry, x, "vacf"), None
+        return vacf_acc.update(carry, x), None
 
     def all_(carry, x):
         c_stress, c_hist, c_gap, c_msd, c_vacf = carry
@@ -91,15 +96,14 @@ def make_tasks(n, box, window):
         c_vacf = vacf(c_vacf, x)[0]
         return (c_stress, c_hist, c_gap, c_msd, c_vacf), None
 
-    hist = ob.histogram_init("cylindrical", (60, 60))
-    corr = ob.correlator_init(window, n)
+    hist, corr = cyl.init(), msd_acc.init()
     return {
         "pressure+stress_icep+stress_h": (stress_both, blk),
         "stress_icep": (stress_icep, blk),
         "stress_h": (stress_h, blk),
         "stress_p (6N pairs)": (stress_p, blk),
         "pair_distribution (60x60)": (pair_distribution, hist),
-        "radial_distribution (100)": (radial, ob.histogram_init("radial", 100)),
+        "radial_distribution (100)": (radial, rad.init()),
         "mean_gap": (gap, jnp.zeros(())),
         f"msd (window {window})": (msd, corr),
         f"vacf (window {window})": (vacf, corr),

@@ -1,20 +1,42 @@
-"""`analyze`: the paper's observables of a run, streamed over its frames, with error bars.
+"""`analyze`: the paper's observables of a run (or of independent replicas), with honest error bars.
 
-Frames are read in chunks (from a Trajectory in memory or an H5MD file), every observable is
-accumulated in fixed memory (block averages, histograms, correlators of fixed window), and only
-the requested observables are computed. Results go to the run's H5MD file as
-/observables/<name>/{value, error, step, time}.
+Frames are read in chunks (from a Trajectory in memory or an H5MD file). Time-series observables
+(stresses, pressures, mean gap) keep one small sample per frame and get their error from the
+integrated autocorrelation time (observables.mean_error: Sokal's automatic window, as
+emcee.autocorr.integrated_time). Each says whether it is converged: the window was found and the
+run spans at least MIN_TAUS = 50 correlation times. Where it is not, the error is a lower bound and
+the result says how many frames / steps the observed correlation asks for. g and the time
+correlators stream in fixed memory (observables' accumulators).
 
-Names: pressure, stress_icep, stress_h, stress_p (3x3 tensors, eps E0^2), pair_distribution
-(g(sgn(x) r, z)), entropy (1 - S/S_max), msd, vacf, relaxation_time (x and z), mean_gap.
+Results go to the run's H5MD file as /observables/<name>/{value, error, step, time}; every group
+and dataset carries `units` and a one-line `description`, time series also `tau` (frames),
+`tau_time`, `converged`, `frames_needed` and `steps_needed`.
+
+Pressures (eps E0^2). The paper's particle stress is Sigma^p = n<S^ICEP> + n<S^H> (its section III
+decomposition), so `pressure` is its Pi = -tr(Sigma^ICEP + Sigma^H)/3. The contact-force
+(constraint) stress Sigma^P = -n<x F^P> of the contact projection is reported apart, as
+`pressure_contact` = -tr(Sigma^P)/3, and `pressure_total` = pressure + pressure_contact. The paper
+states that the contact part is negligible; dipjax measures it instead of assuming it (issue 8).
 
 The contact stresslet S^P of a frame is that of the contact projection following an Euler
 predictor step x + dt u from the frame's saved positions and velocities: the contact forces the
 simulation applied at that step, up to the AB2-versus-Euler difference of the predictor.
+
+Symmetry diagnostic: with the field along z and Lx = Ly, x and y are equivalent, so the xx - yy
+difference of each normal stress must vanish on average. Its mean, error and significance
+(|mean| / error) are reported per stress; a significant one (> SYMMETRY_SIGMAS) warns that the run
+is shorter than its error bars claim.
+
+Replicas: analyze([run1, run2, ...]) analyzes each run (into its own file) and combines them
+(observables.combine_replicas): the error comes from the spread between replicas (with >= 4
+replicas), checked against the single-run errors (chi2 ~ 1 if they are honest).
 """
 from __future__ import annotations
 
 import math
+import os
+import warnings
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,16 +45,107 @@ import numpy as np
 from dipjax import contact, neighbors, observables as obs
 from dipjax.scene import Scene
 
-OBSERVABLES = ("pressure", "stress_icep", "stress_h", "stress_p", "pair_distribution", "entropy", "msd", "vacf",
-               "relaxation_time", "mean_gap")
-_NEEDS = {"pressure": {"stress"}, "stress_icep": {"stress"}, "stress_h": {"stress"}, "stress_p": {"contact"},
-          "pair_distribution": {"g"}, "entropy": {"g"}, "msd": {"msd"}, "vacf": {"vacf"},
-          "relaxation_time": {"vacf"}, "mean_gap": {"gap"}}
+STRESS_UNITS = "eps E0^2"
+TIME_UNITS = "eta/(eps E0^2)"
+
+
+class Observable(NamedTuple):
+    """One row of the registry: the per-frame quantities it needs (FRAME_QUANTITIES keys, or the
+    streaming 'g', 'msd', 'vacf'), its units and a one-line description; `series` (time-series
+    observables only) maps the frame's quantities to the sample whose mean is reported."""
+    needs: frozenset
+    units: str
+    description: str
+    series: Callable[[dict], Any] | None = None
+
+
+def _trace_pressure(*sigmas):
+    return lambda q: -sum(np.trace(q[s]) for s in sigmas) / 3.0
+
+
+#: name -> Observable. Add a row (and, if needed, a FRAME_QUANTITIES entry) to add an observable.
+REGISTRY: dict[str, Observable] = {
+    "pressure": Observable(frozenset({"stress"}), STRESS_UNITS,
+                           "the paper's particle pressure Pi = -tr(Sigma^ICEP + Sigma^H)/3 (contact part excluded)",
+                           _trace_pressure("icep", "h")),
+    "pressure_contact": Observable(frozenset({"contact"}), STRESS_UNITS,
+                                   "contact-force (constraint) pressure -tr(Sigma^P)/3, Sigma^P = -n<x F^P>",
+                                   _trace_pressure("p")),
+    "pressure_total": Observable(frozenset({"stress", "contact"}), STRESS_UNITS,
+                                 "pressure + pressure_contact = -tr(Sigma^ICEP + Sigma^H + Sigma^P)/3",
+                                 _trace_pressure("icep", "h", "p")),
+    "stress_icep": Observable(frozenset({"stress"}), STRESS_UNITS,
+                              "ICEP particle stress Sigma^ICEP = n<S^ICEP> (paper eq. 11), 3x3", lambda q: q["icep"]),
+    "stress_h": Observable(frozenset({"stress"}), STRESS_UNITS,
+                           "hydrodynamic-interaction particle stress Sigma^H = n<S^H> (paper eq. 12), 3x3",
+                           lambda q: q["h"]),
+    "stress_p": Observable(frozenset({"contact"}), STRESS_UNITS,
+                           "contact-force particle stress Sigma^P = -n<x F^P> of the contact projection, 3x3",
+                           lambda q: q["p"]),
+    "mean_gap": Observable(frozenset({"gap"}), "a", "mean interparticle gap <min_b |R_ab|> - 2 (paper Fig. 4)",
+                           lambda q: q["gap"]),
+    "pair_distribution": Observable(frozenset({"g"}), "1",
+                                    "pair distribution g(sgn(x) r, z) on the (s, z) grid, NaN inside contact"),
+    "entropy": Observable(frozenset({"g"}), "1", "normalised entropy deviation 1 - S/S_max of g (paper eq. 10)"),
+    "msd": Observable(frozenset({"msd"}), "a^2", "mean-square displacement per component (x, y, z) against lag"),
+    "vacf": Observable(frozenset({"vacf"}), "1", "velocity autocorrelation C_uu per component, 1 at lag 0"),
+    "relaxation_time": Observable(frozenset({"vacf"}), TIME_UNITS,
+                                  "time of the first global minimum of C_uu, (x, z) components"),
+}
+OBSERVABLES = tuple(REGISTRY)
 DEFAULT_SKIP = 100  # steps discarded as transient (the paper drops the first 100)
+#: |xx - yy| / error above this is reported as a broken x-y symmetry (3 sigma: 0.3% false alarms
+#: per stress for a Gaussian error).
+SYMMETRY_SIGMAS = 3.0
+#: Frames of MSD / C_uu kept by default: the correlator costs O(window N) memory and time per frame.
+DEFAULT_MAX_LAG = 1000
+_STRESSES = ("stress_icep", "stress_h", "stress_p")
+
+
+# ---------------------------------------------------------------------------------------- reading
+def check_run_file(path) -> None:
+    """Raise one-line errors for a path that is not a readable dipjax run (missing, not HDF5,
+    corrupted, or HDF5 without a trajectory)."""
+    import h5py
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no such run file: {path}")
+    if os.path.isdir(path):
+        raise ValueError(f"{path} is a directory: give the run's .h5 file")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{path} is not an HDF5 file (a dipjax run is an H5MD file written by `dipjax run`)")
+    try:
+        with h5py.File(path, "r") as f:
+            for name in ("particles/all/position/value", "particles/all/position/step",
+                         "particles/all/velocity/value", "parameters/scene"):
+                if name not in f:
+                    raise ValueError(f"{path} is not a dipjax run: it has no /{name}")
+            n_pos, n_vel = f["particles/all/position/value"].shape[0], f["particles/all/velocity/value"].shape[0]
+            n_step = f["particles/all/position/step"].shape[0]
+            if not n_pos == n_vel == n_step:
+                raise ValueError(f"{path} is damaged: {n_pos} position, {n_vel} velocity and {n_step} step "
+                                 "entries (they must match)")
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read as HDF5 (corrupted?): {str(exc).splitlines()[0]}") from None
+
+
+def read_scene(path) -> Scene:
+    """The Scene stored in a dipjax run file (checked with check_run_file)."""
+    import h5py
+
+    from dipjax import io
+
+    check_run_file(path)
+    try:
+        with h5py.File(os.fspath(path), "r") as f:
+            return io.scene_from_dict(io._read_attrs(f["parameters/scene"], python_scalars=False))
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{os.fspath(path)}: its stored scene cannot be read ({exc})") from None
 
 
 def _frames(source, chunk):
-    """Yield (positions, velocities, steps) chunks and return metadata, from a Trajectory or a path."""
+    """Yield (positions, velocities, steps) chunks, from a Trajectory or a path."""
     if hasattr(source, "positions"):
         for i in range(0, len(source.steps), chunk):
             yield source.positions[i:i + chunk], source.velocities[i:i + chunk], source.steps[i:i + chunk]
@@ -45,7 +158,7 @@ def _frames(source, chunk):
             yield g["position/value"][i:i + chunk], g["velocity/value"][i:i + chunk], g["position/step"][i:i + chunk]
 
 
-def _frame_count_and_steps(source):
+def _steps(source):
     if hasattr(source, "steps"):
         return np.asarray(source.steps)
     import h5py
@@ -53,136 +166,241 @@ def _frame_count_and_steps(source):
         return f["particles/all/position/step"][()]
 
 
+# ------------------------------------------------------------------------------- frame quantities
+def _stress_quantities(scene, volume):
+    def compute(x, u, idx):
+        s = obs.stresslets(x, scene.box, scene.field)
+        return {"icep": obs.particle_stress(s.icep, volume), "h": obs.particle_stress(s.h, volume)}
+    return compute
+
+
+def _contact_quantities(scene, volume):
+    def sigma_p(x, u, idx):
+        disp = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)[1]
+        return obs.particle_stress(obs.contact_stresslet(x, idx, disp, scene), volume)
+    fn = jax.jit(sigma_p)
+    return lambda x, u, idx: {"p": fn(x, u, idx)}
+
+
+def _gap_quantities(scene, volume):
+    return lambda x, u, idx: {"gap": obs.mean_gap(jnp.mod(x, scene.box), scene.box)}
+
+
+#: per-frame quantity -> builder(scene, volume) of a function (x, u, neighbour idx) -> {key: array}
+FRAME_QUANTITIES = {"stress": _stress_quantities, "contact": _contact_quantities, "gap": _gap_quantities}
+
+
+# ---------------------------------------------------------------------------------------- analyze
 def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, skip: int = DEFAULT_SKIP,
-            out=None, r_max: float | None = None, bins=(40, 40), max_lag: int | None = None, chunk: int = 64):
+            out=None, r_max: float | None = None, bins=(40, 40), max_lag: int | None = DEFAULT_MAX_LAG,
+            chunk: int = 64, skip_bad_frames: bool = False):
     """Observables of a run with error bars, written to `out` (default: the run's file, if a path).
 
-    trajectory: a dipjax Trajectory or the path of a dipjax H5MD file; scene: the run's Scene
-    (read from the file when omitted); observables: names from OBSERVABLES; skip: steps discarded
-    as transient; r_max (default min(box)/2) and bins: the g grid; max_lag: frames of MSD/C_uu
-    (default all). Returns {name: {"value", "error", "step", "time"}}.
+    trajectory: a dipjax Trajectory, the path of a dipjax H5MD file, or a list of paths of
+    independent replicas of one scene (then see `combine`); scene: the run's Scene (read from the
+    file when omitted); observables: names from OBSERVABLES; skip: steps discarded as transient;
+    r_max (default min(box)/2) and bins: the g grid (at most observables.MAX_HISTOGRAM_BINS bins);
+    max_lag: frames of MSD/C_uu (default DEFAULT_MAX_LAG; None: all); skip_bad_frames: drop frames
+    with non-finite positions or velocities (time correlators then stop at the first one) instead
+    of refusing the run.
+
+    Returns {name: {"value", "error", "step", "time", "units", "description", ...}}; time series
+    also carry "tau" (frames, per element), "tau_time", "converged" (all elements), "frames_needed"
+    and "steps_needed"; stresses with x-y symmetry carry "xx_minus_yy" (mean, error, significance).
     """
-    unknown = [o for o in observables if o not in OBSERVABLES]
+    if isinstance(trajectory, (list, tuple)):
+        return combine(trajectory, observables, skip=skip, out=out, r_max=r_max, bins=bins, max_lag=max_lag,
+                       chunk=chunk, skip_bad_frames=skip_bad_frames)
+    unknown = [o for o in observables if o not in REGISTRY]
     if unknown:
         raise ValueError(f"unknown observables {unknown}: choose from {OBSERVABLES}")
     if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or skip < 0:
         raise ValueError(f"skip={skip!r} is not allowed: a non-negative number of steps is required")
     is_path = not hasattr(trajectory, "positions")
+    if is_path:
+        check_run_file(trajectory)
     if scene is None:
-        if not is_path:
-            scene = trajectory.scene
-        else:
-            from dipjax import io
-            scene = io.read_trajectory(trajectory)["scene"]
-    steps_all = _frame_count_and_steps(trajectory)
+        scene = read_scene(trajectory) if is_path else trajectory.scene
+    steps_all = _steps(trajectory)
+    if len(steps_all) == 0:
+        raise ValueError("the run holds no frames (it stopped before its first save): nothing to analyze")
     used = steps_all[steps_all >= skip]
     if len(used) < 2:
         raise ValueError(f"only {len(used)} frame(s) at or after step {skip}: at least 2 are needed "
-                         f"(the run has steps {steps_all.min() if len(steps_all) else None}.."
-                         f"{steps_all.max() if len(steps_all) else None}); lower skip")
-    needs = set().union(*(_NEEDS[o] for o in observables))
+                         f"(the run has steps {steps_all.min()}..{steps_all.max()}); lower skip")
+    needs = set().union(*(REGISTRY[o].needs for o in observables))
     dt = float(scene.dt)
-    dt_frame = float(used[1] - used[0]) * dt
+    save_every = int(used[1] - used[0])
+    dt_frame = save_every * dt
     box = scene.box
     volume = float(scene.volume)
     r_max = float(min(np.asarray(box)) / 2) if r_max is None else float(r_max)
-    window = len(used) if max_lag is None else min(int(max_lag), len(used))
-    acc = {}
-    if "stress" in needs:
-        acc["icep"], acc["h"], acc["pi"] = obs.block_init((3, 3)), obs.block_init((3, 3)), obs.block_init(())
-        acc["pi_icep"], acc["pi_h"] = obs.block_init(()), obs.block_init(())
-    if "contact" in needs:
-        acc["p"] = obs.block_init((3, 3))
-        nf = neighbors.neighbor_fn(scene)
-        sp_fn = jax.jit(lambda x, u, idx: contact.interparticle_stresslet(
-            x, idx, contact.project(x + scene.dt * u, idx, scene, with_displacements=True)[1], scene).sum(0))
+    window = len(used) if max_lag is None else max(2, min(int(max_lag), len(used)))
+    quantities = [FRAME_QUANTITIES[k](scene, volume) for k in FRAME_QUANTITIES if k in needs]
+    streams = {}
     if "g" in needs:
-        acc["g"] = obs.histogram_init("cylindrical", tuple(bins))
-    if "msd" in needs:
-        acc["msd"] = obs.correlator_init(window, scene.n)
-    if "vacf" in needs:
-        acc["vacf"] = obs.correlator_init(window, scene.n)
-    if "gap" in needs:
-        acc["gap"] = obs.block_init(())
-    field = scene.field
+        streams["g"] = obs.histogram_accumulator("cylindrical", tuple(bins), r_max)
+    for kind in ("msd", "vacf"):
+        if kind in needs:
+            streams[kind] = obs.correlator_accumulator(kind, window, scene.n, dt_frame)
+    states = {k: a.init() for k, a in streams.items()}
+    nf = neighbors.neighbor_fn(scene) if "contact" in needs else None
+    series_names = [o for o in observables if REGISTRY[o].series is not None]
+    samples = {o: [] for o in series_names}
+    diffs = {o: [] for o in _STRESSES if o in series_names}
+    bad_frames, first_bad, frame_index = 0, None, 0
     for pos, vel, stp in _frames(trajectory, chunk):
-        keep = stp >= skip
-        for x, u in zip(np.asarray(pos)[keep], np.asarray(vel)[keep]):
+        keep = np.asarray(stp) >= skip
+        for x, u, s in zip(np.asarray(pos)[keep], np.asarray(vel)[keep], np.asarray(stp)[keep]):
+            frame_index += 1
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+                if not skip_bad_frames:
+                    raise ValueError(f"frame at step {int(s)} (frame {frame_index} after skip) holds non-finite "
+                                     "positions or velocities (the run went unstable there); pass "
+                                     "--skip-bad-frames (skip_bad_frames=True) to drop such frames")
+                bad_frames += 1
+                first_bad = int(s) if first_bad is None else first_bad
+                continue
             xj, uj = jnp.asarray(x), jnp.asarray(u)
-            sig_p = None
-            if "contact" in needs:
-                sig_p = sp_fn(xj, uj, nf.allocate(jnp.mod(xj, box)).idx) / volume
-                acc["p"] = obs.block_update(acc["p"], sig_p)
-            if "stress" in needs:
-                s = obs.stresslets(xj, box, field)
-                sig_i, sig_h = obs.particle_stress(s.icep, volume), obs.particle_stress(s.h, volume)
-                acc["icep"] = obs.block_update(acc["icep"], sig_i)
-                acc["h"] = obs.block_update(acc["h"], sig_h)
-                acc["pi_icep"] = obs.block_update(acc["pi_icep"], obs.particle_pressure(sig_i))
-                acc["pi_h"] = obs.block_update(acc["pi_h"], obs.particle_pressure(sig_h))
-                total = sig_i + sig_h + (sig_p if sig_p is not None else 0.0)
-                acc["pi"] = obs.block_update(acc["pi"], obs.particle_pressure(total))
-            if "g" in needs:
-                acc["g"] = obs.histogram_update(acc["g"], jnp.mod(xj, box), box, "cylindrical", r_max)
-            if "msd" in needs:
-                acc["msd"] = obs.correlator_update(acc["msd"], xj, "msd")
-            if "vacf" in needs:
-                acc["vacf"] = obs.correlator_update(acc["vacf"], uj, "vacf")
-            if "gap" in needs:
-                acc["gap"] = obs.block_update(acc["gap"], obs.mean_gap(jnp.mod(xj, box), box))
+            idx = nf.allocate(jnp.mod(xj, box)).idx if nf is not None else None
+            q = {}
+            for fn in quantities:
+                q.update(fn(xj, uj, idx))
+            q = {k: np.asarray(v) for k, v in q.items()}
+            for o in series_names:
+                samples[o].append(np.asarray(REGISTRY[o].series(q)))
+            for o in diffs:
+                diffs[o].append(samples[o][-1][0, 0] - samples[o][-1][1, 1])
+            if "g" in states:
+                states["g"] = streams["g"].update(states["g"], jnp.mod(xj, box), box)
+            if first_bad is None:     # time correlators need consecutive frames
+                for kind in ("msd", "vacf"):
+                    if kind in states:
+                        states[kind] = streams[kind].update(states[kind], uj if kind == "vacf" else xj)
+    good = frame_index - bad_frames
+    if good < 2:
+        raise ValueError(f"only {good} finite frame(s) after skip: at least 2 are needed")
     last_step = int(used[-1])
     meta = dict(step=last_step, time=last_step * dt)
     results = {}
-
-    def blocked(key):
-        est = obs.block_finalize(acc[key])
-        return np.asarray(est.mean), np.asarray(est.error)
-
-    if "pressure" in observables:
-        v, e = blocked("pi")
-        parts = {k: blocked(k) for k in ("pi_icep", "pi_h")}
-        results["pressure"] = dict(value=v, error=e, **meta,
-                                   parts={"icep": parts["pi_icep"], "h": parts["pi_h"]})
-    for name, key in (("stress_icep", "icep"), ("stress_h", "h"), ("stress_p", "p")):
-        if name in observables:
-            v, e = blocked(key)
-            results[name] = dict(value=v, error=e, **meta)
-    if "pressure" in observables and "stress_p" in observables:
-        pp = -np.trace(results["stress_p"]["value"]) / 3
-        results["pressure"]["parts"]["p"] = (pp, np.sqrt(np.sum(np.diag(results["stress_p"]["error"]) ** 2)) / 3)
-    if "g" in needs:
-        dist = obs.histogram_finalize(acc["g"], "cylindrical", r_max)
-        g = np.asarray(dist.g)
+    symmetric = _xy_symmetric(scene)
+    for o in series_names:
+        est = obs.mean_error(np.stack(samples[o]))
+        results[o] = _series_result(est, save_every, dt_frame, meta)
+        if o in diffs and symmetric:
+            d = obs.mean_error(np.asarray(diffs[o]))
+            sig = float(abs(d.mean) / d.error) if float(d.error) > 0 else (0.0 if float(d.mean) == 0 else math.inf)
+            results[o]["xx_minus_yy"] = dict(value=float(d.mean), error=float(d.error), significance=sig,
+                                              converged=bool(d.converged))
+            if sig > SYMMETRY_SIGMAS:
+                warnings.warn(f"{o}: xx - yy = {float(d.mean):.3g} +- {float(d.error):.2g} is {sig:.1f} sigma from 0 "
+                              "although x and y are equivalent: the error bars are too small (run longer, or "
+                              "combine replicas)", stacklevel=2)
+    if "g" in states:
+        dist = streams["g"].finalize(states["g"])
+        g, mask = np.asarray(dist.g), np.asarray(dist.valid)
         if "pair_distribution" in observables:
             results["pair_distribution"] = dict(value=g, error=None, **meta, edges=[np.asarray(e) for e in dist.edges])
         if "entropy" in observables:
-            mask = np.asarray(dist.valid)
-            results["entropy"] = dict(value=np.asarray(obs.normalized_entropy_deviation(jnp.asarray(g), jnp.asarray(mask))),
-                                      error=None, **meta, shannon=np.asarray(obs.shannon_entropy(jnp.asarray(g), jnp.asarray(mask))))
+            results["entropy"] = dict(
+                value=np.asarray(obs.normalized_entropy_deviation(jnp.asarray(g), jnp.asarray(mask))), error=None,
+                **meta, shannon=np.asarray(obs.shannon_entropy(jnp.asarray(g), jnp.asarray(mask))))
     if "msd" in observables:
-        t, m = obs.correlator_finalize(acc["msd"], dt_frame, "msd")
+        t, m = streams["msd"].finalize(states["msd"])
         results["msd"] = dict(value=np.asarray(m), error=None, step=None, time=np.asarray(t))
-    if "vacf" in needs:
-        t, c = obs.correlator_finalize(acc["vacf"], dt_frame, "vacf")
-        t, c = np.asarray(t), np.asarray(c)
+    if "vacf" in states:
+        t, c = (np.asarray(a) for a in streams["vacf"].finalize(states["vacf"]))
         if "vacf" in observables:
             results["vacf"] = dict(value=c, error=None, step=None, time=t)
         if "relaxation_time" in observables:
             ok = np.isfinite(c[:, 0])
-            tau = [float(obs.relaxation_time(jnp.asarray(t[ok]), jnp.asarray(c[ok, d]))) for d in (0, 2)]
+            tau = [float(obs.relaxation_time(jnp.asarray(t[ok]), jnp.asarray(c[ok, d]))) if ok.sum() >= 5 else math.nan
+                   for d in (0, 2)]
             results["relaxation_time"] = dict(value=np.asarray(tau), error=None, **meta, components=("x", "z"))
-    if "mean_gap" in observables:
-        v, e = blocked("gap")
-        results["mean_gap"] = dict(value=v, error=e, **meta)
+    for name, r in results.items():
+        r["units"], r["description"] = REGISTRY[name].units, REGISTRY[name].description
+        r["frames"], r["bad_frames"] = good, bad_frames
     target = out if out is not None else (trajectory if is_path else None)
     if target is not None:
         write_results(target, scene, results)
     return results
 
 
+def _xy_symmetric(scene) -> bool:
+    """Field along z and Lx = Ly: x and y are equivalent directions."""
+    e = np.asarray(scene.field, float)
+    e = e / np.linalg.norm(e)
+    b = np.asarray(scene.box, float)
+    return bool(np.allclose(e, [0.0, 0.0, 1.0], atol=1e-12) and abs(b[0] - b[1]) <= 1e-12 * b[0])
+
+
+def _series_result(est, save_every, dt_frame, meta):
+    tau = np.asarray(est.tau)
+    need = np.asarray(est.samples_needed)
+    return dict(value=np.asarray(est.mean), error=np.asarray(est.error), **meta, tau=tau, tau_time=tau * dt_frame,
+                converged=bool(np.all(est.converged)), frames_needed=int(np.max(need)),
+                steps_needed=int(np.max(need)) * save_every)
+
+
+# --------------------------------------------------------------------------------------- replicas
+def combine(paths, observables=OBSERVABLES, *, out=None, **kwargs):
+    """Analyze independent replicas of one scene (each into its own file) and combine them.
+
+    paths: >= 2 run files whose Scenes are identical (else a ValueError naming the field). Time
+    series get observables.combine_replicas: "value" and "error" (from the replica spread with >= 4
+    replicas), "spread_error", "single_error", "chi2" (~1 when the single-run errors are honest),
+    "error_source", "converged" (every replica converged); arrays (g, MSD, C_uu, relaxation times)
+    are averaged, with the spread error where there are >= 2 finite values. Written to `out` if
+    given. kwargs: as for analyze.
+    """
+    from dipjax import io
+
+    paths = [os.fspath(p) for p in paths]
+    if len(paths) < 2:
+        raise ValueError(f"combining replicas needs at least 2 run files, got {len(paths)}")
+    if len(set(map(os.path.realpath, paths))) != len(paths):
+        raise ValueError("the same run file is given twice: replicas must be independent runs")
+    scenes = [read_scene(p) for p in paths]
+    for p, s in zip(paths[1:], scenes[1:]):
+        diff = io.scene_differences(scenes[0], s)
+        if diff:
+            raise ValueError(f"{p} is not a replica of {paths[0]}: its scene differs ({'; '.join(diff)})")
+    runs = [analyze(p, s, observables, **kwargs) for p, s in zip(paths, scenes)]
+    results = {}
+    for name in runs[0]:
+        rs = [r[name] for r in runs]
+        base = {k: v for k, v in rs[0].items() if k in ("units", "description", "edges", "components", "time", "step")}
+        if REGISTRY[name].series is not None:
+            est = obs.combine_replicas([r["value"] for r in rs], [r["error"] for r in rs])
+            results[name] = dict(base, value=est.mean, error=est.error, spread_error=est.spread_error,
+                                 single_error=est.single_error, chi2=est.chi2, error_source=est.source,
+                                 replicas=est.replicas, converged=all(r["converged"] for r in rs),
+                                 tau=np.max([r["tau"] for r in rs], axis=0),
+                                 steps_needed=max(r["steps_needed"] for r in rs))
+            if "xx_minus_yy" in rs[0]:
+                d = obs.combine_replicas([[r["xx_minus_yy"]["value"]] for r in rs],
+                                         [[r["xx_minus_yy"]["error"]] for r in rs])
+                err = float(d.error[0])
+                results[name]["xx_minus_yy"] = dict(value=float(d.mean[0]), error=err,
+                                                    significance=abs(float(d.mean[0])) / err if err > 0 else 0.0)
+        else:
+            vals = np.stack([np.asarray(r["value"], float) for r in rs])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(vals, axis=0)
+                count = np.sum(np.isfinite(vals), axis=0)
+                spread = np.where(count >= 2, np.nanstd(vals, axis=0, ddof=1) / np.sqrt(np.maximum(count, 1)), np.nan)
+            results[name] = dict(base, value=mean, error=spread, error_source="replica spread", replicas=len(rs))
+    if out is not None:
+        write_results(out, scenes[0], results)
+    return results
+
+
+# ---------------------------------------------------------------------------------------- writing
 def write_results(path, scene: Scene, results: dict) -> None:
-    """Write analyze's results to /observables/<name>/{value, error, step, time} of an H5MD file."""
-    import os
+    """Write results to /observables/<name>/{value, error, step, time} of an H5MD file, with `units`
+    and `description` on every group and dataset, and the error bookkeeping as group attributes."""
+    import h5py
 
     from dipjax import io
     mode = "a" if os.path.exists(path) else "w"
@@ -192,3 +410,89 @@ def write_results(path, scene: Scene, results: dict) -> None:
             if name == "pair_distribution":
                 for axis, edges in zip(("s", "z"), r["edges"]):
                     w.write_observable(f"pair_distribution_{axis}_edges", edges)
+    with h5py.File(path, "a") as f:
+        for name, r in results.items():
+            g = f["observables"][name]
+            _describe(g, r["units"], r["description"], TIME_UNITS)
+            for key in ("tau", "tau_time", "converged", "frames_needed", "steps_needed", "frames", "bad_frames",
+                        "spread_error", "single_error", "chi2", "error_source", "replicas"):
+                if r.get(key) is not None:
+                    g.attrs[key] = np.asarray(r[key]) if not isinstance(r[key], str) else r[key]
+            if "tau" in r:
+                g.attrs["tau_units"] = "frames"
+            for key, v in r.get("xx_minus_yy", {}).items():
+                g.attrs[f"xx_minus_yy_{key}"] = v
+            if name == "pair_distribution":
+                for axis in ("s", "z"):
+                    _describe(f["observables"][f"pair_distribution_{axis}_edges"], "a",
+                              f"bin edges of g along {axis}", TIME_UNITS)
+
+
+def _describe(group, units, description, time_units):
+    group.attrs["units"], group.attrs["description"] = units, description
+    for key in group:
+        ds = group[key]
+        if key == "value":
+            ds.attrs["units"], ds.attrs["description"] = units, description
+        elif key == "error":
+            ds.attrs["units"], ds.attrs["description"] = units, "standard error of value (1 sigma)"
+        elif key == "step":
+            ds.attrs["units"], ds.attrs["description"] = "1", "last time step used"
+        elif key == "time":
+            ds.attrs["units"], ds.attrs["description"] = time_units, "simulation time of the last step used, or the lags"
+
+
+# ---------------------------------------------------------------------------------------- summary
+def format_summary(results: dict, header: str) -> str:
+    """The printed summary of analyze's (or combine's) results: one line per observable, errors that
+    the data cannot support marked as lower bounds with the run length they ask for, the replica
+    error source, and broken x-y symmetry."""
+    lines = [header]
+    short, broken = [], []
+    for name, r in results.items():
+        v = np.asarray(r["value"])
+        e = None if r.get("error") is None else np.asarray(r["error"])
+        lower = r.get("converged") is False
+        mark = " (lower bound)" if lower else ""
+        if v.size == 1 and e is not None:
+            text = f"{float(v):.5g} +- {float(e):.2g}{mark}"
+        elif v.size == 1:
+            text = f"{float(v):.5g}"
+        elif v.shape == (3, 3) and e is not None:
+            text = "diag " + "  ".join(f"{a} {v[i, i]:.4g} +- {e[i, i]:.2g}" for i, a in enumerate(("xx", "yy", "zz")))
+            text += mark
+        elif name == "relaxation_time":
+            text = "x {:.4g}  z {:.4g}".format(*v.tolist())
+        else:
+            text = f"array {v.shape}"
+        if r.get("units") and r["units"] != "1":
+            text += f"  [{r['units']}]"
+        if "tau" in r and "replicas" not in r:
+            text += f"  tau {float(np.max(r['tau'])):.3g} frames"
+        sym = r.get("xx_minus_yy")
+        if sym is not None:
+            text += f"  xx-yy {sym['value']:.2g} +- {sym['error']:.2g} ({sym['significance']:.1f} sigma)"
+            if sym["significance"] > SYMMETRY_SIGMAS:
+                broken.append(name)
+        if "replicas" in r and "chi2" in r:
+            chi2 = np.asarray(r["chi2"])
+            text += f"  chi2/dof {float(np.nanmax(chi2)):.2g}"
+        lines.append(f"  {name:17s} {text}")
+        if lower:
+            short.append((name, r["steps_needed"]))
+    sources = {r["error_source"] for r in results.values() if "error_source" in r and "chi2" in r}
+    if sources:
+        reps = next(r["replicas"] for r in results.values() if "replicas" in r)
+        lines.append(f"  errors: {', '.join(sorted(sources))} of {reps} replicas; chi2/dof compares the replica "
+                     "spread with the single-run errors (about 1 when those are honest)")
+    elif any("tau" in r for r in results.values()):
+        lines.append("  errors: 1 sigma from the integrated autocorrelation time (Sokal window, as emcee)")
+    if short:
+        worst = max(s for _, s in short)
+        lines.append(f"  unconverged ({', '.join(n for n, _ in short)}): the run is shorter than "
+                     f"{obs.MIN_TAUS:g} correlation times, so those errors are lower bounds; the observed "
+                     f"correlation asks for at least {worst} steps after the transient")
+    if broken:
+        lines.append(f"  warning: x-y symmetry broken beyond {SYMMETRY_SIGMAS:g} sigma in {', '.join(broken)}: "
+                     "the error bars are too small (run longer, or combine replicas)")
+    return "\n".join(lines)

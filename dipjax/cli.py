@@ -36,11 +36,16 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="run.h5", help="output H5MD file")
     run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
-    ana = sub.add_parser("analyze", help="observables of a finished or interrupted run, written into its file")
-    ana.add_argument("path", help="the run's H5MD file")
+    ana = sub.add_parser("analyze", help="observables of a run (or of replicas of one scene), written into its file",
+                         description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ana.add_argument("paths", nargs="+", metavar="RUN.h5",
+                     help="the run's H5MD file; several files: independent replicas of one scene, combined")
     ana.add_argument("--observables", nargs="+", default=None, help="names (default: all)")
     ana.add_argument("--skip", type=int, default=100, help="transient steps to discard")
-    ana.add_argument("--bins", type=int, nargs=2, default=(40, 40), help="g grid (s, z)")
+    ana.add_argument("--bins", type=int, nargs=2, default=(40, 40), help="g grid (s, z), at most 2^20 bins in all")
+    ana.add_argument("--skip-bad-frames", action="store_true",
+                     help="drop frames with non-finite positions or velocities instead of refusing the run")
+    ana.add_argument("--out", default=None, help="H5MD file for the combined results of several replicas")
     return p
 
 
@@ -94,29 +99,38 @@ def run(args) -> int:
     return 0
 
 
+_ANALYZE_DESCRIPTION = """\
+Observables of a run with 1-sigma errors from the integrated autocorrelation time; an error the run
+is too short to support is marked as a lower bound, with the run length it asks for. Several files:
+independent replicas of one scene, combined (error from the replica spread). Pressures: `pressure` is
+the paper's Pi = -tr(Sigma^ICEP + Sigma^H)/3, `pressure_contact` = -tr(Sigma^P)/3 (contact forces),
+`pressure_total` their sum."""
+
+
+def _analyze_targets(paths) -> list:
+    """The run files `dipjax analyze PATH...` works on, in order (one file: one run)."""
+    return list(paths)
+
+
 def analyze(args) -> int:
-    import os
-
-    import numpy as np
-
     from dipjax import analysis
 
-    if not os.path.exists(args.path):
-        raise FileNotFoundError(f"no such run file: {args.path}")
+    paths = _analyze_targets(args.paths)
     names = tuple(args.observables) if args.observables else analysis.OBSERVABLES
-    res = analysis.analyze(args.path, observables=names, skip=args.skip, bins=tuple(args.bins))
-    print(f"dipjax analyze {args.path} (skip {args.skip} steps): written to /observables")
-    for name, r in res.items():
-        v = np.asarray(r["value"])
-        if v.size == 1:
-            err = "" if r.get("error") is None else f" +- {float(np.asarray(r['error'])):.3g}"
-            print(f"  {name:16s} {float(v):.6g}{err}")
-        elif v.shape == (3, 3):
-            e = np.asarray(r["error"])
-            diag = "  ".join(f"{v[i, i]:.4g}+-{e[i, i]:.2g}" for i in range(3))
-            print(f"  {name:16s} diag {diag}")
-        else:
-            print(f"  {name:16s} array {v.shape}")
+    if args.out is not None and len(paths) < 2:
+        raise ValueError("--out is for the combined results of several replicas; one run is written into its file")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)   # the summary reports broken symmetry itself
+        res = analysis.analyze(paths[0] if len(paths) == 1 else paths, observables=names, skip=args.skip,
+                               bins=tuple(args.bins), skip_bad_frames=args.skip_bad_frames, out=args.out)
+    first = next(iter(res.values()), {})
+    where = "each file's /observables" + (f" and {args.out}" if args.out else "") if len(paths) > 1 else "/observables"
+    head = (f"dipjax analyze {' '.join(paths)} (skip {args.skip} steps; {first.get('frames', '?')} frames"
+            + (f", {first['bad_frames']} non-finite frames skipped" if first.get("bad_frames") else "")
+            + f"): written to {where}")
+    if len(paths) > 1:
+        head = f"dipjax analyze: {len(paths)} replicas (skip {args.skip} steps): written to {where}"
+    print(analysis.format_summary(res, head))
     return 0
 
 

@@ -35,12 +35,11 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
-#: Random close packing: the densest volume fraction `random_packing` accepts in a periodic box.
-PHI_RCP = 0.64
+# PHI_RCP: the densest volume fraction `random_packing` accepts in a periodic box.
+from dipjax.constants import PHI_RCP, SPHERE_VOLUME
 #: With walls the accepted volume fraction is PHI_RCP (1 - WALL_DEFICIT / (Lz - 1)) (lengths in
 #: radii), a conservative fit to what the decompression reaches between walls (module docstring).
 WALL_DEFICIT = 0.6
-SPHERE_VOLUME = 4.0 / 3.0 * math.pi
 #: The fluid quench minimises overlaps at this diameter so that the result clears the diameter 2.
 _INFLATE = 1.0 + 1e-3
 #: Up to this volume fraction a FIRE quench plus Monte Carlo gives an equilibrium fluid; denser

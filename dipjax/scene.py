@@ -18,14 +18,10 @@ import numpy as np
 
 from dipjax import tensors, tuning
 
-#: Random close packing and the densest packing of spheres.
-PHI_RCP = 0.64
+from dipjax.constants import CONTACT as CONTACT_CUTOFF, NEAR_FIELD_CUTOFF, PHI_RCP, SPHERE_VOLUME
+
+#: The densest packing of spheres.
 PHI_MAX = math.pi / (3.0 * math.sqrt(2.0))
-SPHERE_VOLUME = 4.0 / 3.0 * math.pi
-#: Short-range pair physics (near field) acts below this separation (paper eq. 2).
-NEAR_FIELD_CUTOFF = 4.0
-#: Contact needs pairs up to touching; the list keeps them from this distance.
-CONTACT_CUTOFF = 2.0
 TOL_RANGE = (1e-12, 1e-1)
 DTYPES = ("float64", "float32")
 #: Tightest Ewald tolerance float32 can honour.

@@ -8,6 +8,7 @@ from scipy.signal import lfilter
 
 import dipjax  # noqa: F401  (enables float64)
 from dipjax import observables as ob
+from dipjax.observables.structure import _bin_volumes_and_valid, _edges
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -319,7 +320,7 @@ def test_bin_volumes_tile_the_grid():
     for geometry, bins, total in (("cylindrical", (9, 8), np.pi * 4.0**2 * 8.0),
                                   ("radial", (7,), 4 / 3 * np.pi * 4.0**3),
                                   ("angular", (7, 5), 4 / 3 * np.pi * 4.0**3)):
-        vol, _ = ob._bin_volumes_and_valid(geometry, ob._edges(geometry, 4.0, bins), 2.0)
+        vol, _ = _bin_volumes_and_valid(geometry, _edges(geometry, 4.0, bins), 2.0)
         np.testing.assert_allclose(vol.sum(), total, rtol=1e-13)
         assert np.all(vol > 0)
 
@@ -348,7 +349,7 @@ def test_ideal_gas_gives_g_one():
     box = np.full(3, L)
     x = rng.uniform(0, L, (frames, n, 3))
     d = ob.pair_distribution(x, box, r_max=6.0, bins=(12, 12))
-    vol, _ = ob._bin_volumes_and_valid("cylindrical", ob._edges("cylindrical", 6.0, (12, 12)), 2.0)
+    vol, _ = _bin_volumes_and_valid("cylindrical", _edges("cylindrical", 6.0, (12, 12)), 2.0)
     expected = frames * n * (n - 1) / L**3 * vol          # ordered pairs per bin
     zscore = (np.asarray(d.g) - 1.0) * np.sqrt(expected)  # counts ~ Poisson(expected): sigma_g = 1/sqrt(E)
     half = zscore[6:][np.asarray(d.valid)[6:]]            # (s, z) and (-s, -z) hold the same pairs
@@ -391,8 +392,8 @@ def test_angular_sums_to_radial():
     r_max = 0.5 * box.min()
     a = ob.angular_distribution(pos, box, r_max, bins=(10, 9), exclusion=0.0)
     r = ob.radial_distribution(pos, box, r_max, bins=10, exclusion=0.0)
-    va, _ = ob._bin_volumes_and_valid("angular", ob._edges("angular", r_max, (10, 9)), 0.0)
-    vr, _ = ob._bin_volumes_and_valid("radial", ob._edges("radial", r_max, (10,)), 0.0)
+    va, _ = _bin_volumes_and_valid("angular", _edges("angular", r_max, (10, 9)), 0.0)
+    vr, _ = _bin_volumes_and_valid("radial", _edges("radial", r_max, (10,)), 0.0)
     np.testing.assert_allclose(np.sum(np.asarray(a.g) * va, 1), np.asarray(r.g) * vr, rtol=1e-12, atol=1e-12)
 
 
@@ -405,13 +406,14 @@ def test_hard_spheres_fill_no_masked_bin_and_streaming_matches():
     frames = np.stack(frames)
     r_max = 0.5 * box.min()
     d = ob.pair_distribution(frames, box, r_max, bins=(16, 16))
-    st = ob.histogram_init("cylindrical", (16, 16))
+    hist = ob.histogram_accumulator("cylindrical", (16, 16), r_max, chunk=13)
+    st = hist.init()
     for f in frames:
-        st = ob.histogram_update(st, f, box, "cylindrical", r_max, chunk=13)
+        st = hist.update(st, f, box)
     assert int(st.frames) == 3
     # counts of masked bins are zero for non-overlapping spheres: nothing is thrown away by the mask
     assert np.all(np.asarray(st.counts)[~np.asarray(d.valid)] == 0)
-    np.testing.assert_allclose(ob.histogram_finalize(st, "cylindrical", r_max).g, d.g, rtol=1e-13)
+    np.testing.assert_allclose(hist.finalize(st).g, d.g, rtol=1e-13)
 
 
 def test_radial_distribution_matches_freud():
@@ -485,9 +487,9 @@ def test_vacf_of_ornstein_uhlenbeck_is_exponential(ou):
     fit = -1 / np.polyfit(t[:10], np.log(c[:10, 2]), 1)[0]
     assert abs(fit / (tau * dt) - 1) < 0.05
     # streaming correlator equals the FFT result lag by lag
-    st = ob.correlator_init(40, u.shape[1])
-    st = jax.lax.scan(lambda s, f: (ob.correlator_update(s, f, "vacf"), None), st, u[:600])[0]
-    ts, cs = ob.correlator_finalize(st, dt, "vacf")
+    corr = ob.correlator_accumulator("vacf", 40, u.shape[1], dt)
+    st = jax.lax.scan(lambda s, f: (corr.update(s, f), None), corr.init(), u[:600])[0]
+    ts, cs = corr.finalize(st)
     np.testing.assert_allclose(cs, ob.velocity_autocorrelation(u[:600], dt, max_lag=40)[1], rtol=1e-10, atol=1e-12)
     # an OU decay has no undershoot that noise cannot explain: no relaxation time
     assert np.isnan(ob.relaxation_time(t, c[:, 2]))
@@ -509,9 +511,9 @@ def test_msd_ballistic_then_diffusive(ou):
     # ...diffusive at lag >= 20 tau (exact slope 1.03); the 2% tolerance is ~4 sigma of the estimate
     assert slope(exact, 100, 199) < 1.05 and np.all(np.abs(slope(m, 100, 199) - slope(exact, 100, 199)) < 0.04)
     # streaming correlator and a direct double loop agree with the FFT result
-    st = ob.correlator_init(30, u.shape[1])
-    st = jax.lax.scan(lambda s, f: (ob.correlator_update(s, f, "msd"), None), st, x[:300])[0]
-    _, ms = ob.correlator_finalize(st, dt, "msd")
+    corr = ob.correlator_accumulator("msd", 30, u.shape[1], dt)
+    st = jax.lax.scan(lambda s, f: (corr.update(s, f), None), corr.init(), x[:300])[0]
+    _, ms = corr.finalize(st)
     _, mf = ob.msd(x[:300], dt, max_lag=30)
     np.testing.assert_allclose(ms, mf, rtol=1e-9, atol=1e-12)
     direct = np.array([np.mean((x[5:300] - x[:295]) ** 2, axis=(0, 1))])
@@ -580,11 +582,12 @@ def test_block_average_of_ar1():
 def test_streaming_blocker_matches_batch():
     rng = np.random.default_rng(17)
     xs = ar1(rng, 1500, 0.7, 9).T.reshape(1500, 3, 3)              # a (3, 3) tensor per sample
-    st = ob.block_init((3, 3))
+    blocker = ob.block_accumulator((3, 3))
+    st = blocker.init()
     shapes = jax.tree_util.tree_map(jnp.shape, st)
-    st = jax.lax.scan(lambda s, x: (ob.block_update(s, x), None), st, xs)[0]
+    st = jax.lax.scan(lambda s, x: (blocker.update(s, x), None), st, xs)[0]
     assert jax.tree_util.tree_map(jnp.shape, st) == shapes         # fixed-size state
-    a, b = ob.block_finalize(st), ob.block_analysis(xs)
+    a, b = blocker.finalize(st), ob.block_analysis(xs)
     for fa, fb in zip(a, b):
         np.testing.assert_allclose(fa, fb, rtol=1e-9, atol=1e-15)
     constant = ob.block_analysis(np.ones(100))
