@@ -12,8 +12,23 @@ program, switches x64 on itself.
 """
 __version__ = "0.1.0"
 
-from dipjax.scene import Scene
-from dipjax.driver import Trajectory, simulate
-from dipjax.analysis import analyze
+# The public names are imported on first use (PEP 562), so that `import dipjax.cli` (the `dipjax`
+# command) parses its arguments and answers --help or a typo before anything imports JAX.
+_LAZY = {"Scene": "dipjax.scene", "Trajectory": "dipjax.driver", "simulate": "dipjax.driver",
+         "analyze": "dipjax.analysis"}
 
 __all__ = ["Scene", "Trajectory", "simulate", "analyze", "__version__"]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'dipjax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

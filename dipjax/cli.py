@@ -10,21 +10,43 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import signal
 import sys
 import time
 import warnings
+
+
+def _number(kind, minimum, strict, what):
+    """An argparse type: a finite number of `kind` above (strict) or at least `minimum`."""
+    def parse(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not math.isfinite(v) or v < minimum or (strict and v == minimum):
+            raise argparse.ArgumentTypeError(f"{text!r} is not allowed: {what} is required")
+        return v
+    return parse
+
+
+_POSITIVE_INT = _number(int, 1, False, "a positive integer")
+_COUNT = _number(int, 0, False, "a non-negative integer")
+_POSITIVE = _number(float, 0.0, True, "a finite positive number")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dipjax", description="Dipolophoresis of ideally conductive spheres (JAX).")
     sub = p.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="simulate a suspension and write an H5MD trajectory")
-    run.add_argument("--phi", type=float, default=0.3, help="volume fraction (0, 0.64]")
-    run.add_argument("--n", type=int, default=400, help="number of spheres")
-    run.add_argument("--steps", type=int, default=2000, help="number of time steps")
-    run.add_argument("--save-every", type=int, default=50, help="steps between saved frames")
-    run.add_argument("--dt", type=float, default=0.005, help="time step, units eta/(eps E0^2)")
-    run.add_argument("--tol", type=float, default=1e-4, help="relative RMS tolerance of the Ewald sums")
+    run.add_argument("--phi", type=_POSITIVE, default=0.3, help="volume fraction (0, 0.64]")
+    run.add_argument("--n", type=_POSITIVE_INT, default=400, help="number of spheres")
+    run.add_argument("--steps", type=_COUNT, default=2000, help="number of time steps")
+    run.add_argument("--save-every", type=_POSITIVE_INT, default=50, help="steps between saved frames")
+    run.add_argument("--checkpoint-every", type=_POSITIVE_INT, default=None,
+                     help="steps between checkpoints (a multiple of --save-every; default about 30 s of work)")
+    run.add_argument("--dt", type=_POSITIVE, default=0.005, help="time step, units eta/(eps E0^2)")
+    run.add_argument("--tol", type=_POSITIVE, default=1e-4, help="relative RMS tolerance of the Ewald sums")
     run.add_argument("--seed", type=int, default=0, help="seed of the initial hard-sphere packing")
     run.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
     run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
@@ -35,6 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--float32", action="store_true", help="single precision")
     run.add_argument("--out", default="run.h5", help="output H5MD file")
     run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    run.add_argument("--force", action="store_true", help="replace an existing --out file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     ana = sub.add_parser("analyze", help="observables of a run (or of replicas of one scene), written into its file",
                          description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -87,14 +110,33 @@ def _summary(traj, scene, seconds, path) -> str:
 
 
 def run(args) -> int:
-    from dipjax import driver, packing
+    from dipjax import driver, io, packing
 
+    if args.steps % args.save_every:
+        raise ValueError(f"--steps={args.steps} is not allowed: it must be a multiple of --save-every={args.save_every}")
+    if args.checkpoint_every is not None and args.checkpoint_every % args.save_every:
+        raise ValueError(f"--checkpoint-every={args.checkpoint_every} is not allowed: it must be a multiple of "
+                         f"--save-every={args.save_every}")
+    if not args.resume:
+        driver.refuse_existing(args.out, args.force, "--force")
+    elif io.file_kind(args.out) not in ("dipjax", "missing"):
+        raise ValueError(f"--resume: {args.out} is not a dipjax run ({io.file_kind(args.out)})")
     scene = _scene(args)
-    positions = None if args.resume else packing.pack(scene, seed=args.seed)
-    t0 = time.perf_counter()
-    traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
-                              resume=args.resume, progress=not args.quiet,
-                              parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
+    driver.check_memory(scene)
+    # Signals during the packing are held too: the run then stops at step 0 with a checkpoint.
+    with warnings.catch_warnings(), driver.stop_on_signals():
+        warnings.simplefilter("always", UserWarning)
+        warnings.showwarning = lambda message, *_a, **_k: print(f"dipjax run: warning: {message}", file=sys.stderr)
+        positions = None if args.resume else packing.pack(scene, seed=args.seed)
+        t0 = time.perf_counter()
+        try:
+            traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
+                                   resume=args.resume, progress=not args.quiet, chunk_steps=args.checkpoint_every,
+                                   overwrite=args.force,
+                                   parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
+        except driver.RunInterrupted as exc:
+            print(f"dipjax run: {exc}; continue with the same command and --resume", file=sys.stderr)
+            return 128 + exc.signum
     print(_summary(traj, scene, time.perf_counter() - t0, args.out))
     return 0
 
@@ -134,12 +176,24 @@ def analyze(args) -> int:
     return 0
 
 
+def _exit_interrupted(command: str, what: str, code: int = 130) -> None:
+    """Leave at once after a Ctrl-C outside the run loop (os._exit: no teardown of half-started
+    JAX threads, which can crash)."""
+    print(f"dipjax {command}: interrupted {what}".rstrip(), file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(code)
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
-    import jax
+    signal.signal(signal.SIGTERM, lambda *_: _exit_interrupted(args.command, "by SIGTERM", 143))
+    try:
+        import jax
 
-    jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
+        jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
+    except KeyboardInterrupt:
+        _exit_interrupted(args.command, "while starting (importing JAX); nothing was written")
     try:
         if args.command == "run":
             return run(args)
@@ -149,8 +203,7 @@ def main(argv=None) -> int:
         print(f"dipjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"dipjax {args.command}: interrupted; resume with --resume", file=sys.stderr)
-        return 130
+        _exit_interrupted(args.command, "")
     return 0
 
 

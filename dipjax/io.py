@@ -157,7 +157,7 @@ class TrajectoryWriter:
     """
 
     def __init__(self, path, scene: Scene, *, parameters: dict | None = None, mode: str = "w",
-                 author: str | None = None):
+                 author: str | None = None, run_id: str | None = None):
         if mode not in ("w", "a"):
             raise ValueError(f"mode={mode!r} is not allowed: use 'w' (new file) or 'a' (append)")
         if parameters is not None and not isinstance(parameters, dict):
@@ -166,8 +166,9 @@ class TrajectoryWriter:
         self.scene = scene
         self.n = int(scene.n)
         self.dtype = np.dtype(scene.dtype)
+        self.run_id = run_id
         if mode == "a" and os.path.exists(self.path):
-            self._file = h5py.File(self.path, "r+")
+            self._file = _open(self.path, "r+")
             self._check_existing()
             if parameters:
                 _write_attrs(self._file.require_group("parameters/user"), parameters, "parameters")
@@ -195,6 +196,8 @@ class TrajectoryWriter:
         _time_series(part, "velocity", (self.n, 3), self.dtype)
         params = f.create_group("parameters")
         params.attrs["dipjax_version"] = dipjax.__version__
+        if self.run_id is not None:
+            params.attrs["run_id"] = self.run_id
         for k, v in UNITS.items():
             params.attrs[k] = v
         _write_attrs(params.create_group("scene"), scene_to_dict(self.scene), "scene")
@@ -212,11 +215,15 @@ class TrajectoryWriter:
             self._file.close()
             raise ValueError(f"{self.path!r} holds {value.shape[1]} particles, the scene has n={self.n}")
         mine = scene_to_dict(self.scene)
-        for k, v in mine.items():
-            if not np.array_equal(np.asarray(stored.get(k)), np.asarray(v)):
-                self._file.close()
-                raise ValueError(f"{self.path!r} was written for a different scene: {k} is "
-                                 f"{stored.get(k)!r} there and {v!r} here")
+        differing = [f"{k} is {stored.get(k)!r} there and {v!r} here" for k, v in mine.items()
+                     if not np.array_equal(np.asarray(stored.get(k)), np.asarray(v))]
+        if differing:
+            self._file.close()
+            raise ValueError(f"{self.path!r} was written for a different scene: " + "; ".join(differing))
+        stored_id = f["parameters"].attrs.get("run_id")
+        if self.run_id is not None and stored_id is not None and _text(stored_id) != self.run_id:
+            self._file.close()
+            raise ValueError(f"{self.path!r} belongs to run {_text(stored_id)}, not {self.run_id}")
 
     # -- writing
     @property
@@ -273,6 +280,72 @@ class TrajectoryWriter:
         self.close()
 
 
+def _text(v) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _open(path, mode: str = "r") -> h5py.File:
+    """h5py.File, with a one-line ValueError for a file that is not (or no longer) valid HDF5."""
+    try:
+        return h5py.File(os.fspath(path), mode)
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise ValueError(f"{os.fspath(path)} cannot be opened as HDF5 (corrupted or not HDF5: "
+                         f"{str(exc).splitlines()[0]})") from None
+
+
+def file_kind(path) -> str:
+    """What `path` holds: "missing", "dipjax" (a dipjax trajectory), or a short description of a
+    foreign file ("not HDF5", or "HDF5 holding: a, b, ...")."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        return "missing"
+    if not h5py.is_hdf5(path):
+        return "not HDF5"
+    try:
+        with h5py.File(path, "r") as f:
+            if "h5md" in f and PARTICLE_GROUP + "/position/value" in f and "parameters/scene" in f:
+                return "dipjax"
+            return "HDF5 holding: " + (", ".join(sorted(f.keys())[:5]) or "nothing")
+    except OSError:
+        return "unreadable HDF5"
+
+
+def _require_run(f: h5py.File, path) -> None:
+    for name in ("h5md", PARTICLE_GROUP + "/position/value", "parameters/scene"):
+        if name not in f:
+            raise ValueError(f"{os.fspath(path)} is not a dipjax H5MD trajectory (no /{name})")
+
+
+def read_run_id(path) -> str | None:
+    """The run id stored in a dipjax trajectory (None for files written before run ids)."""
+    with _open(path) as f:
+        _require_run(f, path)
+        v = f["parameters"].attrs.get("run_id")
+        return None if v is None else _text(v)
+
+
+def last_step(path) -> int | None:
+    """The step of the last stored frame of a dipjax trajectory (None if it has no frame)."""
+    with _open(path) as f:
+        _require_run(f, path)
+        s = f[PARTICLE_GROUP + "/position/step"]
+        return int(s[-1]) if s.shape[0] else None
+
+
+def scene_differences(a: Scene, b: Scene) -> list[str]:
+    """'field: A there, B here' for every Scene field in which a and b differ."""
+    da, db = scene_to_dict(a), scene_to_dict(b)
+    return [f"{k} is {_show(da[k])} there and {_show(db[k])} here" for k in da
+            if np.asarray(da[k]).shape != np.asarray(db[k]).shape or not np.array_equal(da[k], db[k])]
+
+
+def _show(v) -> str:
+    a = np.asarray(v)
+    return repr(a.tolist()) if a.dtype.kind in "biufc" else repr(v)
+
+
 def read_trajectory(path) -> dict[str, Any]:
     """Read a dipjax H5MD file.
 
@@ -280,7 +353,8 @@ def read_trajectory(path) -> dict[str, Any]:
     frame's edges, or the scene box if no frame), boundary (3 strings), parameters (dict with
     "scene", "user", "dipjax_version" and the unit strings) and scene (the Scene).
     """
-    with h5py.File(os.fspath(path), "r") as f:
+    with _open(path) as f:
+        _require_run(f, path)
         part = f[PARTICLE_GROUP]
         params = _read_attrs(f["parameters"])
         params["scene"] = _read_attrs(f["parameters/scene"], python_scalars=False)
@@ -315,7 +389,8 @@ def truncate_to_step(path, step: int) -> int:
     /particles). Observables, written whole, are left alone. Returns the number of frames kept."""
     step = int(step)
     kept = None
-    with h5py.File(os.fspath(path), "r+") as f:
+    with _open(path, "r+") as f:
+        _require_run(f, path)
         groups: list[h5py.Group] = []
         f["particles"].visititems(lambda _, obj: groups.append(obj)
                                   if isinstance(obj, h5py.Group) and {"value", "step"} <= set(obj) else None)
@@ -374,7 +449,9 @@ def save_checkpoint(path, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) 
 
 def load_checkpoint(path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(arrays, attrs) as given to `save_checkpoint`; arrays come back with identical bits."""
-    with h5py.File(os.fspath(path), "r") as f:
+    with _open(path) as f:
+        if "arrays" not in f or "attrs" not in f:
+            raise ValueError(f"{os.fspath(path)} is not a dipjax checkpoint (no /arrays and /attrs)")
         arrays = {name: d[()] for name, d in f["arrays"].items()}
         arrays = {k: (v if isinstance(v, np.ndarray) else np.asarray(v, dtype=f["arrays"][k].dtype))
                   for k, v in arrays.items()}

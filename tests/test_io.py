@@ -178,7 +178,8 @@ def test_killed_process_leaves_readable_file(tmp_path):
     """A process that dies (os._exit: no close, no cleanup) after 3 appends leaves 3 frames."""
     path = tmp_path / "killed.h5"
     code = textwrap.dedent(f"""
-        import os, numpy as np
+        import os, jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
         from dipjax import io
         from dipjax.scene import Scene
         s = Scene.create(8, (10.0, 10.0, 10.0), tol=1e-3)
