@@ -41,9 +41,9 @@ def overhead(scene, x, steps, save_every):
     bare = steps_per_second(scene, x, steps)
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "run.h5")
-        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250)  # compile
+        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250, overwrite=True)  # compile
         t = time.perf_counter()
-        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250)
+        dipjax.simulate(scene, x, steps, save_every=save_every, out=path, chunk_steps=250, overwrite=True)
         full = steps / (time.perf_counter() - t)
     return dict(bare_steps_per_s=bare, simulate_steps_per_s=full, overhead=bare / full - 1.0)
 
