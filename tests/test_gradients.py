@@ -1,0 +1,126 @@
+"""Reverse-mode gradients against central finite differences (float64).
+
+Every map here is smooth except at contact events (a pair starting or stopping to touch, a sphere
+reaching a wall), where it is piecewise smooth. The configurations have their contacts in place
+from the first step (overlapping pairs that attract along the field, spheres inside the wall
+layer), so the finite-difference steps below move nothing across an event; each test says why its
+step size keeps truncation (O(h^2)) and round-off (eps / h) errors below the 1e-6 tolerance.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dipjax import Scene, ewald, integrate, neighbors, observables
+
+BOX = (12.0, 12.0, 11.0)
+STEPS = 20
+
+
+def _contact_configuration(lz):
+    """20 spheres: nine field-aligned pairs overlapping by 0.01 on a 4-spaced x-y grid (they attract,
+    so they stay in contact and are projected every step) and two spheres 0.02 inside the walls'
+    reach (z = 0.98 and Lz - 0.98: clipped on the first step when there are walls)."""
+    rng = np.random.default_rng(0)
+    x = []
+    for gx in (2.0, 6.0, 10.0):
+        for gy in (2.0, 6.0, 10.0):
+            cx, cy = gx + rng.normal(scale=0.02), gy + rng.normal(scale=0.02)
+            x += [[cx, cy, lz / 2 - 0.995], [cx + rng.normal(scale=0.02), cy, lz / 2 + 0.995]]
+    x += [[4.0, 4.0, 0.98], [8.0, 8.0, lz - 0.98]]
+    return np.asarray(x)
+
+
+def _field(theta):
+    return jnp.stack([jnp.sin(theta), jnp.zeros_like(theta), jnp.cos(theta)])
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_rollout_gradient_matches_finite_differences(walls):
+    """d/d(Lz, positions, field angle) of sum(w * x_final) after 20 AB2 steps with contact.
+
+    Box-scaled: x0 = box * s0, so changing Lz stretches the configuration with the box (walls
+    included); the neighbour list's candidate pairs stay fixed under an infinitesimal change.
+    FD steps h = 1e-6 (lengths ~10, angle ~0.1): truncation ~h^2 |f'''| ~ 1e-12 relative, round-off
+    ~1e-16 |f| / h ~ 1e-10 relative, both far below 1e-6.
+    """
+    scene = Scene.create(20, BOX, walls=walls, tol=1e-3, dt=0.02)  # FD checks the computed map: any tol
+    x0 = _contact_configuration(BOX[2])
+    state = integrate.init_state(scene, x0)
+    s0 = jnp.asarray(x0) / scene.box
+    w = jnp.asarray(np.random.default_rng(1).normal(size=x0.shape))
+
+    def final(lz, shift, theta):
+        box = scene.box.at[2].set(lz)
+        sc = scene.replace(box=box, field=_field(theta))
+        start = integrate.State(s0 * box + shift, state.velocity, state.nbrs, state.step, state.key)
+        out, flags = integrate.rollout(start, sc, STEPS)
+        return jnp.sum(w * out.positions), flags
+
+    args = (jnp.asarray(BOX[2]), jnp.zeros_like(s0), jnp.asarray(0.1))
+    (value, flags), grads = jax.jit(jax.value_and_grad(final, argnums=(0, 1, 2), has_aux=True))(*args)
+    assert bool(flags.ok) and int(flags.max_sweeps) >= 2  # contacts were projected, none capped
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
+    f = jax.jit(lambda *a: final(*a)[0])
+    h = 1e-6
+    direction = jnp.asarray(np.random.default_rng(2).normal(size=x0.shape))
+    fd_lz = (f(args[0] + h, *args[1:]) - f(args[0] - h, *args[1:])) / (2 * h)
+    fd_x = (f(args[0], h * direction, args[2]) - f(args[0], -h * direction, args[2])) / (2 * h)
+    fd_theta = (f(*args[:2], args[2] + h) - f(*args[:2], args[2] - h)) / (2 * h)
+    assert float(grads[0]) == pytest.approx(float(fd_lz), rel=1e-6)
+    assert float(jnp.sum(grads[1] * direction)) == pytest.approx(float(fd_x), rel=1e-6)
+    assert float(grads[2]) == pytest.approx(float(fd_theta), rel=1e-6)
+    assert abs(float(grads[0])) > 1e-3 and abs(float(grads[2])) > 1e-3  # non-trivial derivatives
+
+
+def test_ewald_sum_gradient_under_affine_box_change():
+    """d/de of sum(w * u) for box -> box (1 + e d), positions scaled with it (fractional coordinates
+    fixed): the SPME sum with order-6 splines is smooth; the real-space cutoff is fixed and no pair
+    sits within 1e-5 of it. h = 1e-6: errors ~1e-10 relative, as above."""
+    scene = Scene.create(20, BOX, tol=1e-6)
+    x0 = jnp.asarray(_contact_configuration(BOX[2]))
+    s0 = x0 / scene.box
+    idx = neighbors.neighbor_fn(scene).allocate(jnp.mod(x0, scene.box)).idx
+    w = jnp.asarray(np.random.default_rng(3).normal(size=x0.shape))
+    d = jnp.asarray([0.3, -0.5, 1.0])
+    c_s, c_t = scene.kernel_coefficients
+
+    def f(e):
+        box = scene.box * (1.0 + e * d)
+        u = ewald.ewald_sum(s0 * box, idx, box, scene.xi, scene.field, scene.r_cut, scene.grid, scene.order, c_s, c_t)
+        return jnp.sum(w * u)
+
+    R, valid = neighbors.pair_displacements(x0, idx, scene.box)
+    r = np.asarray(jnp.sqrt(jnp.sum(R * R, -1)))[np.asarray(valid)]
+    assert np.min(np.abs(r - scene.r_cut)) > 1e-5
+    g = float(jax.grad(f)(0.0))
+    h = 1e-6
+    fd = float((f(h) - f(-h)) / (2 * h))
+    assert g == pytest.approx(fd, rel=1e-6) and abs(g) > 1e-3
+
+
+def test_stresslet_pressure_gradient():
+    """Pi = -tr(Sigma^ICEP + Sigma^H) / 3 from the stresslet observables: d/d(positions, box scale,
+    field angle) against FD with h = 1e-6 (a smooth pair sum; the cutoff 5.0 is fixed and no pair
+    sits within 1e-5 of it). Errors ~1e-10 relative."""
+    x0 = jnp.asarray(_contact_configuration(BOX[2]))
+    box0 = jnp.asarray(BOX)
+    s0 = x0 / box0
+    direction = jnp.asarray(np.random.default_rng(4).normal(size=x0.shape))
+    cutoff = 5.0
+
+    def pressure(e, shift, theta):
+        box = box0 * (1.0 + e * jnp.asarray([0.2, 0.2, 1.0]))
+        s = observables.stresslets(s0 * box + shift, box, _field(theta), cutoff)
+        sigma = observables.particle_stress(s.icep + s.h, box[0] * box[1] * box[2])
+        return observables.particle_pressure(sigma)
+
+    args = (jnp.asarray(0.0), jnp.zeros_like(x0), jnp.asarray(0.3))
+    g = jax.grad(pressure, argnums=(0, 1, 2))(*args)
+    h = 1e-6
+    fd_e = (pressure(h, *args[1:]) - pressure(-h, *args[1:])) / (2 * h)
+    fd_x = (pressure(args[0], h * direction, args[2]) - pressure(args[0], -h * direction, args[2])) / (2 * h)
+    fd_t = (pressure(*args[:2], args[2] + h) - pressure(*args[:2], args[2] - h)) / (2 * h)
+    assert float(g[0]) == pytest.approx(float(fd_e), rel=1e-6)
+    assert float(jnp.sum(g[1] * direction)) == pytest.approx(float(fd_x), rel=1e-6)
+    assert float(g[2]) == pytest.approx(float(fd_t), rel=1e-6)
