@@ -128,7 +128,7 @@ def time_simulation(n, phi, frames, repeat):
         from dipjax import integrate
         scene = dipjax.Scene.from_phi(n, phi)
         state = integrate.init_state(scene, frames[0])
-        roll = jax.jit(lambda s: integrate.rollout(s, scene, 4))
+        roll = jax.jit(lambda s: integrate.rollout(s, scene, 4)[0])
         jax.block_until_ready(roll(state).positions)
         best = np.inf
         for _ in range(repeat):

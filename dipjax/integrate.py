@@ -9,13 +9,21 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from dipjax import contact, mobility, neighbors
 from dipjax.scene import Scene
+
+
+#: A step that moves a sphere farther than this (radii) is not resolved in time: the run is unstable
+#: (normal runs move spheres by ~1e-3 per step; the neighbour-list skin is 0.5).
+MAX_STEP_DISPLACEMENT = 0.2
+#: An overlap deeper than this (radii) left after a step's contact projection means the projection
+#: could not separate the spheres (it converges to 1e-10 in float64, 1e-5 in float32).
+UNRESOLVED_OVERLAP = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,38 +97,96 @@ def rebuild(nbrs, wrapped, box):
     return nbrs.update(wrapped, box=box, rebuild=True)
 
 
-def step(state: State, scene: Scene):
-    """One AB2 step with contact projection. Returns (new state, velocity at the old positions)."""
+class StepFlags(NamedTuple):
+    """What went wrong during a run, if anything (all scalars; batched under vmap).
+
+    overflow: the neighbour list overflowed on some step (results invalid: reallocate, rerun);
+    contact_capped: some contact projection stopped at its sweep cap with an overlap left;
+    max_sweeps: the most contact sweeps any step used; first_nonfinite_step: the first step whose
+    update produced a NaN/Inf (-1 if none).
+    """
+
+    overflow: jax.Array
+    contact_capped: jax.Array
+    max_sweeps: jax.Array
+    first_nonfinite_step: jax.Array
+
+    @property
+    def ok(self):
+        """True where nothing went wrong."""
+        return ~self.overflow & ~self.contact_capped & (self.first_nonfinite_step < 0)
+
+
+def no_flags() -> StepFlags:
+    return StepFlags(jnp.asarray(False), jnp.asarray(False), jnp.asarray(0, jnp.int32), jnp.asarray(-1, jnp.int32))
+
+
+def _update_flags(flags: StepFlags, old: State, new: State, u, info: contact.ContactInfo) -> StepFlags:
+    finite = jnp.all(jnp.isfinite(new.positions)) & jnp.all(jnp.isfinite(u))
+    return StepFlags(flags.overflow | (new.nbrs.did_buffer_overflow != 0), flags.contact_capped | ~info.converged,
+                     jnp.maximum(flags.max_sweeps, info.sweeps),
+                     jnp.where((flags.first_nonfinite_step < 0) & ~finite, old.step, flags.first_nonfinite_step))
+
+
+def step(state: State, scene: Scene, *, autodiff: str = "reverse"):
+    """One AB2 step with contact projection. Returns (new state, velocity at the old positions,
+    contact.ContactInfo). autodiff: "reverse" (jax.grad) or "forward" (jax.jvp), see contact.project."""
     nbrs = state.nbrs.update(state.positions, box=scene.box)  # box-scaled: see neighbors
     u = mobility.velocity(state.positions, nbrs.idx, scene)
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
-    x = contact.project(moved, nbrs.idx, scene)
-    return State(x, u, nbrs, state.step + 1, state.key), u
+    x, info = contact.project(moved, nbrs.idx, scene, autodiff=autodiff)
+    return State(x, u, nbrs, state.step + 1, state.key), u, info
 
 
-def rollout(state: State, scene: Scene, n_steps: int) -> State:
-    """Advance n_steps (static) under lax.scan; pure and vmappable over states and scenes."""
-    def body(s, _):
-        return step(s, scene)[0], None
-    return jax.lax.scan(body, state, None, length=n_steps)[0]
+def rollout(state: State, scene: Scene, n_steps: int, *, autodiff: str = "reverse", checkpoint: bool = True):
+    """Advance n_steps (static) under lax.scan; pure, vmappable over states and scenes, and
+    differentiable in the positions and the scene's traced fields (box, field, dt).
+
+    Returns (final state, StepFlags). With `checkpoint` each step is a jax.checkpoint: reverse-mode
+    differentiation of n steps keeps only the n states and recomputes each step's intermediates
+    in the backward pass (memory O(n x state), ~1 extra forward); no cost when not differentiated.
+    The dynamics is chaotic: gradients through many Lyapunov times grow exponentially and are
+    not estimators of anything (see dipjax.gradients).
+    """
+    one = functools.partial(step, scene=scene, autodiff=autodiff)
+    if checkpoint:
+        one = jax.checkpoint(one)
+
+    def body(carry, _):
+        s, flags = carry
+        new, u, info = one(s)
+        return (new, _update_flags(flags, s, new, u, info)), None
+
+    return jax.lax.scan(body, (state, no_flags()), None, length=n_steps)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("n_frames", "save_every"))
 def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int):
-    """Run n_frames * save_every steps. Returns (final state, frames, overflow, first_bad_step).
+    """Run n_frames * save_every steps.
 
-    frames = (positions, velocities, steps), each frame taken at the start of its block of
-    save_every steps, the velocity being the one evaluated there; overflow is True if the
-    neighbour list overflowed on any step; first_bad_step is the first step whose update produced a
-    NaN/Inf (-1 if none).
+    Returns (final state, frames, overflow, first_bad_step, health). frames = (positions,
+    velocities, steps), each frame taken at the start of its block of save_every steps, the
+    velocity being the one evaluated there; overflow is True if the neighbour list overflowed on
+    any step; first_bad_step is the first step whose update produced a NaN/Inf (-1 if none).
+    health = dict(max_displacement (largest move of a sphere in one step, radii), max_overlap
+    (deepest overlap left after a step's contact projection, radii), unstable_step (the first step
+    moving a sphere by more than MAX_STEP_DISPLACEMENT or leaving an overlap deeper than
+    UNRESOLVED_OVERLAP, -1 if none), contact_capped (some step's contact projection stopped at its
+    sweep cap with an overlap left), max_sweeps (the most contact sweeps a step used)).
     """
     def one_step(carry, _):
-        s, overflow, bad = carry
-        new, u = step(s, scene)
-        finite = jnp.all(jnp.isfinite(new.positions)) & jnp.all(jnp.isfinite(u))
-        bad = jnp.where((bad < 0) & ~finite, s.step, bad)
-        return (new, overflow | (new.nbrs.did_buffer_overflow != 0), bad), u
+        s, flags, health = carry
+        new, u, info = step(s, scene)
+        flags = _update_flags(flags, s, new, u, info)
+        move = jnp.max(jnp.sqrt(jnp.sum((new.positions - s.positions) ** 2, axis=-1)))
+        overlap = contact.max_overlap(new.positions, new.nbrs.idx, scene)
+        unstable = (health["unstable_step"] < 0) & ((move > MAX_STEP_DISPLACEMENT) | (overlap > UNRESOLVED_OVERLAP))
+        health = dict(max_displacement=jnp.maximum(health["max_displacement"], move),
+                      max_overlap=jnp.maximum(health["max_overlap"], overlap),
+                      unstable_step=jnp.where(unstable, s.step, health["unstable_step"]),
+                      contact_capped=flags.contact_capped, max_sweeps=flags.max_sweeps)
+        return (new, flags, health), u
 
     def frame(carry, _):
         s0 = carry[0]
@@ -128,6 +194,9 @@ def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int):
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every - 1)
         return carry, (s0.positions, u0, s0.step)
 
-    init = (state, jnp.asarray(False), jnp.asarray(-1, jnp.int32))
-    (final, overflow, bad), frames = jax.lax.scan(frame, init, None, length=n_frames)
-    return final, frames, overflow, bad
+    zero = jnp.zeros((), state.positions.dtype)
+    flags = no_flags()
+    health = dict(max_displacement=zero, max_overlap=zero, unstable_step=jnp.asarray(-1, jnp.int32),
+                  contact_capped=flags.contact_capped, max_sweeps=flags.max_sweeps)
+    (final, flags, health), frames = jax.lax.scan(frame, (state, flags, health), None, length=n_frames)
+    return final, frames, flags.overflow, flags.first_nonfinite_step, health

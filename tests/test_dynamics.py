@@ -61,7 +61,8 @@ def test_contact_projection_resolves_cluster():
     squeezed = jnp.asarray(x + rng.normal(scale=0.02, size=x.shape))
     idx = _idx(scene, squeezed)
     assert float(contact.max_overlap(squeezed, idx, scene)) > 1e-3
-    fixed, disp = contact.project(squeezed, idx, scene, with_displacements=True)
+    fixed, disp, info = contact.project(squeezed, idx, scene, with_displacements=True)
+    assert bool(info.converged) and int(info.sweeps) > 1
     assert float(contact.max_overlap(fixed, idx, scene)) < 1e-9
     S = contact.interparticle_stresslet(squeezed, idx, disp, scene)
     assert float(jnp.trace(S.sum(axis=0))) < 0  # repulsive contact forces: compressive virial
@@ -95,9 +96,10 @@ def test_rollout_vmaps_over_states():
     scene = Scene.from_phi(40, 0.1, tol=1e-4)
     xs = np.stack([packing.pack(scene, seed=s) for s in (0, 1)])
     batched = integrate.init_batch(scene, xs)
-    out = jax.jit(jax.vmap(lambda s: integrate.rollout(s, scene, 20)))(batched)
+    out, flags = jax.jit(jax.vmap(lambda s: integrate.rollout(s, scene, 20)))(batched)
+    assert bool(jnp.all(flags.ok))
     single_state = jax.tree_util.tree_map(lambda a: a[1], batched)
-    single = jax.jit(lambda s: integrate.rollout(s, scene, 20))(single_state)
+    single, _ = jax.jit(lambda s: integrate.rollout(s, scene, 20))(single_state)
     # same program per member; vmap only changes the batching of identical arithmetic
     np.testing.assert_allclose(out.positions[1], single.positions, rtol=0, atol=1e-12)
     assert float(jnp.max(jnp.abs(out.positions[0] - out.positions[1]))) > 0.1
@@ -108,7 +110,7 @@ def test_nan_is_reported_with_its_step():
     state = integrate.init_state(scene, packing.pack(scene, seed=0))
     poisoned = state.__class__(state.positions, state.velocity.at[3, 1].set(jnp.nan), state.nbrs,
                                jnp.asarray(5, jnp.int32), state.key)
-    _, _, _, bad = integrate.advance_frames(poisoned, scene, 2, 3)
+    _, _, _, bad, _ = integrate.advance_frames(poisoned, scene, 2, 3)
     assert int(bad) == 5
 
 
