@@ -59,6 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     run.add_argument("--force", action="store_true", help="replace an existing --out file")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_sweep_parser(sub, run)
     ana = sub.add_parser("analyze", help="observables of a run (or of replicas of one scene), written into its file",
                          description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     ana.add_argument("paths", nargs="+", metavar="RUN.h5",
@@ -70,6 +71,32 @@ def _parser() -> argparse.ArgumentParser:
                      help="drop frames with non-finite positions or velocities instead of refusing the run")
     ana.add_argument("--out", default=None, help="H5MD file for the combined results of several replicas")
     return p
+
+
+def _add_sweep_parser(sub, run):
+    """`dipjax sweep`: every `run` option (inherited), with lists for --phi and --chi."""
+    sw = sub.add_parser("sweep", parents=[run], conflict_handler="resolve",
+                        help="a phi (or chi) sweep as one batched program: DIR/<member>.h5 and DIR/sweep.json")
+    sw.add_argument("--phi", type=_POSITIVE, nargs="*", default=[0.3], help="volume fractions of the members")
+    sw.add_argument("--chi", type=_POSITIVE, nargs="*", default=None, help="confinements 2a/Lz (with --walls)")
+    sw.add_argument("--seeds", type=_POSITIVE_INT, default=1, help="independent packings (replicas) per point")
+    sw.add_argument("--seed", type=int, default=0, help="seed of the first replica's packing")
+    sw.add_argument("--out", required=True, help="output directory")
+    sw.add_argument("--force", action="store_true", help="replace an existing sweep in --out")
+
+
+def sweep(args) -> int:
+    from dipjax import sweep as sweeps
+
+    members = sweeps.plan(args.n, args.phi, chis=args.chi, seeds=args.seeds, walls=args.walls, first_seed=args.seed)
+    t0 = time.perf_counter()
+    res = sweeps.run(args.out, members, args.steps, n=args.n, save_every=args.save_every,
+                     chunk_steps=args.checkpoint_every, tol=args.tol, walls=args.walls, near_field=args.near_field,
+                     dep=not args.no_dep, icep=not args.no_icep, dt=args.dt,
+                     dtype="float32" if args.float32 else "float64", resume=args.resume, force=args.force,
+                     progress=not args.quiet, command=" ".join(sys.argv))
+    print(sweeps.format_result(res, time.perf_counter() - t0, args.out))
+    return 0
 
 
 def _scene(args):
@@ -157,6 +184,8 @@ def _analyze_targets(paths) -> list:
 def analyze(args) -> int:
     from dipjax import analysis
 
+    if len(args.paths) == 1 and os.path.isdir(args.paths[0]):  # a sweep directory: every member, then the summary
+        return _analyze_sweep(args)
     paths = _analyze_targets(args.paths)
     names = tuple(args.observables) if args.observables else analysis.OBSERVABLES
     if args.out is not None and len(paths) < 2:
@@ -173,6 +202,16 @@ def analyze(args) -> int:
     if len(paths) > 1:
         head = f"dipjax analyze: {len(paths)} replicas (skip {args.skip} steps): written to {where}"
     print(analysis.format_summary(res, head))
+    return 0
+
+
+def _analyze_sweep(args) -> int:
+    from dipjax import sweep as sweeps
+
+    names = tuple(args.observables) if args.observables else None
+    rows = sweeps.summarize(args.paths[0], analyze_members=True, observables=names, skip=args.skip,
+                            bins=tuple(args.bins), skip_bad_frames=args.skip_bad_frames)
+    print(sweeps.format_summary(rows, args.paths[0]))
     return 0
 
 
@@ -197,6 +236,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "run":
             return run(args)
+        if args.command == "sweep":
+            return sweep(args)
         if args.command == "analyze":
             return analyze(args)
     except (ValueError, FileNotFoundError, FloatingPointError, OSError) as exc:

@@ -68,8 +68,9 @@ def member_box(n: int, phi: float, chi: float | None = None) -> np.ndarray:
     return np.array([lxy, lxy, lz])
 
 
-def plan(n: int, phis, *, chis=None, seeds: int = 1, walls: bool = False) -> list[Member]:
-    """The members of a sweep: every phi (x every chi with walls) x seeds 0..seeds-1.
+def plan(n: int, phis, *, chis=None, seeds: int = 1, walls: bool = False, first_seed: int = 0) -> list[Member]:
+    """The members of a sweep: every phi (x every chi with walls) x seeds first_seed, ...,
+    first_seed + seeds - 1 (the packings' seeds).
 
     Raises ValueError (one line) on an empty list, duplicates, chi without walls, a phi outside
     (0, PHI_MAX] or one that random packing cannot reach in its box.
@@ -100,7 +101,7 @@ def plan(n: int, phis, *, chis=None, seeds: int = 1, walls: bool = False) -> lis
             if phi > limit:
                 raise ValueError(f"phi={phi:g}" + ("" if chi is None else f" at chi={chi:g}") +
                                  f" cannot be packed: random packing reaches phi <= {limit:.4f} here")
-            out.extend(Member(phi, chi, s, tuple(float(b) for b in box)) for s in range(int(seeds)))
+            out.extend(Member(phi, chi, first_seed + s, tuple(float(b) for b in box)) for s in range(int(seeds)))
     return out
 
 
@@ -250,12 +251,13 @@ def _programs():
 def shard(tree, devices=None):
     """Place a batched pytree with its leading (batch) axis split over a 1-D device mesh.
 
-    Uses the largest number of the available devices that divides the batch size (members never
+    Uses the largest number of this process's devices (jax.local_devices(): with several processes,
+    each runs its own members, see docs/multihost.md) that divides the batch size (members never
     communicate, so any split is exact). Returns (tree, number of devices used)."""
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = list(jax.devices() if devices is None else devices)
+    devices = list(jax.local_devices() if devices is None else devices)
     b = jax.tree_util.tree_leaves(tree)[0].shape[0]
     k = max(d for d in range(1, len(devices) + 1) if b % d == 0)
     if k == 1:
@@ -281,14 +283,14 @@ class SweepResult:
 
 def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_steps: int | None = None,
         tol: float = 1e-4, walls: bool = False, near_field: bool = True, dep: bool = True, icep: bool = True,
-        dt: float = 0.005, dtype: str = "float64", resume: bool = False, progress: bool = False,
+        dt: float = 0.005, dtype: str = "float64", resume: bool = False, force: bool = False, progress: bool = False,
         shard_devices: bool = True, handle_signals: bool = True, command: str | None = None) -> SweepResult:
     """Run every member of `members` (from `plan`) for `steps` steps as one batch, into out_dir.
 
     Writes out_dir/<member>.h5 (the `dipjax run` layout: each file is analysed as a single run),
     out_dir/sweep.json and the batch checkpoint out_dir/sweep.ckpt after every chunk (frames first).
     `resume=True` continues a sweep from its checkpoint bit-identically (same members and
-    parameters; steps may grow). A NaN/Inf or an unstable step in any member stops the batch with an
+    parameters; steps may grow); an existing sweep in out_dir is refused unless `force`. A NaN/Inf or an unstable step in any member stops the batch with an
     error naming the member and the step; every member's frames up to the last good state stay on
     disk and the checkpoint holds the batch at the chunk before.
     """
@@ -312,7 +314,8 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     description = dict(config, members=[dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
                                              file=m.name + ".h5") for m in members])
     sweep_json, checkpoint = os.path.join(out_dir, SWEEP_FILE), os.path.join(out_dir, CHECKPOINT_FILE)
-    _check_directory(out_dir, description, resume)
+    if not force or resume:
+        _check_directory(out_dir, description, resume)
     t0 = _time.perf_counter()
     batch = batch_scene(n, [m.box for m in members], tol=tol, walls=walls, near_field=near_field, dep=dep,
                         icep=icep, dt=dt, dtype=dtype)
@@ -524,6 +527,8 @@ def summarize(out_dir, *, analyze_members: bool = False, plot: bool = True, **an
     with open(path) as fh:
         description = json.load(fh)
     rows = []
+    if analyze_members and analyze_kwargs.get("observables") is None:
+        analyze_kwargs.pop("observables", None)
     for m in description["members"]:
         file = os.path.join(out_dir, m["file"])
         row = dict(member=m["name"], phi=m["phi"], chi=m["chi"] if m["chi"] is not None else float("nan"),
@@ -615,6 +620,28 @@ def plot_summary(points, path, walls: bool = False):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def format_result(res: SweepResult, seconds: float, out_dir) -> str:
+    """The lines `dipjax sweep` prints when it finishes."""
+    steps = int(np.asarray(res.final_state.step)[0])
+    lines = [f"dipjax sweep finished: {len(res.members)} members, {steps} steps each, "
+             f"{res.devices} device(s)",
+             f"  wall time {seconds:.1f} s ({len(res.members) * steps / max(seconds, 1e-9):.1f} member-steps/s "
+             "incl. compilation)"]
+    lines += [f"  {m.name:28s} box {np.round(m.box, 3).tolist()}  predicted Ewald error {e:.2e}"
+              for m, e in zip(res.members, res.errors)]
+    lines.append(f"  written to {os.fspath(out_dir)}/ ({SWEEP_FILE}, one .h5 per member)")
+    return "\n".join(lines)
+
+
+def format_summary(rows, out_dir) -> str:
+    """The lines `dipjax analyze DIR` prints: one per member, pressure with its error and status."""
+    lines = [f"dipjax analyze {os.fspath(out_dir)}: {len(rows)} members; written to {SUMMARY_FILE}, "
+             f"{POINTS_FILE} and summary.png"]
+    for r in rows:
+        lines.append(f"  {r['member']:28s} pressure {r['pressure']:.5g} +- {r['pressure_error']:.2g}  ({r['status']})")
+    return "\n".join(lines)
 
 
 def is_sweep_directory(path) -> bool:
