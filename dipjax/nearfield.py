@@ -1,22 +1,31 @@
-"""Two-sphere pair functions A, B, C (DEP, ICEP) from the shipped tables, as smooth JAX functions.
+"""Two-sphere pair functions (DEP, ICEP velocities) and pair stresslets from the shipped tables,
+as smooth JAX functions.
 
 V = U_b - U_a = [A cos^2 th + B sin^2 th] R_hat + C sin th cos th th_hat for two spheres at
 separation R = x_b - x_a (radii 1) in a unit field e, th the angle between R and e. Velocities in
-eps a E0^2 / eta. The tables come from `dipjax.twosphere` (python -m dipjax.twosphere).
+eps a E0^2 / eta, stresslets in eps E0^2 a^3. The tables come from `dipjax.twosphere`
+(python -m dipjax.twosphere); they are read, and the series below built, on first use (nothing
+is loaded, fitted or compiled at import).
 
-Interpolation: Chebyshev series in s = log(R - 2) through the table's Chebyshev-Lobatto nodes
-(spectral: the functions are analytic in s in a strip |Im s| < pi, their singularities being at
-R in [-2, 2]); evaluated by Clenshaw's recurrence, so it is smooth, differentiable and works in
-float32 and float64.
-Outside the table [R_min, R_max] = [2.001, 8]:
-  R < R_min (gap below 1e-3, inside the Debye-layer scale): the end values are held (zero slope);
-  R > R_max: the far-field series to lambda^5 plus c lambda^6, with c matching the table at R_max.
+Interpolation, two segments:
+  near, [R_MIN, R_MAX] = [2.001, 8]: Chebyshev series in s = log(R - 2) through the table's
+    Chebyshev-Lobatto nodes (spectral: the functions are analytic in s in a strip |Im s| < pi,
+    their singularities being at R in [-2, 2]);
+  far, [R_MAX, R_FAR] = [8, 50]: Chebyshev series in lambda = 2/R of f / lambda^k (k the leading
+    power, twosphere.FAR_POWERS), so the accuracy is relative to each function.
+Both evaluated by Clenshaw's recurrence: smooth, differentiable, float32 and float64.
+Outside [R_MIN, R_FAR]:
+  R < R_MIN (gap below 1e-3, inside the Debye-layer scale): the end values are held (zero slope);
+  R > R_FAR: velocities: the far-field series to lambda^5 plus c lambda^6, c matching the table
+    at R_FAR; stresslets: the R_FAR values scaled by (R_FAR / R)^3 (their leading decay).
 """
 from __future__ import annotations
 
 import functools
 import json
+import math
 import os
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,27 +37,66 @@ from dipjax.constants import NEAR_FIELD_CUTOFF as CUTOFF
 
 _DATA = os.path.join(os.path.dirname(__file__), "data")
 MECHANISMS = ("dep", "icep")
+#: Pair-stresslet mechanisms (see twosphere.solve): the ICEO slip's own part, the hydrodynamic
+#: interaction part of the ICEP problem, and DEP (Maxwell moment + DEP motion).
+STRESSLET_MECHANISMS = ("icep", "h", "dep")
+#: Leading powers of lambda divided out in the far table (one home: twosphere.FAR_POWERS, copied
+#: here so that nearfield does not import the offline solver; a test checks they agree).
+_FAR_POWERS = {"icep": (2, 2, 4), "dep": (4, 4, 4), "stresslet": 3}
 
 
-def _load():
+class Tables(NamedTuple):
+    """The shipped tables and their interpolating Chebyshev coefficients (numpy arrays)."""
+    R_near: np.ndarray           # (n,) near nodes
+    R_far: np.ndarray            # (n_far,) far nodes
+    values: dict                 # mechanism -> (n, 3) near-table (A, B, C)
+    coef_near: dict              # mechanism / "stresslet_<m>" -> (n, k) Chebyshev coefficients in s
+    coef_far: dict               # the same in lambda, of f / lambda^power
+    s_range: tuple               # (s0, s1): log(R - 2) at R_MIN, R_MAX
+    lam_range: tuple             # (l0, l1): lambda at R_FAR, R_MAX
+    meta: dict
+
+
+def _chebfit_lobatto(t, v):
+    """Interpolating Chebyshev coefficients (n, k) through the n points t (Lobatto) of v (n, k)."""
+    return np.stack([np.polynomial.chebyshev.chebfit(t, v[:, j], len(t) - 1) for j in range(v.shape[1])], 1)
+
+
+@functools.cache
+def tables() -> Tables:
+    """Load the tables (on first use) and build their interpolating series."""
     tab = np.load(os.path.join(_DATA, "twosphere_tables.npz"))
     with open(os.path.join(_DATA, "twosphere_tables.json")) as fh:
         meta = json.load(fh)
-    R = tab["R"]
+    R, Rf = tab["R"], tab["far_R"]
     s = np.log(R - 2.0)
     t = (2.0 * s - (s[0] + s[-1])) / (s[-1] - s[0])
-    coef = {}
+    lam = 2.0 / Rf
+    l0, l1 = float(lam.min()), float(lam.max())
+    tl = (2.0 * lam - (l0 + l1)) / (l1 - l0)
+    coef_near, coef_far = {}, {}
     for m in MECHANISMS:
-        # interpolating Chebyshev series through the Lobatto nodes (exact at the nodes)
-        coef[m] = np.stack([np.polynomial.chebyshev.chebfit(t, tab[m][:, j], len(R) - 1)
-                            for j in range(3)])
-    return R, coef, {m: np.array(tab[m]) for m in MECHANISMS}, meta
+        coef_near[m] = _chebfit_lobatto(t, tab[m])
+        coef_far[m] = _chebfit_lobatto(tl, tab[f"far_{m}"] / lam[:, None] ** np.array(_FAR_POWERS[m]))
+    for m in STRESSLET_MECHANISMS:
+        k = f"stresslet_{m}"
+        coef_near[k] = _chebfit_lobatto(t, tab[k])
+        coef_far[k] = _chebfit_lobatto(tl, tab[f"far_{k}"] / lam[:, None] ** _FAR_POWERS["stresslet"])
+    return Tables(R, Rf, {m: np.array(tab[m]) for m in MECHANISMS}, coef_near, coef_far,
+                  (float(s[0]), float(s[-1])), (l0, l1), meta)
 
 
-_R_NODES, _COEF, _VALUES, META = _load()
-R_MIN = float(_R_NODES[0])
-R_MAX = float(_R_NODES[-1])
-_S0, _S1 = float(np.log(R_MIN - 2.0)), float(np.log(R_MAX - 2.0))
+def __getattr__(name):
+    """R_MIN, R_MAX, R_FAR, META: read from the tables on first access."""
+    if name == "R_MIN":
+        return float(tables().R_near[0])
+    if name == "R_MAX":
+        return float(tables().R_near[-1])
+    if name == "R_FAR":
+        return float(tables().R_far.max())
+    if name == "META":
+        return tables().meta
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def far_field_series(lam, mechanism):
@@ -60,13 +108,13 @@ def far_field_series(lam, mechanism):
     return (-1 / 8 * l4 + 3 / 32 * l5, 1 / 16 * l4 - 3 / 64 * l5, -1 / 8 * l4 + 3 / 64 * l5)
 
 
-def _check_mechanism(mechanism):
-    if mechanism not in MECHANISMS:
-        raise ValueError(f"mechanism={mechanism!r}: expected one of {MECHANISMS}")
+def _check_mechanism(mechanism, allowed=MECHANISMS):
+    if mechanism not in allowed:
+        raise ValueError(f"mechanism={mechanism!r}: expected one of {allowed}")
 
 
 def _clenshaw(c, t):
-    """sum_k c[k] T_k(t) for coefficients c (K, 3) and t (...) -> (..., 3), by a lax.scan."""
+    """sum_k c[k] T_k(t) for coefficients c (K, n) and t (...) -> (..., n), by a lax.scan."""
     t3 = t[..., None]
     zero = jnp.zeros(t.shape + (c.shape[1],), t.dtype)
 
@@ -78,11 +126,28 @@ def _clenshaw(c, t):
     return t3 * b1 - b2 + c[0]
 
 
+def _segments(R, key):
+    """Table interpolation of `key` at R (...): (near (..., n), far (..., n) already multiplied back
+    by lambda^power, lambda (...)), both evaluated at clipped arguments (finite gradients)."""
+    tab = tables()
+    dt = R.dtype
+    s0, s1 = tab.s_range
+    l0, l1 = tab.lam_range
+    r_in = jnp.clip(R, float(tab.R_near[0]), float(tab.R_near[-1]))
+    t = jnp.clip((2.0 * jnp.log(r_in - 2.0) - (s0 + s1)) / (s1 - s0), -1.0, 1.0)
+    near = _clenshaw(jnp.asarray(tab.coef_near[key], dt), t)
+    lam = 2.0 / jnp.clip(R, 2.0 / l1, 2.0 / l0)
+    tl = jnp.clip((2.0 * lam - (l0 + l1)) / (l1 - l0), -1.0, 1.0)
+    powers = _FAR_POWERS["stresslet"] if key.startswith("stresslet") else np.array(_FAR_POWERS[key])
+    far = _clenshaw(jnp.asarray(tab.coef_far[key], dt), tl) * lam[..., None] ** jnp.asarray(powers, dt)
+    return near, far
+
+
 def pair_functions(R, mechanism):
     """(A, B, C) at separations R (array, radii) for mechanism "dep" or "icep"; jnp arrays like R.
 
-    Defined for every R: held at the R_MIN values below R_MIN (also for R <= 2, overlaps), far-
-    field series beyond R_MAX. Differentiable in R.
+    Defined for every R: held at the R_MIN values below R_MIN (also for R <= 2, overlaps), table
+    up to R_FAR = 50, far-field series beyond. Differentiable in R.
     """
     _check_mechanism(mechanism)
     R = jnp.asarray(R)
@@ -93,23 +158,30 @@ def pair_functions(R, mechanism):
 
 @functools.partial(jax.jit, static_argnames="mechanism")
 def _pair_functions(R, mechanism):
+    tab = tables()
     dt = R.dtype
-    r_in = jnp.clip(R, R_MIN, R_MAX)
-    s = jnp.log(r_in - 2.0)
-    t = (2.0 * s - (_S0 + _S1)) / (_S1 - _S0)
-    t = jnp.clip(t, -1.0, 1.0)
-    inside = _clenshaw(jnp.asarray(_COEF[mechanism].T, dt), t)
-    r_far = jnp.maximum(R, R_MAX)
-    lam = 2.0 / r_far
-    lam_max = 2.0 / R_MAX
+    near, far = _segments(R, mechanism)
+    r_max, r_far = float(tab.R_near[-1]), float(tab.R_far.max())
+    lam_far = 2.0 / r_far
+    lam = 2.0 / jnp.maximum(R, r_far)
     series = far_field_series(lam, mechanism)
-    series_max = far_field_series(jnp.asarray(lam_max, dt), mechanism)
+    series_end = far_field_series(lam_far, mechanism)
+    end = np.asarray(_far_values_at_end(mechanism))
     out = []
     for j in range(3):
-        c6 = (float(_VALUES[mechanism][-1, j]) - series_max[j]) / lam_max**6
-        far = series[j] + c6 * lam**6
-        out.append(jnp.where(R > R_MAX, far, inside[..., j]).astype(dt))
+        c6 = (float(end[j]) - series_end[j]) / lam_far**6
+        beyond = series[j] + c6 * lam**6
+        out.append(jnp.where(R > r_far, beyond, jnp.where(R > r_max, far[..., j], near[..., j])).astype(dt))
     return tuple(out)
+
+
+@functools.cache
+def _far_values_at_end(key):
+    """The far-table interpolant at R_FAR (host numpy), for the continuation beyond it."""
+    tab = tables()
+    powers = _FAR_POWERS["stresslet"] if key.startswith("stresslet") else np.array(_FAR_POWERS[key])
+    lam = float(tab.lam_range[0])
+    return np.polynomial.chebyshev.chebval(-1.0, tab.coef_far[key]) * lam ** powers
 
 
 def relative_velocity(Rvec, e, mechanism):
@@ -122,14 +194,20 @@ def relative_velocity(Rvec, e, mechanism):
     return _relative_velocity(Rvec, jnp.asarray(e, Rvec.dtype), mechanism)
 
 
-@functools.partial(jax.jit, static_argnames="mechanism")
-def _relative_velocity(Rvec, e, mechanism):
+def _unit(Rvec, e):
+    """|R|, R_hat (e where R = 0) and cos(th) = e.R_hat, with finite gradients at R = 0."""
     r2 = jnp.sum(Rvec * Rvec, axis=-1, keepdims=True)
     ok = r2 > 0
     r = jnp.sqrt(jnp.where(ok, r2, 1.0))
     rhat = jnp.where(ok, Rvec / r, e)
     c = jnp.sum(rhat * e, axis=-1, keepdims=True)
-    A, B, C = (f[..., None] for f in _pair_functions(r[..., 0], mechanism))
+    return r[..., 0], rhat, c
+
+
+@functools.partial(jax.jit, static_argnames="mechanism")
+def _relative_velocity(Rvec, e, mechanism):
+    r, rhat, c = _unit(Rvec, e)
+    A, B, C = (f[..., None] for f in _pair_functions(r, mechanism))
     return (A * c**2 + B * (1.0 - c**2)) * rhat + C * c * (c * rhat - e)
 
 
@@ -138,34 +216,133 @@ def two_sphere_velocity(Rvec, e, mechanism):
     return -0.5 * relative_velocity(Rvec, e, mechanism)
 
 
+# ----------------------------------------------------------------------------------------------
+# pair stresslets
+# ----------------------------------------------------------------------------------------------
+#: Leading far-field pair stresslets, R^3 times the six components (twosphere.STRESSLET_COMPONENTS:
+#: zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross), in units of pi. Derived from the local field
+#: e + A/(2 R^3) (A = (I - 3 nn).e, the partner's dipole field) and Faxen's law:
+#:   icep = (9 pi/2) R^-3 [A e + e A - (2/3)(A.e) I]         (isolated 9 pi (EE - E^2 I/3), linearised)
+#:   h    = (15 pi/2) R^-3 [(I - 3nn) - 3c(en + ne) - 3c^2 (I - 5nn)] + 9 pi (c^2 - 1/3) R^-3 I
+#:          ((20 pi/3) E' of the partner's stresslet flow, minus (4 pi/3) p' I, its pressure)
+#:   dep  = -pi (A.e) R^-3 I + (3 pi/10) R^-3 [A e + e A - (2/3)(A.e) I]   (Maxwell moment,
+#:          -pi E^2 I + (3 pi/5)(EE - E^2 I/3), linearised; the DEP motion's part is O(R^-6))
+#: The solver reproduces them with a residual O(R^-5) (tests/test_stresslets.py).
+FAR_STRESSLET_COEFFICIENTS = {
+    "icep": (-12.0, 6.0, -3.0, 6.0, -3.0, -4.5),
+    "h": (36.0, -9.0, -18.0, 4.5, 4.5, -22.5),
+    "dep": (1.2, 2.4, -1.2, -0.6, -1.2, -0.3),
+}
+
+
+def stresslet_tensor(components, rhat, e):
+    """The stresslet tensors (..., 3, 3) from the six components (..., 6) at R_hat (..., 3), e (3,).
+
+    S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (e n + n e) + f6 e e (n = R_hat, c = e.n), with
+    the f_i solved from the components (field along n, field normal to n, cross term).
+    """
+    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross = (components[..., k] for k in range(6))
+    f4 = yy_perp
+    f6 = xx_perp - yy_perp
+    f3 = zz_perp - f4
+    f5 = xz_cross - f6
+    f2 = xx_par - f4
+    f1 = zz_par - f2 - f3 - f4 - 2.0 * f5 - f6
+    c = jnp.sum(rhat * e, axis=-1)
+    nn = rhat[..., :, None] * rhat[..., None, :]
+    en = e[..., :, None] * rhat[..., None, :]
+    eye = jnp.eye(3, dtype=rhat.dtype)
+    ee = jnp.outer(e, e)
+    w = lambda f: f[..., None, None]  # noqa: E731
+    return (w(f1 * c * c + f3) * nn + w(f2 * c * c + f4) * eye + w(f5 * c) * (en + jnp.swapaxes(en, -1, -2))
+            + w(f6) * ee)
+
+
+def pair_stresslet_components(R, mechanism):
+    """The six pair-stresslet components of sphere a (..., 6) at separations R (...), from the
+    tables (held below R_MIN, scaled as R^-3 beyond R_FAR)."""
+    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
+    R = jnp.asarray(R)
+    if not jnp.issubdtype(R.dtype, jnp.floating):
+        R = R.astype(jnp.result_type(float))
+    return _pair_stresslet_components(R, mechanism)
+
+
+@functools.partial(jax.jit, static_argnames="mechanism")
+def _pair_stresslet_components(R, mechanism):
+    tab = tables()
+    key = f"stresslet_{mechanism}"
+    near, far = _segments(R, key)
+    r_far = float(tab.R_far.max())
+    beyond = jnp.asarray(_far_values_at_end(key), R.dtype) * (r_far / jnp.maximum(R, r_far))[..., None] ** 3
+    Rb = R[..., None]
+    return jnp.where(Rb > r_far, beyond, jnp.where(Rb > float(tab.R_near[-1]), far, near))
+
+
+def far_field_stresslet_components(R, mechanism):
+    """Leading-order (R^-3) pair-stresslet components (..., 6) at R (...): FAR_STRESSLET_COEFFICIENTS."""
+    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
+    R = jnp.asarray(R)
+    return jnp.asarray(FAR_STRESSLET_COEFFICIENTS[mechanism], R.dtype) * (math.pi / R**3)[..., None]
+
+
+def pair_stresslets(R_vec, field, mechanism):
+    """Exact pair stresslets of spheres a and b, (..., 2, 3, 3), for R_vec (..., 3) = x_b - x_a.
+
+    mechanism: "icep" (the ICEO slip's own stresslet), "h" (hydrodynamic interactions of the ICEP
+    problem) or "dep" (Maxwell moment + DEP motion); pair parts, i.e. without the isolated sphere's
+    stresslet (twosphere.isolated_stresslet_components); units eps E0^2 a^3, field e (3,) a
+    direction (normalised here). The two spheres' stresslets are equal (inversion through the
+    pair's midpoint swaps them, leaves rank-2 tensors and, the problem being quadratic in e, the
+    physics unchanged) and even in R_vec. Entries with R_vec = 0 are finite (and meaningless).
+    """
+    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
+    R_vec = jnp.asarray(R_vec)
+    if not jnp.issubdtype(R_vec.dtype, jnp.floating):
+        R_vec = R_vec.astype(jnp.result_type(float))
+    e = jnp.asarray(field, R_vec.dtype)
+    e = e / jnp.linalg.norm(e)
+    return _pair_stresslets(R_vec, e, mechanism)
+
+
+@functools.partial(jax.jit, static_argnames="mechanism")
+def _pair_stresslets(R_vec, e, mechanism):
+    r, rhat, _ = _unit(R_vec, e)
+    S = stresslet_tensor(_pair_stresslet_components(r, mechanism), rhat, e)
+    return jnp.stack([S, S], axis=-3)
+
+
+# ----------------------------------------------------------------------------------------------
+# the mobility's near-field correction
+# ----------------------------------------------------------------------------------------------
+@functools.cache
 def _near_series(max_degree=48, rel_tol=1e-10):
     """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the summed A, B, C of each
     combination of mechanisms, re-fitted from the full table series (exact to its 1e-10 accuracy)
     and truncated where the coefficients fall below rel_tol: far fewer terms than the table's 64,
-    for the hot loop of the dynamics."""
-    s0, s1 = float(np.log(R_MIN - 2.0)), float(np.log(CUTOFF - 2.0))
+    for the hot loop of the dynamics. Built on first use (host numpy, no JAX)."""
+    tab = tables()
+    r_min = float(tab.R_near[0])
+    s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
     nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
-    R = 2.0 + np.exp(0.5 * (nodes + 1.0) * (s1 - s0) + s0)
-    values = {m: np.stack([np.asarray(f) for f in _pair_functions(jnp.asarray(R), m)], axis=1) for m in MECHANISMS}
+    s = 0.5 * (nodes + 1.0) * (s1 - s0) + s0
+    t = (2.0 * s - sum(tab.s_range)) / (tab.s_range[1] - tab.s_range[0])  # CUTOFF < R_MAX: near table
+    values = {m: np.polynomial.chebyshev.chebval(t, tab.coef_near[m]).T for m in MECHANISMS}
     series = {}
     for dep, icep in ((True, False), (False, True), (True, True)):
         v = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
         c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(3)], axis=1)
         big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
         series[(dep, icep)] = c[: int(np.nonzero(big)[0].max()) + 1]
-    return (s0, s1), series
-
-
-with jax.ensure_compile_time_eval():  # also when first imported inside a trace
-    _NEAR_RANGE, _NEAR_SERIES = _near_series()
+    return (r_min, s0, s1), series
 
 
 def _near_functions(r, dep, icep):
     """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
     that XLA fuses into one elementwise kernel."""
-    s0, s1 = _NEAR_RANGE
-    c = _NEAR_SERIES[(dep, icep)]
-    t = (2.0 * jnp.log(jnp.maximum(r, R_MIN) - 2.0) - (s0 + s1)) / (s1 - s0)
+    (r_min, s0, s1), all_series = _near_series()
+    c = all_series[(dep, icep)]
+    t = (2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0)
     t = jnp.clip(t, -1.0, 1.0)
     out = []
     for j in range(3):
@@ -174,6 +351,39 @@ def _near_functions(r, dep, icep):
             b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
         out.append(t * b1 - b2 + float(c[0, j]))
     return out
+
+
+@functools.cache
+def _near_stresslet_series(mechanism, max_degree=64, rel_tol=1e-10):
+    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of one mechanism's six pair-stresslet
+    components, re-fitted from the table series and truncated where the coefficients fall below
+    rel_tol of the largest: for the observables' pair loop. Built on first use (host numpy)."""
+    tab = tables()
+    r_min = float(tab.R_near[0])
+    s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
+    nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
+    s = 0.5 * (nodes + 1.0) * (s1 - s0) + s0
+    t = (2.0 * s - sum(tab.s_range)) / (tab.s_range[1] - tab.s_range[0])  # CUTOFF < R_MAX: near table
+    v = np.polynomial.chebyshev.chebval(t, tab.coef_near[f"stresslet_{mechanism}"]).T
+    c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(6)], axis=1)
+    big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
+    return (r_min, s0, s1), c[: int(np.nonzero(big)[0].max()) + 1]
+
+
+def near_stresslet_components(r, mechanism):
+    """Pair-stresslet components (..., 6) for R_MIN <= r < CUTOFF (held at R_MIN below; r must be
+    below CUTOFF), an unrolled Clenshaw sum that XLA fuses into elementwise kernels."""
+    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
+    (r_min, s0, s1), c = _near_stresslet_series(mechanism)
+    t = (2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0)
+    t = jnp.clip(t, -1.0, 1.0)
+    out = []
+    for j in range(6):
+        b1 = b2 = jnp.zeros_like(t)
+        for ck in c[:0:-1, j]:
+            b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
+        out.append(t * b1 - b2 + float(c[0, j]))
+    return jnp.stack(out, axis=-1)
 
 
 def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool):

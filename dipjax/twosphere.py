@@ -57,7 +57,7 @@ import time
 import numpy as np
 import scipy.linalg
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "2.0"
 MECHANISMS = ("dep", "icep")
 L_SCALE = 14.0
 L_MIN = 12
@@ -69,35 +69,54 @@ META_FILE = "twosphere_tables.json"
 # ----------------------------------------------------------------------------------------------
 # Angular functions and Lamb's exterior families
 # ----------------------------------------------------------------------------------------------
-def _legendre(L, x):
-    """P_n(x) and P_n'(x), n = 0..L; x (N,) -> two arrays (L+1, N)."""
-    P = np.zeros((L + 1, x.size))
-    dP = np.zeros_like(P)
-    P[0] = 1.0
+def _legendre(L, x, derivatives=1):
+    """P_n(x) and its first `derivatives` x-derivatives, n = 0..L; x (N,) -> arrays (L+1, N).
+
+    Derivatives by the recurrence d^k P_n = d^k P_{n-2} + (2n-1) d^(k-1) P_{n-1} (no division by
+    sin(theta)).
+    """
+    P = np.zeros((derivatives + 1, L + 1, x.size))
+    P[0, 0] = 1.0
     if L >= 1:
-        P[1] = x
-        dP[1] = 1.0
+        P[0, 1] = x
+        if derivatives >= 1:
+            P[1, 1] = 1.0
     for n in range(2, L + 1):
-        P[n] = ((2 * n - 1) * x * P[n - 1] - (n - 1) * P[n - 2]) / n
-        dP[n] = dP[n - 2] + (2 * n - 1) * P[n - 1]
-    return P, dP
+        P[0, n] = ((2 * n - 1) * x * P[0, n - 1] - (n - 1) * P[0, n - 2]) / n
+        for k in range(1, derivatives + 1):
+            P[k, n] = P[k, n - 2] + (2 * n - 1) * P[k - 1, n - 1]
+    return tuple(P)
+
+
+def _degrees(m, L):
+    """The L harmonic degrees of azimuthal order m: 1..L (m = 0, 1), 2..L+1 (m = 2); (L, 1)."""
+    n0 = max(1, m)
+    return np.arange(n0, n0 + L)[:, None]
 
 
 def _angular(m, L, x, s):
-    """Stripped angular functions of degree 1..L at cos(theta) = x, sin(theta) = s.
+    """Stripped angular functions of the degrees `_degrees(m, L)` at cos(theta) = x, sin(theta) = s.
 
-    Returns Y, Yt = dY/dtheta, Yp = (1/sin) dY/dphi, Q: each (L, N). For m = 1, Y = P_n^1 cos(phi)
-    / sqrt(n(n+1)) with cos(phi) stripped from Y, Yt and sin(phi) from Yp; Q is the theta
-    component of grad_s(Y sin-type) x r_hat (cos(phi) stripped). m = 0: Yp = Q = 0.
+    Returns Y, Yt = dY/dtheta, Yp = (1/sin) dY/dphi, Q: each (L, N). For m >= 1, Y = P_n^m cos(m phi)
+    / sqrt((n-m+1)...(n+m)) (P_n^m = sin^m d^m P_n / dx^m, no Condon-Shortley phase) with cos(m phi)
+    stripped from Y, Yt and sin(m phi) from Yp; Q = m Y / sin is the theta component of
+    curl(x Y_sin-type) (cos(m phi) stripped). m = 0: Yp = Q = 0.
     """
-    P, dP = _legendre(L, x)
-    n = np.arange(1, L + 1)[:, None]
-    P, dP = P[1:], dP[1:]
+    n = _degrees(m, L)
     if m == 0:
+        P, dP = (p[1:] for p in _legendre(L, x, 1))
         z = np.zeros_like(P)
         return P, -s * dP, z, z
-    nrm = 1.0 / np.sqrt(n * (n + 1.0))
-    return s * dP * nrm, (n * (n + 1.0) * P - x * dP) * nrm, -dP * nrm, dP * nrm
+    if m == 1:
+        P, dP = (p[1:] for p in _legendre(L, x, 1))
+        nrm = 1.0 / np.sqrt(n * (n + 1.0))
+        return s * dP * nrm, (n * (n + 1.0) * P - x * dP) * nrm, -dP * nrm, dP * nrm
+    if m == 2:
+        d2P, d3P = (p[2:] for p in _legendre(L + 1, x, 3)[2:])
+        nrm = 1.0 / np.sqrt((n - 1.0) * n * (n + 1.0) * (n + 2.0))
+        # Y = s^2 d2P;  dY/dtheta = -s d/dx[(1 - x^2) d2P] = s (2 x d2P - s^2 d3P)
+        return s * s * d2P * nrm, s * (2 * x * d2P - s * s * d3P) * nrm, -2 * s * d2P * nrm, 2 * s * d2P * nrm
+    raise ValueError(f"azimuthal order m={m!r}: 0, 1 or 2")
 
 
 def _families(m, L, r, x, s):
@@ -110,7 +129,7 @@ def _families(m, L, r, x, s):
       chi: u = curl(x r^-(n+1) Y_sin) (m = 1 only).
     """
     Y, Yt, Yp, Q = _angular(m, L, x, s)
-    n = np.arange(1, L + 1)[:, None]
+    n = _degrees(m, L)
     logr = np.log(r)[None, :]
     rn = np.exp(-n * logr)  # r^-n
     rn1 = rn / r
@@ -156,7 +175,7 @@ class _System:
         self.s = np.sqrt(1.0 - self.x**2)
         nc = len(self.centres)
         Y, Yt, Yp, Q = _angular(m, L, self.x, self.s)
-        l = np.arange(1, L + 1)[:, None]
+        l = _degrees(m, L)
         self.test_r = Y * self.w
         self.test_g = np.stack([Yt, Yp]) * self.w / (l * (l + 1.0))
         self.test_t = np.stack([Q, -Yt]) * self.w
@@ -177,15 +196,18 @@ class _System:
     def project(self, u):
         """Galerkin projection of target-frame fields u (3, K, N) -> (n_test, K)."""
         rows = [self.test_r @ u[0].T, self.test_g[0] @ u[1].T + self.test_g[1] @ u[2].T]
-        if self.m == 1:
+        if self.m >= 1:
             rows.append(self.test_t[0] @ u[1].T + self.test_t[1] @ u[2].T)
         return np.concatenate(rows, axis=0)
 
     def rigid(self):
-        """Stripped rigid motions on a unit sphere: list of (3, N): U along z (m=0) or x, Omega_y."""
+        """Stripped rigid motions on a unit sphere, each (3, N): U along z (m = 0); U along x and
+        Omega_y (m = 1); none (m = 2)."""
         x, s = self.x, self.s
         if self.m == 0:
             return [np.stack([x, -s, 0 * x])]
+        if self.m == 2:
+            return []
         return [np.stack([s, x, -np.ones_like(x)]), np.stack([0 * x, np.ones_like(x), -x])]
 
     # ---- electric ---------------------------------------------------------------------------
@@ -254,24 +276,34 @@ class _System:
         hydrodynamic force (z for m = 0, x for m = 1) and torque (y, m = 1) on each sphere.
         Returns (n_rhs, n_spheres * n_rigid): per sphere U (and Omega_y for m = 1).
         """
+        sol, nr = self.solve_coefficients(slips, forces, torques)
+        return sol[:, sol.shape[1] - nr * len(self.centres):]
+
+    def solve_coefficients(self, slips, forces=None, torques=None):
+        """Like `mobility`, but returns (solutions (n_rhs, n_columns), n_rigid): every column of
+        `stokes_matrix` (Lamb coefficients of each sphere, prescribed force/torque ones included,
+        then the rigid velocities). m = 2 has no rigid motion, force or torque: forces = None."""
         Mfull, nfam, nr = self.stokes_matrix()
-        fcol, tcol = self._index(nfam)
+        fcol, tcol = self._index(nfam) if self.m < 2 else ([], [])
         known = fcol + tcol
         unknown = np.setdiff1d(np.arange(Mfull.shape[1]), known)
         lu = scipy.linalg.lu_factor(Mfull[:, unknown])
-        forces = np.atleast_2d(forces)
+        nrhs = len(slips)
+        forces = np.zeros((nrhs, len(self.centres))) if forces is None else np.atleast_2d(forces)
         torques = np.zeros_like(forces) if torques is None else np.atleast_2d(torques)
-        res = []
+        res = np.zeros((nrhs, Mfull.shape[1]))
         for i, sl in enumerate(slips):
             rhs = np.concatenate([self.project(u[:, None, :])[:, 0] for u in sl])
-            cf = forces[i] / (4.0 * math.pi * self.y1())
-            rhs = rhs - Mfull[:, fcol] @ cf
+            if fcol:
+                cf = forces[i] / (4.0 * math.pi * self.y1())
+                rhs = rhs - Mfull[:, fcol] @ cf
+                res[i, fcol] = cf
             if tcol:
                 ct = torques[i] / (8.0 * math.pi * self.y1())
                 rhs = rhs - Mfull[:, tcol] @ ct
-            sol = scipy.linalg.lu_solve(lu, rhs)
-            res.append(sol[-nr * len(self.centres):])
-        return np.array(res)
+                res[i, tcol] = ct
+            res[i, unknown] = scipy.linalg.lu_solve(lu, rhs)
+        return res, nr
 
     def resistance(self, velocities):
         """Hydrodynamic force (and torque, m = 1) on each sphere for prescribed rigid motions.
@@ -303,41 +335,214 @@ def _dep_forces(sys0, el0, el1, sphere):
     return fa, fb, fc
 
 
-def solve(R, L=None, nq=None):
-    """A, B, C of DEP and ICEP at separation R (> 2) with truncation order L.
+# ----------------------------------------------------------------------------------------------
+# Stresslets
+# ----------------------------------------------------------------------------------------------
+#: Stresslet mechanisms: the ICEO slip's own part, the hydrodynamic-interaction part of the ICEP
+#: problem, and DEP (Maxwell-stress moment plus the hydrodynamic stresslet of the DEP motion).
+STRESSLET_MECHANISMS = ("icep", "h", "dep")
+#: The six stresslet components of sphere a that fix its stresslet for every field direction, with
+#: R along z: field along R (S_zz, S_xx = S_yy), field along x (S_zz, S_xx, S_yy), and the cross
+#: term: S_xz per unit cos(th) sin(th) for the field (sin th, 0, cos th).
+STRESSLET_COMPONENTS = ("zz_par", "xx_par", "zz_perp", "xx_perp", "yy_perp", "xz_cross")
 
-    Returns {"dep": (A, B, C), "icep": (A, B, C), "L": L, "nq": nq}.
+
+def isolated_stresslet_components(mechanism):
+    """The six components (STRESSLET_COMPONENTS) of an isolated sphere's stresslet (6,).
+
+    icep: 9 pi (ee - I/3); h: 0; dep: the Maxwell-stress moment of an isolated insulating sphere,
+    -(1/2) int |grad_s phi|^2 n n dA with |grad_s phi| = (3/2) sin(theta): -pi I + (3 pi/5)(ee - I/3).
     """
-    R = _check_R(R)
-    L = truncation(R) if L is None else int(L)
-    nq = 2 * L + 48 if nq is None else int(nq)
-    centres = (0.0, R)
-    sys0, sys1 = _System(0, centres, L, nq), _System(1, centres, L, nq)
+    if mechanism == "icep":
+        iso, tr = 9.0 * math.pi, 0.0
+    elif mechanism == "h":
+        iso, tr = 0.0, 0.0
+    elif mechanism == "dep":
+        iso, tr = 0.6 * math.pi, -math.pi
+    else:
+        raise ValueError(f"mechanism={mechanism!r}: expected one of {STRESSLET_MECHANISMS}")
+    # ee - I/3 for e = z: (zz, xx) = (2/3, -1/3); for e = x: (zz, xx, yy) = (-1/3, 2/3, -1/3); xz: 1
+    return np.array([2 / 3 * iso + tr, -iso / 3 + tr, -iso / 3 + tr, 2 / 3 * iso + tr, -iso / 3 + tr, iso])
+
+
+def _degree2_moment(sys, coef, sphere):
+    """Symmetric force moment of one sphere's own decaying Lamb series, from its degree-2 pressure
+    coefficient c (pressure c r^-3 Y_2): the stresslet S = -(4 pi/3) P for pressure r.P.r / r^5,
+    i.e. m = 0: (S_zz, S_xx) = (-4 pi c/3, 2 pi c/3); m = 1: S_xz = -2 pi c / sqrt(6);
+    m = 2: S_xx - S_yy = -8 pi c / sqrt(24). Only p_2 carries a force dipole: the other families and
+    degrees decay faster than r^-2 or are antisymmetric (rotlet)."""
+    nfam = 2 if sys.m == 0 else 3
+    c = coef[sphere * nfam * sys.L + sys.L + 2 - max(1, sys.m)]
+    if sys.m == 0:
+        return np.array([-4 * math.pi / 3 * c, 2 * math.pi / 3 * c])
+    if sys.m == 1:
+        return np.array([-2 * math.pi / math.sqrt(6) * c])
+    return np.array([-8 * math.pi / math.sqrt(24) * c])
+
+
+def _partner_pressure(sys, coef, sphere):
+    """Pressure at this sphere's centre of the other sphere's decaying series (m = 0; m >= 1 vanish
+    on the axis): sum_n c_n R^-(n+1) P_n(+-1)."""
+    if sys.m != 0 or len(sys.centres) == 1:
+        return 0.0
+    other = 1 - sphere
+    L = sys.L
+    c = coef[other * 2 * L + L:other * 2 * L + 2 * L]
+    n = np.arange(1, L + 1)
+    R = abs(sys.centres[1] - sys.centres[0])
+    sign = np.where(n % 2 == 1, -1.0, 1.0) if sphere == 0 else np.ones(L)  # P_n(-1) seen from a
+    return float(np.sum(c * sign * R ** -(n + 1.0)))
+
+
+def _hydrodynamic_moment(sys, coef, sphere):
+    """Batchelor's symmetric moment of one sphere, int [x sigma.n - (u n + n u)] dA, in components
+    (m = 0: zz, xx; m = 1: xz; m = 2: xx - yy). Split of the flow near the sphere into its own
+    decaying series and the regular rest: the own part's moment is surface-independent and equals
+    the degree-2 reading (`_degree2_moment`); the regular part's moment over the ball is
+    int_ball -p dV I = -(4 pi/3) p_reg(centre) I (p harmonic: mean value), p_reg the partner's."""
+    S = _degree2_moment(sys, coef, sphere)
+    if sys.m == 0:
+        S = S - 4 * math.pi / 3 * _partner_pressure(sys, coef, sphere)
+    return S
+
+
+def _slip_moment(sys, slip):
+    """The slip's own stresslet -(5/2) int (u_s n + n u_s) dA of a unit sphere (reciprocal theorem
+    with a rigid sphere in a straining flow; exact for a sphere in any ambient flow), components as
+    in `_hydrodynamic_moment`; slip: stripped (3, N)."""
+    x, s, w = sys.x, sys.s, sys.w
+    ut, up = slip[1], slip[2]
+    if sys.m == 0:
+        return np.array([10 * math.pi * np.sum(w * ut * s * x), -5 * math.pi * np.sum(w * ut * s * x)])
+    if sys.m == 1:
+        return np.array([-2.5 * math.pi * np.sum(w * (ut * (x * x - s * s) - up * x))])
+    return np.array([-5 * math.pi * np.sum(w * s * (ut * x - up))])
+
+
+def _maxwell_moment(sys, g):
+    """Moment int x f dA of the Maxwell traction f = -(1/2) g n, g = |grad_s phi|^2 (E.n = 0 on the
+    surface), with g stripped of cos(m phi): m = 0: (zz, xx); m = 1: xz; m = 2: xx - yy."""
+    x, s, w = sys.x, sys.s, sys.w
+    if sys.m == 0:
+        return np.array([-math.pi * np.sum(w * g * x * x), -0.5 * math.pi * np.sum(w * g * s * s)])
+    if sys.m == 1:
+        return np.array([-0.5 * math.pi * np.sum(w * g * s * x)])
+    return np.array([-0.5 * math.pi * np.sum(w * g * s * s)])
+
+
+def _components(par, perp0, perp2, cross):
+    """(zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross) from the m = 0 parts (zz, xx) of the
+    field-along-R and field-along-x problems, the m = 2 part (xx - yy) and the m = 1 part (xz)."""
+    return np.array([par[0], par[1], perp0[0], perp0[1] + 0.5 * perp2[0], perp0[1] - 0.5 * perp2[0], cross[0]])
+
+
+def _solution(centres, L, nq):
+    """Electric and Stokes solutions of the DEP and ICEP problems for spheres at `centres` (one or
+    two, on the z axis): the systems (m = 0, 1, 2), the surface fields, slips, DEP forces and the
+    coefficient vectors (`_System.solve_coefficients`) of every right-hand side."""
+    sys0, sys1, sys2 = (_System(m, centres, L, nq) for m in (0, 1, 2))
+    nc = len(centres)
     el0, _ = sys0.electric()
     el1, _ = sys1.electric()
     # slips (stripped) on each sphere
-    slip_a, slip_b, slip_c = [], [], []
-    for t in range(2):
+    slip_a, slip_b, slip_c, slip_b2 = [], [], [], []
+    for t in range(nc):
         f0, d0, _ = el0[t]
         f1, d1, q1 = el1[t]
         z = np.zeros_like(f0)
         slip_a.append(np.stack([z, -f0 * d0, z]))
         slip_b.append(np.stack([z, -0.5 * f1 * d1, z]))
         slip_c.append(np.stack([z, -(d0 * f1 + f0 * d1), f0 * q1]))
-    dep = [_dep_forces(sys0, el0, el1, t) for t in range(2)]
-    zero2 = [np.zeros((3, nq))] * 2
-    u0 = sys0.mobility([slip_a, slip_b, zero2, zero2],
-                       np.array([[0, 0], [0, 0], [dep[0][0], dep[1][0]], [dep[0][1], dep[1][1]]]))
-    u1 = sys1.mobility([slip_c, zero2], np.array([[0, 0], [dep[0][2], dep[1][2]]]))
+        slip_b2.append(np.stack([z, -0.5 * f1 * d1, 0.5 * f1 * q1]))  # cos(2 phi), sin(2 phi) parts
+    dep = np.array([_dep_forces(sys0, el0, el1, t) for t in range(nc)])  # (nc, 3): A, B, C forces
+    zero = [np.zeros((3, nq))] * nc
+    none = np.zeros(nc)
+    c0, nr0 = sys0.solve_coefficients([slip_a, slip_b, zero, zero], np.array([none, none, dep[:, 0], dep[:, 1]]))
+    c1, nr1 = sys1.solve_coefficients([slip_c, zero], np.array([none, dep[:, 2]]))
+    c2, _ = sys2.solve_coefficients([slip_b2])
+    return {"systems": (sys0, sys1, sys2), "electric": (el0, el1), "coef": (c0, c1, c2),
+            "slips": (slip_a, slip_b, slip_c, slip_b2), "rigid": (c0[:, -nc * nr0:], c1[:, -nc * nr1:])}
+
+
+def _stresslets(sol, sphere):
+    """{mechanism: the six STRESSLET_COMPONENTS of one sphere (pair parts)} from `_solution`."""
+    sys0, sys1, sys2 = sol["systems"]
+    c0, c1, c2 = sol["coef"]
+    el0, el1 = sol["electric"]
+    slip_a, slip_b, slip_c, slip_b2 = sol["slips"]
+    t = sphere
+    total = _components(_hydrodynamic_moment(sys0, c0[0], t), _hydrodynamic_moment(sys0, c0[1], t),
+                        _hydrodynamic_moment(sys2, c2[0], t), _hydrodynamic_moment(sys1, c1[0], t))
+    own = _components(_slip_moment(sys0, slip_a[t]), _slip_moment(sys0, slip_b[t]),
+                      _slip_moment(sys2, slip_b2[t]), _slip_moment(sys1, slip_c[t]))
+    _, d0, _ = el0[t]
+    _, d1, q1 = el1[t]
+    maxwell = _components(_maxwell_moment(sys0, d0 * d0), _maxwell_moment(sys0, 0.5 * (d1 * d1 + q1 * q1)),
+                          _maxwell_moment(sys2, 0.5 * (d1 * d1 - q1 * q1)), _maxwell_moment(sys1, 2 * d0 * d1))
+    # DEP motion: no slip, and the m = 2 part moves nothing (no force): no m = 2 hydrodynamic moment
+    dep_h = _components(_hydrodynamic_moment(sys0, c0[2], t), _hydrodynamic_moment(sys0, c0[3], t),
+                        np.zeros(1), _hydrodynamic_moment(sys1, c1[1], t))
+    return {"icep": own - isolated_stresslet_components("icep"), "h": total - own,
+            "dep": maxwell + dep_h - isolated_stresslet_components("dep")}
+
+
+def solve(R, L=None, nq=None):
+    """Pair functions and stresslets of DEP and ICEP at separation R (> 2) with truncation order L.
+
+    Returns {"dep": (A, B, C), "icep": (A, B, C), "stresslet": {mechanism: (2, 6)}, "L", "nq"}:
+    the stresslets of spheres a (at 0) and b (at R z) as STRESSLET_COMPONENTS, pair parts (the
+    isolated sphere's `isolated_stresslet_components` subtracted), units eps E0^2 a^3.
+
+    Stresslets (Batchelor's particle moment int [x sigma.n - (u n + n u)] dA, which enters the
+    bulk stress; sigma the fluid stress, n out of the sphere):
+      ICEP problem (slip-driven, force- and torque-free): its moment is split exactly into
+        icep = -(5/2) int (u_s n + n u_s) dA, the slip's own stresslet (reciprocal theorem), and
+        h = the rest: the hydrodynamic-interaction part, i.e. the Faxen stresslet
+            (20 pi/3)(1 + Lap/10) E' - (4 pi/3) p' I of the partner's flow u', p' at the centre.
+      DEP problem (rigid, torque-free spheres, Maxwell forces): dep = the hydrodynamic moment of
+        the DEP motion plus the moment int x f_M dA of the Maxwell traction f_M = -(1/2)|grad_s phi|^2 n
+        (the electric stress the particle surface carries; the Maxwell stress of the bulk
+        electrolyte is a fluid-phase term, not part of it).
+    Azimuthal split (field e = (sin th, 0, cos th), R along z): the stresslet is bilinear in e,
+    S(e) = cos^2 S_par + sin^2 S_perp + cos sin S_cross; S_par (m = 0) and S_perp (m = 0 plus
+    m = 2: the cos(2 phi) part of the perpendicular field squared) are diagonal, S_cross (m = 1)
+    has xz only. Six scalar functions of R per mechanism (`STRESSLET_COMPONENTS`): the symmetric
+    tensors bilinear in e invariant under rotations about R and reflections in planes through
+    it are spanned by c^2 nn, c^2 I, nn, I, c (en + ne), ee (n = R_hat, c = e.n).
+    """
+    R = _check_R(R)
+    L = truncation(R) if L is None else int(L)
+    nq = 2 * L + 48 if nq is None else int(nq)
+    sol = _solution((0.0, R), L, nq)
+    u0, u1 = sol["rigid"]
     # u0 rows: (U_a, U_b); u1 rows: (U_a, Om_a, U_b, Om_b)
     icep = (u0[0, 1] - u0[0, 0], u0[1, 1] - u0[1, 0], -(u1[0, 2] - u1[0, 0]))
     dep_v = (u0[2, 1] - u0[2, 0], u0[3, 1] - u0[3, 0], -(u1[1, 2] - u1[1, 0]))
-    return {"dep": tuple(map(float, dep_v)), "icep": tuple(map(float, icep)), "L": L, "nq": nq}
+    per_sphere = [_stresslets(sol, t) for t in range(2)]
+    stress = {m: np.stack([s[m] for s in per_sphere]) for m in STRESSLET_MECHANISMS}
+    return {"dep": tuple(map(float, dep_v)), "icep": tuple(map(float, icep)), "stresslet": stress,
+            "L": L, "nq": nq}
+
+
+def isolated_stresslets(L=8, nq=64):
+    """One sphere in the unit field: its stresslet components read two ways, for tests:
+    {"moment": Batchelor moment from the degree-2 Lamb coefficient (`_hydrodynamic_moment`),
+     "slip": the reciprocal-theorem slip integral, "maxwell": the Maxwell-traction moment}, each
+    the six STRESSLET_COMPONENTS (full values, nothing subtracted)."""
+    sol = _solution((0.0,), L, nq)
+    sys0, sys1, sys2 = sol["systems"]
+    c0, c1, c2 = sol["coef"]
+    s = _stresslets(sol, 0)
+    moment = _components(_hydrodynamic_moment(sys0, c0[0], 0), _hydrodynamic_moment(sys0, c0[1], 0),
+                         _hydrodynamic_moment(sys2, c2[0], 0), _hydrodynamic_moment(sys1, c1[0], 0))
+    return {"moment": moment, "slip": s["icep"] + isolated_stresslet_components("icep"),
+            "maxwell": s["dep"] + isolated_stresslet_components("dep")}
 
 
 def solve_converged(R, L=None, growth=1.25):
     """Solve at L and at growth*L; returns the finer result plus "error": the largest change of
-    each mechanism's (A, B, C) relative to max(|A|, |B|, |C|) of that mechanism."""
+    each mechanism's (A, B, C) relative to max(|A|, |B|, |C|) of that mechanism, and
+    "stresslet_error": the same for each stresslet mechanism's six components of sphere a."""
     R = _check_R(R)
     L = truncation(R) if L is None else int(L)
     coarse = solve(R, L)
@@ -347,6 +552,9 @@ def solve_converged(R, L=None, growth=1.25):
         c, f = np.array(coarse[mech]), np.array(fine[mech])
         err[mech] = float(np.max(np.abs(f - c)) / np.max(np.abs(f)))
     fine["error"] = err
+    fine["stresslet_error"] = {
+        m: float(np.max(np.abs(fine["stresslet"][m][0] - coarse["stresslet"][m][0]))
+                 / np.max(np.abs(fine["stresslet"][m][0]))) for m in STRESSLET_MECHANISMS}
     fine["L_coarse"] = L
     return fine
 
@@ -409,6 +617,13 @@ def isolated_sphere(L=8, nq=64):
 R_MIN_TABLE = 2.001
 R_MAX_TABLE = 8.0
 N_TABLE = 64
+#: Far segment [R_MAX_TABLE, R_FAR_TABLE], Chebyshev-Lobatto in lambda = 2/R: the functions are
+#: analytic in lambda for |lambda| < 1 (contact), so 16 nodes on [0.04, 0.25] interpolate to rounding.
+R_FAR_TABLE = 50.0
+N_FAR_TABLE = 16
+#: Leading powers of lambda of (A, B, C) and of the pair stresslets, divided out in the far table
+#: so that its interpolation is accurate relative to each function, not to its largest value.
+FAR_POWERS = {"icep": (2, 2, 4), "dep": (4, 4, 4), "stresslet": 3}
 
 
 def table_nodes(n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE):
@@ -419,37 +634,75 @@ def table_nodes(n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE):
     return 2.0 + np.exp(s)
 
 
-def generate_tables(path=DATA_DIR, n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE, verbose=True):
-    """Solve at the table nodes, write the .npz table and the JSON metadata; returns the metadata."""
-    R = table_nodes(n, r_min, r_max)
+def far_table_nodes(n=N_FAR_TABLE, r_min=R_MAX_TABLE, r_max=R_FAR_TABLE):
+    """Chebyshev-Lobatto nodes in lambda = 2/R on [2/r_max, 2/r_min], ascending R."""
+    l0, l1 = 2.0 / r_max, 2.0 / r_min
+    k = np.arange(n)
+    lam = 0.5 * (l0 + l1) + 0.5 * (l1 - l0) * np.cos(math.pi * k / (n - 1))
+    return 2.0 / lam
+
+
+def _solve_nodes(R, label, verbose, t0):
+    n = len(R)
     vals = {m: np.zeros((n, 3)) for m in MECHANISMS}
     err = {m: np.zeros(n) for m in MECHANISMS}
+    stress = {m: np.zeros((n, 6)) for m in STRESSLET_MECHANISMS}
+    stress_err = {m: np.zeros(n) for m in STRESSLET_MECHANISMS}
     Ls = np.zeros(n, int)
-    t0 = time.time()
     for i, r in enumerate(R):
         res = solve_converged(r)
         Ls[i] = res["L"]
         for m in MECHANISMS:
             vals[m][i] = res[m]
             err[m][i] = res["error"][m]
+        for m in STRESSLET_MECHANISMS:
+            stress[m][i] = res["stresslet"][m][0]
+            stress_err[m][i] = res["stresslet_error"][m]
         if verbose:
-            print(f"R={r:.6f} L={res['L']} err dep={err['dep'][i]:.1e} icep={err['icep'][i]:.1e} "
+            print(f"{label} R={r:.6f} L={res['L']} err dep={err['dep'][i]:.1e} icep={err['icep'][i]:.1e} "
+                  f"stresslets={max(stress_err[m][i] for m in STRESSLET_MECHANISMS):.1e} "
                   f"({time.time() - t0:.0f} s)", flush=True)
+    out = {"R": R, "L": Ls}
+    for m in MECHANISMS:
+        out[m], out[f"{m}_error"] = vals[m], err[m]
+    for m in STRESSLET_MECHANISMS:
+        out[f"stresslet_{m}"], out[f"stresslet_{m}_error"] = stress[m], stress_err[m]
+    return out
+
+
+def generate_tables(path=DATA_DIR, n=N_TABLE, r_min=R_MIN_TABLE, r_max=R_MAX_TABLE, n_far=N_FAR_TABLE,
+                    r_far=R_FAR_TABLE, verbose=True):
+    """Solve at the near and far table nodes, write the .npz table and the JSON metadata; returns
+    the metadata. Arrays: near segment under their names (R, icep, dep, stresslet_<mech>, errors,
+    L), far segment with the prefix far_."""
+    t0 = time.time()
+    near = _solve_nodes(table_nodes(n, r_min, r_max), "near", verbose, t0)
+    far = _solve_nodes(far_table_nodes(n_far, r_max, r_far), "far", verbose, t0)
+    arrays = dict(near)
+    arrays.update({f"far_{k}": v for k, v in far.items()})
     os.makedirs(path, exist_ok=True)
-    np.savez(os.path.join(path, TABLE_FILE), R=R, dep=vals["dep"], icep=vals["icep"],
-             dep_error=err["dep"], icep_error=err["icep"], L=Ls)
+    np.savez(os.path.join(path, TABLE_FILE), **arrays)
+    R = near["R"]
+    errs = lambda seg, names, sel=slice(None): {m: float(seg[f"{m}_error"][sel].max()) for m in names}  # noqa: E731
+    stress_names = [f"stresslet_{m}" for m in STRESSLET_MECHANISMS]
     meta = {
         "generator": "dipjax.twosphere", "generator_version": GENERATOR_VERSION,
         "method": "twin multipole expansions (Lamb), Galerkin re-expansion by Gauss-Legendre",
-        "nodes": "Chebyshev-Lobatto in s = log(R - 2)", "n_nodes": n, "R_min": r_min, "R_max": r_max,
-        "truncation": f"L = ceil({L_SCALE} / acosh(R/2)) + {L_MIN}, nq = 2L + 48; "
-                      "error estimate = change from L to ceil(1.25 L), relative to max(|A|,|B|,|C|)",
-        "L_range": [int(Ls.min()), int(Ls.max())],
-        "max_error": {m: float(err[m].max()) for m in MECHANISMS},
-        "max_error_R_ge_2.1": {m: float(err[m][R >= 2.1].max()) for m in MECHANISMS},
-        "columns": "A, B, C of V = U_b - U_a",
+        "nodes": "near: Chebyshev-Lobatto in s = log(R - 2); far: Chebyshev-Lobatto in lambda = 2/R",
+        "n_nodes": n, "R_min": r_min, "R_max": r_max, "n_far_nodes": n_far, "R_far": r_far,
+        "truncation": f"L = ceil({L_SCALE} / acosh(R/2)) + {L_MIN}, nq = 2L + 48; error estimate = change "
+                      "from L to ceil(1.25 L), relative to the largest |value| of the mechanism at that R",
+        "L_range": [int(min(near["L"].min(), far["L"].min())), int(max(near["L"].max(), far["L"].max()))],
+        "max_error": errs(near, MECHANISMS), "max_error_R_ge_2.1": errs(near, MECHANISMS, R >= 2.1),
+        "max_error_far": errs(far, MECHANISMS),
+        "max_stresslet_error": errs(near, stress_names), "max_stresslet_error_R_ge_2.1": errs(near, stress_names, R >= 2.1),
+        "max_stresslet_error_far": errs(far, stress_names),
+        "columns": "A, B, C of V = U_b - U_a; stresslet_<icep|h|dep>: pair parts of sphere a, "
+                   "components " + ", ".join(STRESSLET_COMPONENTS) + " (twosphere.solve)",
         "below_R_min": "values at R_min held (dipjax.nearfield)",
-        "above_R_max": "far-field series to lambda^5 plus c lambda^6 matched at R_max (dipjax.nearfield)",
+        "above_R_far": "velocities: far-field series to lambda^5 plus c lambda^6 matched at R_far; "
+                       "stresslets: leading R^-3 term scaled to match at R_far (dipjax.nearfield)",
+        "seconds": round(time.time() - t0, 1),
     }
     with open(os.path.join(path, META_FILE), "w") as fh:
         json.dump(meta, fh, indent=1)

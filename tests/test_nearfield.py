@@ -63,7 +63,7 @@ def test_signs_and_pair_symmetry():
 
 
 def _mid_nodes():
-    R = nf._R_NODES
+    R = nf.tables().R_near
     s = np.log(R - 2.0)
     mid = 2.0 + np.exp(0.5 * (s[1:] + s[:-1]))
     return mid
@@ -93,19 +93,33 @@ def test_interpolation_near_contact_between_nodes():
 
 
 def test_exact_at_nodes_and_documented_extrapolation():
+    tab = nf.tables()
     for mech in nf.MECHANISMS:
-        vals = np.stack([np.asarray(f) for f in nf.pair_functions(jnp.asarray(nf._R_NODES), mech)], 1)
-        np.testing.assert_allclose(vals, nf._VALUES[mech], rtol=1e-10, atol=1e-14)
+        vals = np.stack([np.asarray(f) for f in nf.pair_functions(jnp.asarray(tab.R_near), mech)], 1)
+        np.testing.assert_allclose(vals, tab.values[mech], rtol=1e-10, atol=1e-14)
         end = vals[0]
         below = np.stack([np.asarray(f) for f in nf.pair_functions(jnp.array([0.0, 1.0, 2.0, 2.0005]), mech)], 1)
         np.testing.assert_allclose(below, np.tile(end, (4, 1)), rtol=0, atol=0)
-        # continuous at R_MAX, and beyond it the far-field series plus a lambda^6 term
-        lo = np.array([float(f) for f in nf.pair_functions(jnp.array(nf.R_MAX - 1e-9), mech)])
-        hi = np.array([float(f) for f in nf.pair_functions(jnp.array(nf.R_MAX + 1e-9), mech)])
-        np.testing.assert_allclose(lo, hi, atol=1e-9)
-        far = np.array([float(f) for f in nf.pair_functions(jnp.array(40.0), mech)])
-        series = np.array([float(f) for f in nf.far_field_series(2 / 40.0, mech)])
-        assert np.max(np.abs(far - series)) < (2 / 40.0)**6
+        # continuous at R_MAX (near and far segments) and at R_FAR (far segment and series)
+        for r in (nf.R_MAX, nf.R_FAR):
+            lo = np.array([float(f) for f in nf.pair_functions(jnp.array(r - 1e-9), mech)])
+            hi = np.array([float(f) for f in nf.pair_functions(jnp.array(r + 1e-9), mech)])
+            np.testing.assert_allclose(lo, hi, rtol=1e-8)
+        # beyond R_FAR: the far-field series to lambda^5 plus a matched lambda^6 term
+        far = np.array([float(f) for f in nf.pair_functions(jnp.array(80.0), mech)])
+        series = np.array([float(f) for f in nf.far_field_series(2 / 80.0, mech)])
+        assert np.max(np.abs(far - series)) < (2 / 80.0)**6
+
+
+def test_import_loads_nothing():
+    """Tables are read and series built on first use, not at import (issue 14 item 6)."""
+    import subprocess
+    import sys
+    code = ("import dipjax.nearfield as nf, sys; "
+            "assert nf.tables.cache_info().currsize == 0; "
+            "assert nf._near_series.cache_info().currsize == 0; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])

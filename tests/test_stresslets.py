@@ -1,0 +1,358 @@
+"""Exact two-sphere stresslets (dipjax.twosphere, dipjax.nearfield.pair_stresslets) against
+independent results.
+
+Independent references, derived here by hand (not by the solver):
+  - isolated sphere: ICEO stresslet 9 pi (ee - I/3) (squirmer B2 = 9/4: (4 pi/3) B2 (3ee - I));
+    Maxwell moment -(1/2) int |grad_s phi|^2 nn dA with |grad_s phi| = (3/2) sin(theta).
+  - far field, O(R^-3): sphere a sits in the local field E = e + A/(2 R^3), A = (I - 3nn).e (the
+    partner's insulating-sphere dipole), and in the partner's stresslet flow
+    u' = -(3/8 pi) x (x.S.x)/r^5, p' = -(3/4 pi) x.S.x/r^5, S = 9 pi (ee - I/3). Then
+      S^ICEP = 9 pi (EE - E^2 I/3) linearised = (9 pi/2) R^-3 [Ae + eA - (2/3)(A.e) I],
+      S^H    = (20 pi/3) E'(x_a) - (4 pi/3) p'(x_a) I        (Faxen + the pressure moment),
+      S^DEP  = [-pi E^2 I + (3 pi/5)(EE - E^2 I/3)] linearised  (Maxwell moment),
+    with a residual O(R^-5) (the next couplings: field gradient squared, Faxen's Laplacian term).
+  - near field (m = 0 parts): S^H = (20 pi/3)(E' + Lap E'/10) - (4 pi/3) p' I from the partner's
+    Lamb series differentiated on the axis, versus the solver's own degree-2 coefficient.
+"""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dipjax import nearfield as nf
+from dipjax import twosphere as ts
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def _field(th):
+    return np.array([math.sin(th), 0.0, math.cos(th)])
+
+
+def _tensor_from_components(comp, th):
+    """Sphere a's stresslet for R along z and field (sin th, 0, cos th) from the six components:
+    S(e) = cos^2 S_par + sin^2 S_perp + cos sin S_cross (bilinear in e), numpy."""
+    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz = comp
+    c, s = math.cos(th), math.sin(th)
+    S = c * c * np.diag([xx_par, xx_par, zz_par]) + s * s * np.diag([xx_perp, yy_perp, zz_perp])
+    S[0, 2] = S[2, 0] = c * s * xz
+    return S
+
+
+def _reference_far_field(R, th):
+    """The hand-derived O(R^-3) pair stresslets (module docstring) for R along z, field at th."""
+    e, n = _field(th), Z
+    c = e @ n
+    eye = np.eye(3)
+    A = e - 3 * c * n
+    sym = np.outer(A, e) + np.outer(e, A)
+    icep = 4.5 * math.pi / R**3 * (sym - 2 / 3 * (A @ e) * eye)
+    h = 7.5 * math.pi / R**3 * ((eye - 3 * np.outer(n, n)) - 3 * c * (np.outer(e, n) + np.outer(n, e))
+                                - 3 * c * c * (eye - 5 * np.outer(n, n))) + 9 * math.pi * (c * c - 1 / 3) / R**3 * eye
+    dep = -math.pi * (A @ e) / R**3 * eye + 0.3 * math.pi / R**3 * (sym - 2 / 3 * (A @ e) * eye)
+    return {"icep": icep, "h": h, "dep": dep}
+
+
+def _paper(R, th):
+    """The paper's eqs. (11) and (12) as printed (prefactors 9/16 and 45/32), R along z."""
+    e, n = _field(th), Z
+    c = e @ n
+    eye = np.eye(3)
+    A = (eye - 3 * np.outer(n, n)) @ e
+    icep = 9 / 16 / R**3 * (np.outer(A, e) + np.outer(e, A))
+    h = 45 / 32 / R**3 * ((eye - 3 * np.outer(n, n)) - 3 * c * (np.outer(e, n) + np.outer(n, e))
+                          - 3 * c * c * (eye - 5 * np.outer(n, n)))
+    return icep, h
+
+
+ANGLES = (0.0, 0.5, 1.1, math.pi / 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# solver
+# ---------------------------------------------------------------------------------------------
+def test_isolated_sphere_two_readings_and_analytic_limit():
+    iso = ts.isolated_stresslets()
+    expect = np.array([6, -3, -3, 6, -3, 9]) * math.pi  # 9 pi (ee - I/3) for e = z, e = x, and xz
+    # degree-2 Lamb coefficient and the slip integral: two formulas, one answer, to rounding
+    np.testing.assert_allclose(iso["moment"], expect, rtol=1e-13)
+    np.testing.assert_allclose(iso["slip"], expect, rtol=1e-13)
+    # Maxwell moment: -pi I + (3 pi/5)(ee - I/3), from int sin^2 nn over the sphere by hand
+    np.testing.assert_allclose(iso["maxwell"], np.array([-0.6, -1.2, -1.2, -0.6, -1.2, 0.6]) * math.pi, rtol=1e-13)
+    np.testing.assert_allclose(ts.isolated_stresslet_components("icep"), expect, rtol=1e-15)
+
+
+def test_pair_parts_vanish_far_apart():
+    res = ts.solve(200.0)
+    for m in ts.STRESSLET_MECHANISMS:
+        # pair parts decay as R^-3: |S| R^3 stays O(100) (the far-field coefficients, pi * 36 at most)
+        assert np.max(np.abs(res["stresslet"][m])) * 200.0**3 < 150.0
+
+
+@pytest.fixture(scope="module")
+def far_solves():
+    return {R: ts.solve(R) for R in (10.0, 20.0, 40.0)}
+
+
+@pytest.mark.parametrize("mech", ts.STRESSLET_MECHANISMS)
+def test_far_field_leading_terms_and_residual_order(far_solves, mech):
+    res = {}
+    for R, sol in far_solves.items():
+        res[R] = max(np.max(np.abs(_tensor_from_components(sol["stresslet"][mech][0], th)
+                                   - _reference_far_field(R, th)[mech])) for th in ANGLES)
+        lead = max(np.max(np.abs(_reference_far_field(R, th)[mech])) for th in ANGLES)
+        # the residual is small relative to the leading term: O(R^-2) relative, < 0.2 at R = 10
+        assert res[R] < 0.2 * lead, (R, mech, res[R], lead)
+    # observed order of the residual between R = 20 and 40: at least 4 (expected 5)
+    order = math.log(res[20.0] / res[40.0]) / math.log(2.0)
+    assert order > 4.0, (mech, order)
+
+
+def test_far_field_coefficients_in_nearfield_match_the_derivation():
+    for mech in ts.STRESSLET_MECHANISMS:
+        comp = np.asarray(nf.far_field_stresslet_components(jnp.asarray(7.0), mech))
+        for th in ANGLES:
+            np.testing.assert_allclose(_tensor_from_components(comp, th), _reference_far_field(7.0, th)[mech],
+                                       atol=1e-14)
+
+
+def test_paper_eqs_11_12_differ_from_the_exact_leading_terms(far_solves):
+    """The finding: eq. 11 is 1/(8 pi) of the exact slip stresslet plus a spurious trace; eq. 12 is
+    3/(16 pi) of the deviatoric Faxen stresslet and lacks the pressure moment, so the leading-order
+    particle pressure has the opposite sign of the paper's (tests at R = 40, residual ~ 1e-3)."""
+    R = 40.0
+    sol = far_solves[R]
+    for th in ANGLES:
+        e = _field(th)
+        c2 = e[2] ** 2
+        icep = _tensor_from_components(sol["stresslet"]["icep"][0], th)
+        h = _tensor_from_components(sol["stresslet"]["h"][0], th)
+        p_icep, p_h = _paper(R, th)
+        dev = lambda S: S - np.trace(S) / 3 * np.eye(3)  # noqa: E731
+        scale = 36 * math.pi / R**3
+        # slip stresslet: traceless exactly (tangential slip), to the rounding of the pair part
+        # (the isolated 9 pi ~ 30 subtracted: ~1e-14); deviatoric part = 8 pi x eq. 11's
+        assert abs(np.trace(icep)) < 1e-13
+        np.testing.assert_allclose(dev(icep), 8 * math.pi * dev(p_icep), atol=5e-3 * scale)
+        assert abs(np.trace(p_icep) - 9 / 8 * (1 - 3 * c2) / R**3) < 1e-15
+        # hydrodynamic part: deviatoric = (16 pi/3) x eq. 12; trace 9 pi (3c^2 - 1) / R^3, eq. 12 has 0
+        np.testing.assert_allclose(dev(h), 16 * math.pi / 3 * dev(p_h), atol=5e-3 * scale)
+        np.testing.assert_allclose(np.trace(h), 9 * math.pi * (3 * c2 - 1) / R**3, atol=5e-3 * scale)
+        assert abs(np.trace(p_h)) < 1e-15
+        # total trace: exact = -8 pi x the paper's (opposite sign), where it is not zero
+        if abs(3 * c2 - 1) > 0.1:
+            ratio = np.trace(icep + h) / np.trace(p_icep + p_h)
+            assert abs(ratio + 8 * math.pi) < 0.05 * 8 * math.pi, (th, ratio)
+
+
+@pytest.mark.parametrize("R", [2.01, 2.05, 3.0])
+def test_truncation_convergence(R):
+    L = ts.truncation(R)
+    coarse, fine = ts.solve(R, L), ts.solve(R, int(math.ceil(1.5 * L)))
+    for m in ts.STRESSLET_MECHANISMS:
+        a, b = coarse["stresslet"][m], fine["stresslet"][m]
+        # the brief's target: 1e-8 relative to the mechanism's largest component at this R
+        assert np.max(np.abs(a - b)) < 1e-8 * np.max(np.abs(b)), (R, m, np.max(np.abs(a - b)))
+
+
+@pytest.mark.parametrize("R", [2.05, 3.0])
+def test_both_spheres_have_the_same_stresslet(R):
+    """Inversion through the midpoint swaps the spheres, keeps rank-2 tensors and (the problem
+    being quadratic in e) the physics: S_b = S_a. The solver does not impose it: each sphere has
+    its own unknowns, the mirror symmetry only appears in the solution."""
+    res = ts.solve(R)
+    for m in ts.STRESSLET_MECHANISMS:
+        S = res["stresslet"][m]
+        np.testing.assert_allclose(S[1], S[0], atol=1e-11 * np.max(np.abs(S)))
+
+
+def _axis_fields(sys0, coef, R):
+    """Sphere b's decaying series (centre z = R) on the axis at sphere a's centre: E'_zz = du_z/dz,
+    p', d^2 p'/dz^2, from the Lamb families at theta_b = pi (r = R - z, d/dz = -d/dr)."""
+    L = sys0.L
+    n = np.arange(1, L + 1)
+    Y = (-1.0) ** n                                   # P_n(-1)
+    c_phi, c_p = coef[2 * L:3 * L], coef[3 * L:4 * L]
+    alpha = (n + 1.0) / (2.0 * (2 * n - 1.0))
+    # u_z = -u_r; du_z/dz = d(u_r)/dr: phi family u_r = -(n+1) r^-(n+2) Y, p family u_r = alpha r^-n Y
+    dur = np.sum(c_phi * (n + 1.0) * (n + 2.0) * R ** -(n + 3.0) * Y) + np.sum(c_p * alpha * (-n) * R ** -(n + 1.0) * Y)
+    p = np.sum(c_p * R ** -(n + 1.0) * Y)
+    d2p = np.sum(c_p * (n + 1.0) * (n + 2.0) * R ** -(n + 3.0) * Y)
+    return dur, p, d2p
+
+
+@pytest.mark.parametrize("R", [2.5, 3.5])
+def test_hydrodynamic_part_equals_faxen_of_the_partner_field(R):
+    """S^H (solver: own degree-2 coefficient + partner pressure - slip integral) against Faxen's
+    law applied to the partner's series alone: (20 pi/3)(E' + Lap E'/10) - (4 pi/3) p' I, with
+    E'_xx = -E'_zz/2 and Lap E'_xx = -(1/2) d^2p'/dz^2 on the axis (axisymmetric, incompressible,
+    p' harmonic). m = 0 parts: field along R (zz_par, xx_par) and the perpendicular field's
+    axisymmetric part (zz_perp, (xx_perp + yy_perp)/2)."""
+    L = ts.truncation(R)
+    sol = ts._solution((0.0, R), L, 2 * L + 48)
+    sys0 = sol["systems"][0]
+    c0 = sol["coef"][0]
+    h = ts._stresslets(sol, 0)["h"]
+    for row, (zz, xx) in ((0, (h[0], h[1])), (1, (h[2], 0.5 * (h[3] + h[4])))):
+        dur, p, d2p = _axis_fields(sys0, c0[row], R)
+        fax_zz = 20 * math.pi / 3 * (dur + d2p / 10) - 4 * math.pi / 3 * p
+        fax_xx = 20 * math.pi / 3 * (-dur / 2 - d2p / 20) - 4 * math.pi / 3 * p
+        # both sides converge geometrically in L; 1e-9 of the component scale
+        scale = max(abs(zz), abs(xx))
+        assert abs(fax_zz - zz) < 1e-9 * scale and abs(fax_xx - xx) < 1e-9 * scale, (row, fax_zz, zz, fax_xx, xx)
+
+
+# ---------------------------------------------------------------------------------------------
+# tables and interpolation
+# ---------------------------------------------------------------------------------------------
+def test_far_powers_one_home():
+    assert nf._FAR_POWERS == ts.FAR_POWERS
+
+
+@pytest.mark.parametrize("R", [2.013, 2.37, 3.3, 5.7, 12.3, 33.0])
+def test_pair_stresslets_match_fresh_solves(R):
+    fresh = ts.solve(R)
+    for m in ts.STRESSLET_MECHANISMS:
+        got = np.asarray(nf.pair_stresslet_components(jnp.asarray(R), m))
+        ref = fresh["stresslet"][m][0]
+        # interpolation between nodes: 1e-8 relative to the mechanism's largest component
+        assert np.max(np.abs(got - ref)) < 1e-8 * np.max(np.abs(ref)), (R, m, got - ref)
+
+
+def test_pair_stresslets_tensor_symmetry_and_shape():
+    rng = np.random.default_rng(3)
+    R = rng.normal(size=(5, 3))
+    R = R / np.linalg.norm(R, axis=1, keepdims=True) * rng.uniform(2.05, 6.0, size=(5, 1))
+    e = np.array([0.2, -0.4, 0.9])
+    for m in ts.STRESSLET_MECHANISMS:
+        S = np.asarray(nf.pair_stresslets(jnp.asarray(R), e, m))
+        assert S.shape == (5, 2, 3, 3)
+        np.testing.assert_allclose(S, np.swapaxes(S, -1, -2), atol=1e-15)     # symmetric
+        np.testing.assert_allclose(S[:, 0], S[:, 1], atol=0)                   # S_b = S_a
+        np.testing.assert_allclose(np.asarray(nf.pair_stresslets(jnp.asarray(-R), e, m)), S, atol=1e-14)  # even
+        np.testing.assert_allclose(np.asarray(nf.pair_stresslets(jnp.asarray(R), -e, m)), S, atol=1e-14)  # e -> -e
+        # rotation covariance: S(Q R, Q e) = Q S(R, e) Q^T
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        SQ = np.asarray(nf.pair_stresslets(jnp.asarray(R @ Q.T), Q @ e, m))
+        np.testing.assert_allclose(SQ, np.einsum("ij,npjk,lk->npil", Q, S, Q), atol=1e-12)
+    # against the component frame: R along z, field in the xz plane
+    comp = np.asarray(nf.pair_stresslet_components(jnp.asarray(3.0), "h"))
+    for th in ANGLES:
+        S = np.asarray(nf.pair_stresslets(jnp.asarray(3.0 * Z), _field(th), "h"))[0]
+        np.testing.assert_allclose(S, _tensor_from_components(comp, th), atol=1e-13)
+
+
+def test_pair_stresslets_gradient_matches_finite_difference():
+    Rvec = jnp.array([0.5, -0.3, 2.2])
+    e = jnp.array([0.3, 0.0, 1.0])
+    w = jnp.array([[1.0, 0.3, -0.2], [0.3, -0.5, 0.7], [-0.2, 0.7, 0.4]])
+    for m in ts.STRESSLET_MECHANISMS:
+        f = lambda r: jnp.sum(nf.pair_stresslets(r, e, m)[0] * w)  # noqa: E731
+        g = np.asarray(jax.grad(f)(Rvec))
+        h = 1e-6
+        fd = np.array([(float(f(Rvec.at[k].add(h))) - float(f(Rvec.at[k].add(-h)))) / (2 * h) for k in range(3)])
+        # central differences: O(h^2) truncation, O(eps/h) ~ 1e-10 rounding on values O(10)
+        np.testing.assert_allclose(g, fd, atol=1e-7 * max(1.0, np.max(np.abs(fd))))
+
+
+def test_pair_stresslets_outside_the_table_and_bad_input():
+    for m in ts.STRESSLET_MECHANISMS:
+        lo = np.asarray(nf.pair_stresslet_components(jnp.array([0.0, 1.5, 2.0, 2.0005, nf.R_MIN]), m))
+        np.testing.assert_allclose(lo, np.tile(lo[-1], (5, 1)), rtol=0, atol=0)  # held below R_MIN
+        r = nf.R_FAR
+        a = np.asarray(nf.pair_stresslet_components(jnp.array([r - 1e-9, r + 1e-9, 2 * r]), m))
+        np.testing.assert_allclose(a[0], a[1], rtol=1e-8)                       # continuous at R_FAR
+        np.testing.assert_allclose(a[2], a[1] / 8, rtol=1e-8)                   # R^-3 beyond
+    with pytest.raises(ValueError, match="mechanism"):
+        nf.pair_stresslets(jnp.ones(3) * 2, Z, "maxwell")
+
+
+# ---------------------------------------------------------------------------------------------
+# velocity tables beyond R = 8 (issue 14 item 5)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("R", [8.7, 13.1, 24.9, 49.0])
+def test_pair_functions_exact_to_R_50(R):
+    fresh = ts.solve(R)
+    for m in nf.MECHANISMS:
+        got = np.array([float(f) for f in nf.pair_functions(jnp.asarray(R), m)])
+        ref = np.array(fresh[m])
+        # 1e-8 relative to each function (each decays with its own power of 1/R)
+        np.testing.assert_allclose(got, ref, rtol=1e-8, atol=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the observable (dipjax.observables.exact)
+# ---------------------------------------------------------------------------------------------
+def _config(n=40, L=12.0, seed=0):
+    """Random non-overlapping spheres (rejection), with some pairs near contact."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(0, L, 3)
+        if all(np.linalg.norm((p - q) - L * np.round((p - q) / L)) > 2.02 for q in pts):
+            pts.append(p)
+            if len(pts) < n and rng.uniform() < 0.5:  # a partner close to contact
+                d = rng.normal(size=3)
+                q = p + d / np.linalg.norm(d) * rng.uniform(2.03, 2.5)
+                q = q % L
+                if all(np.linalg.norm((q - o) - L * np.round((q - o) / L)) > 2.02 for o in pts):
+                    pts.append(q)
+    return np.array(pts[:n]), np.full(3, L)
+
+
+def test_stresslets_exact_against_a_direct_pair_loop():
+    from dipjax.observables import exact
+    x, box = _config()
+    e = np.array([0.1, 0.2, 1.0])
+    got = exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), e)
+    assert not bool(got.overflow)
+    n, cutoff = len(x), box[0] / 2
+    ref = {m: np.zeros((n, 3, 3)) for m in ts.STRESSLET_MECHANISMS}
+    for a in range(n):
+        for b in range(n):
+            R = x[b] - x[a]
+            R = R - box * np.round(R / box)
+            r = np.linalg.norm(R)
+            if a == b or r >= cutoff:
+                continue
+            for m in ts.STRESSLET_MECHANISMS:
+                if r < 4.0:   # exact pair stresslet (table interpolation)
+                    S = np.asarray(nf.pair_stresslets(jnp.asarray(R), e, m))[0]
+                else:         # the hand-derived leading term, rotated to R
+                    comp = np.asarray(nf.far_field_stresslet_components(jnp.asarray(r), m))
+                    S = np.asarray(nf.stresslet_tensor(jnp.asarray(comp), jnp.asarray(R / r), jnp.asarray(e / np.linalg.norm(e))))
+                ref[m][a] += S
+    # the observable's near series is a refit of the table series truncated at 1e-10 of its largest
+    # coefficient: agreement to ~1e-9 of each mechanism's largest value
+    for m in ts.STRESSLET_MECHANISMS:
+        np.testing.assert_allclose(np.asarray(getattr(got, m)), ref[m], atol=1e-9 * np.max(np.abs(ref[m])))
+    st = exact.stress_exact(jnp.asarray(x), jnp.asarray(box), e)
+    sig_h = ref["h"].sum(0) / box.prod()
+    np.testing.assert_allclose(np.asarray(st.h), sig_h, atol=1e-9 * np.max(np.abs(sig_h)))
+    pi = float(exact.pressure_exact(st))
+    assert abs(pi + np.trace((ref["icep"] + ref["h"]).sum(0)) / box.prod() / 3) < 1e-8 * abs(pi)
+
+
+def test_stresslets_exact_overflow_flag_and_bad_input():
+    from dipjax.observables import exact
+    x, box = _config()
+    got = exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=1)
+    assert bool(got.overflow)  # more near pairs than one per target in some chunk: flagged
+    with pytest.raises(ValueError, match="near_per_particle"):
+        exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=0)
+
+
+def test_pressure_exact_gradient_matches_finite_difference():
+    from dipjax.observables import exact
+    x, box = _config(n=12, L=9.0, seed=2)
+    x = jnp.asarray(x)
+    f = lambda p: exact.pressure_exact(exact.stress_exact(p, jnp.asarray(box), Z))  # noqa: E731
+    g = np.asarray(jax.grad(f)(x))
+    assert np.all(np.isfinite(g))
+    h = 1e-6
+    for a, k in ((0, 2), (3, 0)):
+        fd = (float(f(x.at[a, k].add(h))) - float(f(x.at[a, k].add(-h)))) / (2 * h)
+        # central differences, O(h^2) + rounding ~1e-10 relative to the pressure scale
+        assert abs(g[a, k] - fd) < 1e-6 * max(1.0, abs(fd)), (a, k, g[a, k], fd)
