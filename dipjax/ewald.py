@@ -15,6 +15,7 @@ the Scene. Everything is differentiable in positions, box lengths, field directi
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -222,3 +223,49 @@ def periodic_sums(positions, box, tol=1e-6):
         out.append(_jit_ewald_sum(positions, nbrs.idx, box_j, jnp.asarray(choice.xi, positions.dtype), field,
                                   choice.r_cut, choice.grid, choice.order, c_s, c_t))
     return tuple(out)
+
+
+
+#: A posteriori mesh check: the reference mesh is this much finer per axis, at spline order 8 (its
+#: own error is orders of magnitude below the tuned mesh's, so the difference measures the latter).
+CHECK_REFINEMENT = 1.5
+
+
+def retune_for(positions, scene: Scene) -> Scene:
+    """A posteriori check of the tuned parameters on a configuration, and a retune where it fails.
+
+    The tuner's estimates assume a random hard-sphere suspension: its RMS velocity turns the relative
+    `scene.tol` into an absolute error budget, and the mesh error is an estimate. Ordered or confined
+    configurations (a slightly perturbed lattice, spheres between walls) move far slower, because the
+    sums nearly cancel, and coarse meshes can err more than estimated. This evaluates the velocities
+    once at positions (N, 3) and once more with a finer mesh; where the measured RMS velocity is below
+    the assumed one or the measured mesh error above its estimate, it returns the scene retuned with
+    the measured values (predicted_error refers to them), else the scene unchanged. A retuned scene
+    may have a larger list cutoff: rebuild the neighbour list.
+    """
+    if not scene.far_field:
+        return scene
+    c_s, c_t = scene.kernel_coefficients
+    box = tuple(float(b) for b in np.asarray(scene.box))
+    x = jnp.asarray(positions, scene.real_dtype)
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    u = np.asarray(_jit_velocity(x, idx, scene))
+    measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
+    assumed = tuning.assumed_velocity_rms(scene.n, box, c_s, c_t)
+    fine_grid = tuple(tuning.fft_size(math.ceil(CHECK_REFINEMENT * k)) for k in scene.grid)
+    fine = np.asarray(_jit_velocity(x, idx, scene.replace(grid=fine_grid, order=8)))
+    mesh_measured = float(np.sqrt(np.mean(np.sum((u - fine) ** 2, axis=1)))) / measured
+    scale = min(measured, assumed)
+    estimate = tuning.evaluate_choice(scene.n, box, float(scene.xi), scene.r_cut, scene.grid, scene.order,
+                                      c_s, c_t, velocity_rms=scale)
+    # estimates carry tuning.SAFETY; compare the measured mesh error with the bare estimate
+    mesh_factor = max(1.0, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
+    if measured >= assumed and mesh_factor == 1.0:
+        return scene
+    choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin, None,
+                                 scene.walls, scale, mesh_factor)
+    return scene.replace(xi=jnp.asarray(choice.xi, scene.real_dtype), r_cut=choice.r_cut, grid=choice.grid,
+                         order=choice.order, predicted_error=choice.predicted_error)
+
+
+_jit_velocity = jax.jit(velocity)

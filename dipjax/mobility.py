@@ -27,14 +27,19 @@ def near_field_velocity(positions, idx, scene: Scene):
     slots), so the tabulated functions are evaluated only where they act; a row with more such
     pairs than the compact width falls back to the full list (lax.cond), so none is dropped.
     """
-    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, scene.box)
-    if scene.walls:
-        valid = valid & neighbors.same_side_of_walls(positions, idx, scene.box)
+    def components(near_idx):
+        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box)
+        if scene.walls:  # z is not periodic for short-range physics: the direct z separation
+            n = positions.shape[0]
+            Z = positions[jnp.minimum(near_idx, n - 1), 2] - positions[:, None, 2]
+        return (X, Y, Z), ok
+
+    (Rx, Ry, Rz), valid = components(idx)
     close = valid & (Rx * Rx + Ry * Ry + Rz * Rz < NEAR_FIELD_CUTOFF**2)
     width = min(idx.shape[1], int(math.ceil(1.3 * idx.shape[1] * (NEAR_FIELD_CUTOFF / scene.list_cutoff) ** 3)) + 4)
 
     def summed(near_idx, mask):
-        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box)
+        (X, Y, Z), ok = components(near_idx)
         ok = ok & mask
         u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0),
                                                  jnp.where(ok, Z, 0.0), scene.field, scene.dep, scene.icep)

@@ -164,7 +164,7 @@ class Scene:
             choice = tuning.EwaldChoice(xi=1.0, r_cut=0.0, grid=(8, 8, 8), order=4, real_error=0.0,
                                         mesh_error=0.0, predicted_error=0.0, cost=0.0)
         elif xi is None and r_cut is None and grid is None:
-            choice = tuning.choose_ewald(n, tuple(box_np), tol, c_s, c_t, short, skin, order)
+            choice = tuning.choose_ewald(n, tuple(box_np), tol, c_s, c_t, short, skin, order, bool(walls))
         else:
             if xi is None or r_cut is None or grid is None:
                 _fail("xi/r_cut/grid", (xi, r_cut, grid), "give all three to fix the Ewald parameters by hand")
@@ -185,9 +185,10 @@ class Scene:
                       f"{choice.predicted_error:.2e} > tol={tol:g} (real space {choice.real_error:.1e}, "
                       f"mesh {choice.mesh_error:.1e}); refine the grid, raise r_cut or leave them to the tuner")
         list_cut = max(choice.r_cut, short) + skin
-        if 2 * list_cut > float(box_np.min()):
-            _fail("box", box, f"the neighbour-list cutoff {list_cut:g} exceeds half the smallest box length; "
-                              "use a larger box or a smaller skin")
+        # with walls z is not periodic for the short-range physics on the list: only x and y bound it
+        if 2 * list_cut > float(box_np[:2].min() if walls else box_np.min()):
+            _fail("box", box, f"the neighbour-list cutoff {list_cut:g} exceeds half the smallest periodic box "
+                              "length; use a larger box or a smaller skin")
         real = jnp.float64 if dtype == "float64" else jnp.float32
         return cls(box=jnp.asarray(box_np, real), field=jnp.asarray(field_np, real), dt=jnp.asarray(dt, real),
                    xi=jnp.asarray(choice.xi, real), n=n, order=choice.order, grid=choice.grid,

@@ -115,10 +115,11 @@ def velocity_scale(n_density, c_s, c_t):
 
 
 def real_space_error(xi, r_cut, n_density, c_s, c_t):
-    """Absolute RMS velocity error of truncating the real-space sum at r_cut."""
+    """Absolute RMS velocity error of truncating the real-space sum at r_cut (no pair of hard spheres
+    is closer than 2, so a cutoff below 2 omits nothing more than one at 2)."""
     f = lambda r, mu: _real_kernel_sq(r, mu, xi, c_s, c_t)  # noqa: E731
-    hi = r_cut + 10.0 / xi
-    return math.sqrt(max(n_density * _radial_integral(f, r_cut, hi), 0.0))
+    lo = max(r_cut, 2.0)
+    return math.sqrt(max(n_density * _radial_integral(f, lo, lo + 10.0 / xi), 0.0))
 
 
 def _alias_weight(theta, order):
@@ -185,7 +186,9 @@ def cost_model(n, n_density, list_cutoff, grid, order):
 
 
 def _smallest_r_cut(xi, budget, n_density, c_s, c_t):
-    lo, hi = 0.5, 2.0 / xi
+    if real_space_error(xi, 2.0, n_density, c_s, c_t) <= budget:
+        return 2.0  # contact distance: the real-space sum is empty (up to touching pairs)
+    lo, hi = 2.0, 4.0 / xi
     while real_space_error(xi, hi, n_density, c_s, c_t) > budget:
         hi *= 1.5
     for _ in range(40):
@@ -225,26 +228,34 @@ def _coarsest_grid(xi, box, order, budget, n_density, c_s, c_t):
 
 
 @functools.lru_cache(maxsize=256)
-def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=None):
+def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=None, walls=False,
+                 velocity_rms=None, mesh_factor=1.0):
     """Cheapest (xi, r_cut, grid, order) predicted to reach relative RMS error `tol`.
 
     n: particles; box: (Lx, Ly, Lz) tuple; (c_s, c_t): kernel coefficients; min_list_cutoff: the
     neighbour-list cutoff that other short-range physics needs anyway (so a real-space cutoff
-    below it costs nothing extra); order: fix the spline order, else it is chosen too.
+    below it costs nothing extra); order: fix the spline order, else it is chosen too; walls: z is
+    not periodic for short-range physics, so only the Ewald real-space cutoff (not the list cutoff)
+    must fit within half of Lz; velocity_rms: the RMS velocity the relative error refers to (a
+    measured one, see ewald.retune_for), else the hard-sphere estimate `assumed_velocity_rms`;
+    mesh_factor: multiplies the mesh estimate (a measured correction, see ewald.retune_for).
     """
     volume = box[0] * box[1] * box[2]
     n_density = n / volume
-    scale = _scale(n_density, c_s, c_t)
+    scale = _scale(n_density, c_s, c_t) if velocity_rms is None else float(velocity_rms)
     budget = tol * scale / (SAFETY * math.sqrt(2.0))
     orders = (order,) if order is not None else (4, 6, 8)
+    list_room = min(box[:2]) if walls else min(box)
     best = None
-    for xi in np.geomspace(0.15, 3.0, 24):
+    for xi in np.geomspace(0.15, 6.0, 30):
         r_cut = _smallest_r_cut(xi, budget, n_density, c_s, c_t)
         list_cut = max(r_cut, min_list_cutoff) + skin
-        if 2 * list_cut > min(box):  # minimum image needs the whole list within half a box
+        # minimum image: the real-space sum needs r_cut within half of every box length, the list
+        # (short-range physics) its cutoff within half of every periodic length
+        if 2 * r_cut > min(box) or 2 * list_cut > list_room:
             continue
         for p in orders:
-            grid = _coarsest_grid(xi, box, p, budget, n_density, c_s, c_t)
+            grid = _coarsest_grid(xi, box, p, budget / mesh_factor, n_density, c_s, c_t)
             if grid is None:
                 continue
             cost = cost_model(n, n_density, list_cut, grid, p)
@@ -254,7 +265,8 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
         raise ValueError(f"no Ewald parameters reach tol={tol:g} in box {box}: the box is too small for the "
                          "real-space cutoff this tolerance needs; use a larger box or a looser tolerance")
     cost, xi, r_cut, grid, p = best
-    return evaluate_choice(n, box, xi, r_cut, grid, p, c_s, c_t, cost=cost)
+    return evaluate_choice(n, box, xi, r_cut, grid, p, c_s, c_t, cost=cost, velocity_rms=velocity_rms,
+                           mesh_factor=mesh_factor)
 
 
 def _scale(n_density, c_s, c_t):
@@ -263,11 +275,20 @@ def _scale(n_density, c_s, c_t):
     return velocity_scale(n_density, c_s, c_t) * hard_sphere_factor(phi, c_s, c_t)
 
 
-def evaluate_choice(n, box, xi, r_cut, grid, order, c_s, c_t, cost=float("nan")):
-    """Predicted errors of given Ewald parameters, as an EwaldChoice."""
+def assumed_velocity_rms(n, box, c_s, c_t):
+    """RMS velocity (per sphere, |u|) the tuner assumes for n hard spheres in box: relative errors
+    refer to it unless a measured one is given."""
+    return _scale(n / (box[0] * box[1] * box[2]), c_s, c_t)
+
+
+def evaluate_choice(n, box, xi, r_cut, grid, order, c_s, c_t, cost=float("nan"), velocity_rms=None,
+                    mesh_factor=1.0):
+    """Predicted errors of given Ewald parameters, as an EwaldChoice (velocity_rms and mesh_factor as
+    in choose_ewald)."""
     n_density = n / (box[0] * box[1] * box[2])
-    scale = _scale(n_density, c_s, c_t)
+    scale = _scale(n_density, c_s, c_t) if velocity_rms is None else float(velocity_rms)
     real = real_space_error(xi, r_cut, n_density, c_s, c_t) / scale * SAFETY
     mesh = mesh_error(xi, [L / k for L, k in zip(box, grid)], order, n_density, c_s, c_t) / scale * SAFETY
+    mesh *= mesh_factor
     return EwaldChoice(xi=float(xi), r_cut=float(r_cut), grid=tuple(int(g) for g in grid), order=int(order),
                        real_error=real, mesh_error=mesh, predicted_error=math.hypot(real, mesh), cost=cost)

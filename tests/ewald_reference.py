@@ -89,3 +89,42 @@ def brute_force_images(x, box, e=(0.0, 0.0, 1.0), c_s=0.0, c_t=1.0, radius=10.0)
         r = np.linalg.norm(R, axis=1)
         u[a] = bare_kernel(R[r > 1e-12], e, c_s, c_t).sum(axis=0)
     return u
+
+
+# ---------- ordered and unusual configurations ----------
+def perturbed_fcc(cells=6, length=20.0, displacement=0.05, seed=0):
+    """fcc lattice of 4 cells^3 spheres in a cube of side length, each moved by N(0, displacement^2)
+    per coordinate."""
+    basis = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]])
+    grid = np.stack(np.meshgrid(*[np.arange(cells)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = ((grid[:, None, :] + basis[None]) * (length / cells)).reshape(-1, 3)
+    x = x + displacement * np.random.default_rng(seed).normal(size=x.shape)
+    return np.mod(x, length), (length,) * 3, False
+
+
+def walls_box(chi, n=200, phi=0.1, seed=1):
+    """n spheres at volume fraction phi between walls at z = 0 and 2 / chi (periodic in x, y)."""
+    lz = 2.0 / chi
+    lx = math.sqrt(n * 4 / 3 * math.pi / phi / lz)
+    box = (lx, lx, lz)
+    from dipjax import packing  # configurations only; the sums above share nothing with dipjax
+
+    return packing.random_packing(n, box, walls=True, seed=seed), box, True
+
+
+def periodic_box(box, phi, seed=1):
+    """A random hard-sphere packing at volume fraction phi in a periodic box."""
+    n = int(round(phi * np.prod(box) / (4 / 3 * math.pi)))
+    from dipjax import packing
+
+    return packing.random_packing(n, box, seed=seed), tuple(box), False
+
+
+#: Ordered and unusual configurations for the accuracy contract: name -> () -> (x, box, walls).
+UNUSUAL_CASES = {
+    "fcc_perturbed": lambda: perturbed_fcc(),
+    "walls_chi0.25": lambda: walls_box(0.25),
+    "walls_chi0.5": lambda: walls_box(0.5),
+    "dilute_phi0.01": lambda: periodic_box((40.0, 40.0, 40.0), 0.01),
+    "aspect4": lambda: periodic_box((12.0, 12.0, 48.0), 0.3),
+}

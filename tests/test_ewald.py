@@ -13,7 +13,7 @@ import pytest
 
 import dipjax  # noqa: F401
 from dipjax import Scene, ewald, neighbors, packing
-from ewald_reference import brute_force_images, ewald_reference
+from ewald_reference import UNUSUAL_CASES, brute_force_images, ewald_reference
 
 L = 20.0
 ICEP_DEP = (-9 / 8, -11 / 24 + 1 / 12)
@@ -183,3 +183,49 @@ def test_blocked_spreading_matches_single_block(monkeypatch):
     monkeypatch.setattr(ewald, "STENCIL_BLOCK", 100)  # 573 spheres -> 6 blocks, the last padded
     blocked = ewald.reciprocal_velocity(x, *args)
     np.testing.assert_allclose(blocked, whole, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(whole))))
+
+
+# ---------- the contract on ordered and unusual configurations ----------
+@functools.lru_cache(maxsize=None)
+def unusual(name):
+    x, box, walls = UNUSUAL_CASES[name]()
+    return x, box, walls, ewald_reference(x, box, c_s=ICEP_DEP[0], c_t=ICEP_DEP[1], s=6.5)
+
+
+def _check_retuned(name, tol):
+    """After the a posteriori check (ewald.retune_for) SPME meets tol on the configuration."""
+    x, box, walls, ref = unusual(name)
+    tuned = Scene.create(x.shape[0], box, tol=tol, walls=walls)
+    scene = ewald.retune_for(x, tuned)
+    err = rel_rms(spme(x, scene), ref)
+    assert err <= tol, f"{name} tol={tol:g}: achieved {err:.2e} (predicted {scene.predicted_error:.2e})"
+    return tuned, scene
+
+
+def test_perturbed_fcc_is_detected_and_retuned():
+    """Velocities on a near-lattice nearly cancel (RMS ~1/4 of a random suspension's): the tuned
+    parameters miss tol (measured 2.2e-4 at 1e-4), the check retunes and meets it."""
+    tuned, scene = _check_retuned("fcc_perturbed", 1e-4)
+    assert (scene.xi, scene.grid, scene.order, scene.r_cut) != (tuned.xi, tuned.grid, tuned.order, tuned.r_cut)
+
+
+def test_flat_box_between_walls_reaches_tolerance():
+    """chi = 0.5 (Lz = 4; chi = 0.25 is in the slow matrix): the list cutoff exceeds Lz / 2, which is
+    allowed with walls (z is not periodic for short-range physics); Ewald real space stays within it."""
+    _, scene = _check_retuned("walls_chi0.5", 1e-4)
+    assert 2 * scene.r_cut <= float(scene.box[2])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(UNUSUAL_CASES))
+@pytest.mark.parametrize("tol", [1e-4, 1e-6])
+def test_unusual_configurations_full_matrix(name, tol):
+    _check_retuned(name, tol)
+
+
+@pytest.mark.slow
+def test_retune_leaves_a_random_suspension_alone():
+    """A random hard-sphere suspension is what the estimates assume: the check changes nothing."""
+    x = configuration(0.3)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
+    assert ewald.retune_for(x, scene) is scene
