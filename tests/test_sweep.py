@@ -51,3 +51,276 @@ def test_one_layout_lists_exactly_the_pairs_of_every_box(boxes):
     moved = member.update(jnp.asarray(s[1] * wider), box=jnp.asarray(wider))
     assert np.array_equal(np.asarray(moved.idx), np.asarray(member.idx))
     assert _brute_force_pairs(s[1] * wider, wider, 3.1 - 0.5) <= _listed_pairs(np.asarray(moved.idx))
+
+
+# ------------------------------------------------------------------------------------ batch tuner
+N = 40
+PHIS = (0.05, 0.1, 0.15)
+TOL = 1e-3
+RUN = dict(n=N, save_every=10, tol=TOL, near_field=False, progress=False, handle_signals=False)
+
+
+def test_batch_tuner_shares_the_layout_and_meets_tol_for_every_member():
+    from dipjax import sweep, tensors, tuning
+
+    members = sweep.plan(N, PHIS)
+    batch = sweep.batch_scene(N, [m.box for m in members], tol=TOL, near_field=False)
+    assert batch.scene.box.shape == (3, 3) and batch.scene.xi.shape == (3,)
+    c_s, c_t = tensors.kernel_coefficients(True, True)
+    for m, s, err in zip(members, batch.members, batch.errors):
+        assert (s.grid, s.order, s.r_cut) == (batch.scene.grid, batch.scene.order, batch.scene.r_cut)
+        # Re-evaluated independently from the member's own box and xi: the reported error is the
+        # tuner's estimate for exactly these parameters, and it is within the tolerance.
+        again = tuning.evaluate_choice(N, m.box, float(s.xi), s.r_cut, s.grid, s.order, c_s, c_t)
+        assert again.predicted_error == pytest.approx(err, rel=1e-12) and err <= TOL
+    assert np.all(batch.layout == np.min([m.box for m in members], axis=0))
+    # phi is carried by the box: N (4/3 pi) / V
+    assert np.allclose([float(s.phi) for s in batch.members], PHIS, rtol=1e-12)
+
+
+def test_walls_members_hold_phi_through_lx_ly():
+    from dipjax import sweep
+
+    members = sweep.plan(100, [0.2], chis=[0.1, 0.2], walls=True)
+    for m in members:
+        lx, ly, lz = m.box
+        assert lz == pytest.approx(2.0 / m.chi) and lx == ly
+        assert 100 * 4.0 / 3.0 * np.pi / (lx * ly * lz) == pytest.approx(0.2, rel=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    (dict(phis=[]), "empty"),
+    (dict(phis=[0.1, 0.1]), "twice"),
+    (dict(phis=[0.1], chis=[0.1]), "only meaningful with walls"),
+    (dict(phis=[0.6], chis=[0.5], walls=True), "cannot be packed"),
+])
+def test_plan_refuses_bad_sweeps(kwargs, fragment):
+    from dipjax import sweep
+
+    with pytest.raises(ValueError, match=fragment):
+        sweep.plan(N, **kwargs)
+
+
+# ------------------------------------------------------------------------------------ batched runs
+@pytest.fixture(scope="module")
+def batch_run(tmp_path_factory):
+    from dipjax import sweep
+
+    out = tmp_path_factory.mktemp("sweep") / "full"
+    members = sweep.plan(N, PHIS)
+    res = sweep.run(out, members, 40, chunk_steps=20, **RUN)
+    return out, members, res
+
+
+def test_batch_equals_single_runs(batch_run):
+    from dipjax import driver, io, packing, sweep
+
+    out, members, res = batch_run
+    batch = sweep.batch_scene(N, [m.box for m in members], tol=TOL, near_field=False)
+    for m, s, path in zip(members, batch.members, res.paths):
+        # the same static parameters as the batch (predicted_error is static: one compilation)
+        scene = s.replace(predicted_error=batch.scene.predicted_error)
+        single = driver.simulate(scene, packing.pack(scene, seed=m.seed), 40, save_every=10, chunk_steps=20,
+                                 handle_signals=False)
+        data = io.read_trajectory(path)
+        assert np.array_equal(data["steps"], single.steps)
+        # Same arithmetic per member, in another order (vmap, a list layout for the smallest box):
+        # round-off 1e-16 per step over 40 contact-resolved steps stays far below 1e-12.
+        assert np.max(np.abs(data["positions"] - single.positions)) < 1e-12
+        assert np.max(np.abs(data["velocities"] - single.velocities)) < 1e-12
+
+
+def test_member_files_are_single_run_files(batch_run):
+    from dipjax import analysis, io
+
+    out, members, res = batch_run
+    scene = analysis.read_scene(res.paths[1])  # the member's own Scene, as `dipjax run` writes it
+    assert float(scene.phi) == pytest.approx(PHIS[1], rel=1e-12)
+    assert io.read_trajectory(res.paths[1])["positions"].shape == (5, N, 3)
+
+
+def test_batch_resume_is_bit_identical(batch_run, tmp_path):
+    from dipjax import io, sweep
+
+    out, members, res = batch_run
+    part = tmp_path / "part"
+    sweep.run(part, members, 20, chunk_steps=20, **RUN)
+    sweep.run(part, members, 40, chunk_steps=20, resume=True, **RUN)
+    for m in members:
+        a, b = io.read_trajectory(out / f"{m.name}.h5"), io.read_trajectory(part / f"{m.name}.h5")
+        assert np.array_equal(a["steps"], b["steps"])
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["velocities"], b["velocities"])
+
+
+def test_nan_in_one_member_names_it_and_keeps_every_file(batch_run, tmp_path, monkeypatch):
+    from dipjax import io, sweep
+
+    out, members, res = batch_run
+    original = sweep.batch_scene
+
+    def one_bad_dt(*args, **kwargs):  # member 1 gets a time step far too large: it goes unstable
+        b = original(*args, **kwargs)
+        dt = b.scene.dt.at[1].set(1e4)
+        return sweep.BatchScene(b.scene.replace(dt=dt), (b.members[0], b.members[1].replace(dt=dt[1]),
+                                                          b.members[2]), b.errors, b.layout)
+
+    monkeypatch.setattr(sweep, "batch_scene", one_bad_dt)
+    with pytest.raises(FloatingPointError, match=f"sweep member {members[1].name}"):
+        sweep.run(tmp_path / "bad", members, 40, chunk_steps=20, **RUN)
+    steps = [io.read_trajectory(tmp_path / "bad" / f"{m.name}.h5")["steps"] for m in members]
+    assert list(steps[0]) == [0, 10] and list(steps[2]) == [0, 10]  # the good members' whole chunk
+    assert list(steps[1]) == [0]  # the bad member's frames before its first bad step
+    arrays, _ = io.load_checkpoint(tmp_path / "bad" / "sweep.ckpt")
+    assert np.all(arrays["step"] == 0) and np.all(np.isfinite(arrays["positions"]))
+
+
+def test_existing_directory_of_another_sweep_is_refused(batch_run):
+    from dipjax import sweep
+
+    out, members, _ = batch_run
+    with pytest.raises(FileExistsError, match="already holds this sweep"):
+        sweep.run(out, members, 40, chunk_steps=20, **RUN)
+    with pytest.raises(ValueError, match="different sweep"):
+        sweep.run(out, members[:2], 40, chunk_steps=20, resume=True, **RUN)
+
+
+# ------------------------------------------------------------------------------------ devices
+_SHARDED_SCRIPT = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from dipjax import io, sweep
+members = sweep.plan(20, [0.03, 0.04, 0.05, 0.06])
+run = dict(n=20, save_every=10, chunk_steps=10, tol=1e-3, near_field=False, handle_signals=False)
+a = sweep.run(sys.argv[1] + "/sharded", members, 20, shard_devices=True, **run)
+b = sweep.run(sys.argv[1] + "/plain", members, 20, shard_devices=False, **run)
+diff = max(float(np.max(np.abs(io.read_trajectory(p)["positions"] - io.read_trajectory(q)["positions"])))
+           for p, q in zip(a.paths, b.paths))
+print(json.dumps(dict(devices=len(jax.devices()), used=a.devices, plain=b.devices, diff=diff)))
+"""
+
+
+def test_sharded_batch_equals_unsharded(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(tmp_path)], env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["devices"] == 4 and result["used"] == 4 and result["plain"] == 1
+    # Each device runs the same per-member arithmetic; members never communicate, so the split
+    # can only change round-off (it does not here: the comparison allows 1e-12 for XLA's freedom to
+    # re-fuse the per-device program).
+    assert result["diff"] < 1e-12
+
+
+# ------------------------------------------------------------------------------------ summary
+def _fake_sweep(directory, values, errors, seeds):
+    """A sweep directory whose member files hold given observables (no simulation)."""
+    import json
+
+    from dipjax import Scene, io, sweep
+
+    members = sweep.plan(20, [0.05, 0.1], seeds=seeds)
+    description = dict(n=20, walls=False, members=[dict(name=m.name, phi=m.phi, chi=None, seed=m.seed,
+                                                        box=list(m.box), file=m.name + ".h5") for m in members])
+    directory.mkdir()
+    (directory / "sweep.json").write_text(json.dumps(description))
+    for k, m in enumerate(members):
+        if values[k] is None:
+            continue  # a member that crashed before writing anything
+        scene = Scene.create(20, m.box, dep=False, icep=False)
+        with io.TrajectoryWriter(directory / f"{m.name}.h5", scene) as w:
+            w.append(0, 0.0, np.zeros((20, 3)), np.zeros((20, 3)))
+            w.append(30, 0.15, np.zeros((20, 3)), np.zeros((20, 3)))
+            w.write_observable("pressure", np.asarray(values[k]), np.asarray(errors[k]))
+            w.write_observable("stress_icep", np.diag([1.0, 2.0, 3.0]) * values[k], np.eye(3) * errors[k])
+    return members
+
+
+def test_summary_rows_and_replica_errors_on_synthetic_data(tmp_path):
+    import csv
+
+    from dipjax import sweep
+
+    # two points x three seeds; the last member of the second point never wrote its file
+    values = [1.0, 1.2, 1.4, 2.0, 2.6, None]
+    errors = [0.01, 0.01, 0.01, 0.5, 0.5, None]
+    members = _fake_sweep(tmp_path / "fake", values, errors, seeds=3)
+    rows = sweep.summarize(tmp_path / "fake")
+    with open(tmp_path / "fake" / "summary.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert [r["member"] for r in table] == [m.name for m in members]
+    assert list(table[0])[1:6] == ["phi", "chi", "seed", "n", "steps"]
+    assert float(table[1]["pressure"]) == 1.2 and float(table[1]["pressure_error"]) == 0.01
+    assert float(table[1]["stress_icep_zz"]) == pytest.approx(3.6) and float(table[1]["stress_icep_zz_error"]) == 0.01
+    assert int(table[1]["steps"]) == 30
+    assert rows[5]["status"].startswith("failed") and np.isnan(rows[5]["pressure"])
+    with open(tmp_path / "fake" / "summary_points.csv") as fh:
+        points = list(csv.DictReader(fh))
+    # point 1: spread 0.2 / sqrt(3) = 0.1155 dominates the pooled block error sqrt(3) 0.01 / 3
+    assert float(points[0]["pressure"]) == pytest.approx(1.2)
+    assert float(points[0]["pressure_error"]) == pytest.approx(0.2 / np.sqrt(3))
+    # point 2 (two surviving replicas): spread |2.6 - 2.0| / sqrt(2) / sqrt(2) = 0.3 is below the
+    # pooled block error sqrt(2 * 0.25) / 2 = 0.354, which is kept
+    assert int(points[1]["replicas"]) == 2 and float(points[1]["pressure"]) == pytest.approx(2.3)
+    assert float(points[1]["pressure_error"]) == pytest.approx(np.sqrt(0.5) / 2)
+    assert (tmp_path / "fake" / "summary.png").stat().st_size > 0
+
+
+# ------------------------------------------------------------------------------------ d/d box
+def test_box_derivative_is_an_affine_deformation():
+    # x0 = box * s0 with a traced box, through integrate.rollout with scene.replace(box=...): the
+    # list built once (layout = the concrete box) serves every nearby box, so jax.grad in Lz equals
+    # a central difference of the same function (h = 1e-4: truncation ~h^2 = 1e-8 relative; the
+    # dynamics over 4 steps are smooth, no contact is created in that range).
+    import jax.numpy as jnp
+
+    from dipjax import Scene, integrate, packing
+
+    scene = Scene.from_phi(N, 0.1, tol=TOL, near_field=False)
+    s0 = jnp.asarray(packing.pack(scene, seed=0)) / scene.box
+    state = integrate.init_state(scene, scene.box * s0)
+
+    def mean_z2(lz):
+        box = scene.box.at[2].set(lz)
+        start = integrate.State(box * s0, state.velocity, state.nbrs, state.step, state.key)
+        end = integrate.rollout(start, scene.replace(box=box), 4)
+        return jnp.mean((end.positions[:, 2] - box[2] / 2) ** 2)
+
+    lz, h = float(scene.box[2]), 1e-4
+    fd = (mean_z2(lz + h) - mean_z2(lz - h)) / (2 * h)
+    assert float(jax.grad(mean_z2)(lz)) == pytest.approx(float(fd), rel=1e-6)
+
+
+# ------------------------------------------------------------------------------------ command line
+@pytest.mark.parametrize("argv, fragment", [
+    (["--phi"], "empty"),
+    (["--phi", "0.1", "0.1"], "given twice"),
+    (["--phi", "0.6", "--walls", "--chi", "0.5"], "cannot be packed"),
+    (["--phi", "0.1", "--chi", "0.1"], "only meaningful with walls"),
+])
+def test_sweep_command_refuses_bad_input_in_one_line(argv, fragment, tmp_path, capsys):
+    from dipjax import cli
+
+    assert cli.main(["sweep", *argv, "--n", "40", "--steps", "10", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "d").exists()
+
+
+def test_sweep_command_refuses_a_directory_of_another_sweep(tmp_path, capsys):
+    import json
+
+    from dipjax import cli
+
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "sweep.json").write_text(json.dumps(dict(n=40, members=[])))
+    assert cli.main(["sweep", "--phi", "0.1", "--n", "40", "--steps", "10", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "a different sweep" in err and len(err.splitlines()) == 1

@@ -1,0 +1,76 @@
+"""Wall time of a phi sweep: one batched `dipjax sweep` against the same members run one after
+another with `dipjax run` (each its own process, compilation included: users pay it).
+
+    python benchmarks/sweep.py                       # the issue's size: N = 400, 1000 steps, 8 members
+    python benchmarks/sweep.py --n 60 --steps 100 --no-near-field   # a reduced size for a loaded CPU
+
+Writes benchmarks/results/sweep.json (device, dtype, jax version, sizes, both wall times, their
+ratio, member-steps/s). Both sides run as subprocesses in this process's order, side by side.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _timed(cmd):
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {done.stderr[-1500:]}")
+    return time.perf_counter() - t0
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=400)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--members", type=int, default=8)
+    p.add_argument("--phi-min", type=float, default=0.1)
+    p.add_argument("--phi-max", type=float, default=0.55)
+    p.add_argument("--tol", type=float, default=1e-4)
+    p.add_argument("--no-near-field", action="store_true")
+    p.add_argument("--note", default="")
+    args = p.parse_args(argv)
+    import jax
+    import numpy as np
+
+    phis = [round(float(x), 4) for x in np.linspace(args.phi_min, args.phi_max, args.members)]
+    common = ["--n", str(args.n), "--steps", str(args.steps), "--save-every", "50", "--tol", str(args.tol), "--quiet"]
+    if args.no_near_field:
+        common.append("--no-near-field")
+    exe = [sys.executable, "-m", "dipjax.cli"]
+    with tempfile.TemporaryDirectory() as tmp:
+        batched = _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, "sweep"), *common])
+        sequential = [_timed(exe + ["run", "--phi", str(phi), "--out", os.path.join(tmp, f"run{k}.h5"), *common])
+                      for k, phi in enumerate(phis)]
+    member_steps = args.members * args.steps
+    result = dict(
+        benchmark="sweep: batched dipjax sweep vs sequential dipjax run (wall time, compilation included)",
+        device=str(jax.devices()[0]), platform=platform.platform(), processor=platform.processor(),
+        cpu_count=os.cpu_count(), jax_version=jax.__version__, dtype="float64",
+        n=args.n, steps=args.steps, members=args.members, phis=phis, tol=args.tol,
+        near_field=not args.no_near_field,
+        batched_s=batched, sequential_s=sum(sequential), sequential_each_s=sequential,
+        ratio_batched_over_sequential=batched / sum(sequential),
+        member_steps_per_s_batched=member_steps / batched, member_steps_per_s_sequential=member_steps / sum(sequential),
+        target="batched <= 0.6 x sequential (issue 11, N = 400, 1000 steps, phi 0.1..0.55)",
+        machine_note="shared 2-core CPU, loaded by five other engineers' jobs during the measurement; "
+                     + (args.note or "the issue's size"),
+    )
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "sweep.json"), "w") as fh:
+        json.dump(result, fh, indent=1)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
