@@ -47,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                      help="steps between checkpoints (a multiple of --save-every; default about 30 s of work)")
     run.add_argument("--dt", type=_POSITIVE, default=0.005, help="time step, units eta/(eps E0^2)")
     run.add_argument("--tol", type=_POSITIVE, default=1e-4, help="relative RMS tolerance of the Ewald sums")
-    run.add_argument("--seed", type=int, default=0, help="seed of the initial hard-sphere packing")
+    run.add_argument("--seed", type=_COUNT, default=0, help="seed of the initial hard-sphere packing")
     run.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
     run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
     run.add_argument("--near-field", action=argparse.BooleanOptionalAction, default=True,
@@ -227,12 +227,12 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
     signal.signal(signal.SIGTERM, lambda *_: _exit_interrupted(args.command, "by SIGTERM", 143))
-    try:
-        import jax
+    # A Ctrl-C while JAX loads can land in a callback that swallows KeyboardInterrupt: exit directly.
+    signal.signal(signal.SIGINT, lambda *_: _exit_interrupted(args.command, "while starting; nothing was written"))
+    import jax
 
-        jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
-    except KeyboardInterrupt:
-        _exit_interrupted(args.command, "while starting (importing JAX); nothing was written")
+    jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         if args.command == "run":
             return run(args)

@@ -316,6 +316,8 @@ def random_packing(n: int, box, *, walls: bool = False, seed: int = 0) -> np.nda
     Raises ValueError for phi above `max_phi` or a box too small for the spheres.
     """
     n, box_np = _check(n, box, walls)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed={seed!r} is not allowed: the packing seed must be a non-negative integer")
     rng = np.random.default_rng(seed)
     geo = _Geometry(box_np, walls)
     phi = n * SPHERE_VOLUME / float(np.prod(box_np))

@@ -32,11 +32,52 @@ def _fail(name: str, value: Any, allowed: str) -> None:
     raise ValueError(f"{name}={value!r} is not allowed: {allowed}")
 
 
+def _real(name: str, value: Any) -> float:
+    """float(value), or a one-line ValueError naming the parameter (e.g. phi=[0.3], dt="abc")."""
+    if isinstance(value, (str, bytes)):
+        _fail(name, value, "a number is required, not a string")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        _fail(name, value, f"a number is required, not {type(value).__name__}")
+
+
+def _reals(name: str, value: Any) -> np.ndarray:
+    """np.asarray(value, float), or a one-line ValueError naming the parameter."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        _fail(name, value, "numbers are required")
+
+
+def _check_n(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        _fail("n", n, "the number of spheres must be an integer >= 2")
+    return int(n)
+
+
 def _finite_positive(name: str, value: float) -> float:
-    v = float(value)
+    v = _real(name, value)
     if not math.isfinite(v) or v <= 0:
         _fail(name, value, "it must be a finite positive number")
     return v
+
+
+def _check_short_range_fits(n: int, box: np.ndarray, walls: bool, short: float, skin: float) -> None:
+    """The pair physics on the neighbour list (near field or contact, plus the skin) must fit within
+    half of every periodic box length, whatever the Ewald tolerance: say so, with the smallest n
+    that fits at this volume fraction (x and y grow with n at fixed Lz between walls, all three
+    lengths without walls)."""
+    periodic = box[:2] if walls else box
+    need = 2.0 * (short + skin)
+    if need <= float(periodic.min()):
+        return
+    n_min = math.ceil(n * (need / float(periodic.min())) ** (2 if walls else 3))
+    what = "near field" if short == NEAR_FIELD_CUTOFF else "contact"
+    raise ValueError(f"box={[round(float(b), 4) for b in box]} is too small for the {what}: its neighbour-list "
+                     f"cutoff {short + skin:g} (pairs up to {short:g} plus skin {skin:g}) needs every periodic box "
+                     f"length >= {need:g} (no tolerance changes that); at this volume fraction that takes "
+                     f"n >= {n_min}" + (" (or near_field=False)" if what == "near field" else ""))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,13 +161,11 @@ class Scene:
         Pass `xi`, `r_cut`, `grid` and `order` together to fix the Ewald parameters by hand; the
         predicted error is then checked against `tol`.
         """
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
-            _fail("n", n, "the number of spheres must be an integer >= 2")
-        n = int(n)
-        box_np = np.asarray(box, dtype=float).reshape(-1)
+        n = _check_n(n)
+        box_np = _reals("box", box).reshape(-1)
         if box_np.shape != (3,) or not np.all(np.isfinite(box_np)) or np.any(box_np <= 0):
             _fail("box", box, "three finite positive box lengths (Lx, Ly, Lz) are required")
-        tol = float(tol)
+        tol = _real("tol", tol)
         if not (TOL_RANGE[0] <= tol <= TOL_RANGE[1]):
             _fail("tol", tol, f"the tolerance must lie in [{TOL_RANGE[0]:g}, {TOL_RANGE[1]:g}]")
         if dtype not in DTYPES:
@@ -139,10 +178,10 @@ class Scene:
             _fail("tol", tol, f"float32 reaches relative errors of about {FLOAT32_TOL:g} (round-off of the mesh "
                               f"sums: 3e-6 measured); use tol >= {FLOAT32_TOL:g} or float64")
         dt = _finite_positive("dt", dt)
-        skin = float(skin)
+        skin = _real("skin", skin)
         if not math.isfinite(skin) or skin < 0:
             _fail("skin", skin, "the neighbour-list skin must be finite and >= 0")
-        field_np = np.asarray(field, dtype=float).reshape(-1)
+        field_np = _reals("field", field).reshape(-1)
         norm = float(np.linalg.norm(field_np)) if field_np.shape == (3,) else float("nan")
         if not math.isfinite(norm) or norm == 0:
             _fail("field", field, "the field direction must be a finite non-zero 3-vector")
@@ -160,6 +199,7 @@ class Scene:
             _fail("order", order, f"the B-spline order must be one of {tuning.SPLINE_ORDERS}")
         c_s, c_t = tensors.kernel_coefficients(dep, icep)
         short = NEAR_FIELD_CUTOFF if (near_field and (dep or icep)) else CONTACT_CUTOFF
+        _check_short_range_fits(n, box_np, walls, short, skin)
         if not (dep or icep):
             choice = tuning.EwaldChoice(xi=1.0, r_cut=0.0, grid=(8, 8, 8), order=4, real_error=0.0,
                                         mesh_error=0.0, predicted_error=0.0, cost=0.0)
@@ -198,10 +238,11 @@ class Scene:
     @classmethod
     def from_phi(cls, n: int, phi: float, *, aspect=(1.0, 1.0, 1.0), **kwargs) -> "Scene":
         """Scene of n spheres at volume fraction phi in a box of the given aspect ratios."""
-        phi = float(phi)
+        phi = _real("phi", phi)
         if not math.isfinite(phi) or not (0 < phi <= PHI_MAX):
             _fail("phi", phi, f"the volume fraction must lie in (0, {PHI_MAX:.4f}] (densest packing)")
-        aspect_np = np.asarray(aspect, dtype=float)
+        n = _check_n(n)
+        aspect_np = _reals("aspect", aspect)
         if aspect_np.shape != (3,) or np.any(~np.isfinite(aspect_np)) or np.any(aspect_np <= 0):
             _fail("aspect", aspect, "three finite positive ratios are required")
         volume = n * SPHERE_VOLUME / phi
@@ -211,10 +252,10 @@ class Scene:
     @classmethod
     def from_box(cls, box, phi: float, **kwargs) -> "Scene":
         """Scene at volume fraction phi in the given box; n = round(phi V / (4/3 pi))."""
-        box_np = np.asarray(box, dtype=float).reshape(-1)
+        box_np = _reals("box", box).reshape(-1)
         if box_np.shape != (3,) or not np.all(np.isfinite(box_np)) or np.any(box_np <= 0):
             _fail("box", box, "three finite positive box lengths (Lx, Ly, Lz) are required")
-        phi = float(phi)
+        phi = _real("phi", phi)
         if not math.isfinite(phi) or not (0 < phi <= PHI_MAX):
             _fail("phi", phi, f"the volume fraction must lie in (0, {PHI_MAX:.4f}] (densest packing)")
         n = int(round(phi * float(np.prod(box_np)) / SPHERE_VOLUME))

@@ -160,3 +160,9 @@ def test_max_phi():
     # round-off in a box computed from phi = 0.64 is accepted
     x = packing.random_packing(50, box_for(50, 0.64), seed=0)
     assert x.shape == (50, 3)
+
+
+@pytest.mark.parametrize("seed", ["abc", -1, 1.5, True])
+def test_bad_seed_is_named(seed):
+    with pytest.raises(ValueError, match="seed=.* is not allowed: the packing seed must be a non-negative integer"):
+        packing.random_packing(10, (10.0, 10.0, 10.0), seed=seed)

@@ -1,6 +1,7 @@
 """Scene construction, validation messages, and pytree behaviour."""
 import dataclasses
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -94,3 +95,25 @@ def test_import_leaves_x64_alone_and_float64_asks_for_it():
     assert out.returncode == 0, out.stderr
     assert "ERR dtype='float64' needs JAX's x64 mode" in out.stdout and "jax_enable_x64" in out.stdout
     assert "OK float32" in out.stdout
+
+
+def test_box_too_small_for_the_near_field_names_the_cause_and_the_smallest_n():
+    # near field 4 + skin 0.5 needs L >= 9: at phi = 0.3 that is n >= 0.3 * 9^3 / (4 pi / 3) = 52.2
+    with pytest.raises(ValueError, match=r"too small for the near field.*no tolerance changes that.*n >= 53"):
+        Scene.from_phi(52, 0.3, tol=1e-2)
+    assert float(Scene.from_phi(53, 0.3, tol=1e-2).box[0]) >= 9.0  # the n it names does fit
+    # between walls only Lx, Ly bound the list: n grows with the area at fixed Lz
+    with pytest.raises(ValueError, match=r"n >= 20\b"):  # 5 (9 / 4.5)^2
+        Scene.create(5, (4.5, 4.5, 4.0), walls=True, tol=1e-2)
+
+
+@pytest.mark.parametrize("call, fragment", [
+    (lambda: Scene.from_phi(60, [0.3]), "phi=[0.3] is not allowed: a number is required"),
+    (lambda: Scene.from_phi(60, 0.3, dt="abc"), "dt='abc' is not allowed: a number is required"),
+    (lambda: Scene.from_phi("abc", 0.3), "n='abc' is not allowed"),
+    (lambda: Scene.create(60, "abc"), "box='abc' is not allowed"),
+    (lambda: Scene.from_box((10, 10, 10), None), "phi=None is not allowed"),
+])
+def test_wrong_types_name_the_parameter(call, fragment):
+    with pytest.raises(ValueError, match=re.escape(fragment)):
+        call()
