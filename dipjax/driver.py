@@ -288,15 +288,15 @@ def default_checkpoint_every(n: int, save_every: int) -> int:
 class _Progress:
     """A one-line progress report with steps/s and ETA (tqdm when available and wanted)."""
 
-    def __init__(self, total, initial, enabled):
-        self.total, self.done, self.enabled = total, initial, enabled
+    def __init__(self, total, initial, enabled, unit="step"):
+        self.total, self.done, self.enabled, self.unit = total, initial, enabled, unit
         self.t0 = _time.perf_counter()
         self.start = initial
         self.bar = None
         if enabled:
             try:
                 from tqdm.auto import tqdm
-                self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, file=sys.stderr)
+                self.bar = tqdm(total=total, initial=initial, unit=unit, dynamic_ncols=True, file=sys.stderr)
             except ImportError:
                 self.bar = None
 
@@ -309,7 +309,8 @@ class _Progress:
             return
         rate = (self.done - self.start) / max(_time.perf_counter() - self.t0, 1e-9)
         eta = (self.total - self.done) / max(rate, 1e-9)
-        print(f"step {self.done}/{self.total}  {rate:.1f} steps/s  ETA {eta:.0f} s", file=sys.stderr, flush=True)
+        print(f"{self.unit} {self.done}/{self.total}  {rate:.1f} {self.unit}s/s  ETA {eta:.0f} s", file=sys.stderr,
+              flush=True)
 
     def close(self):
         if self.bar is not None:
@@ -323,7 +324,8 @@ class _Progress:
 # ----------------------------------------------------------------------------- simulate
 def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=None, out=None,
              resume: bool = False, chunk_steps: int | None = None, progress: bool = False,
-             parameters: dict | None = None, overwrite: bool = False, handle_signals: bool = True) -> Trajectory:
+             parameters: dict | None = None, overwrite: bool = False, handle_signals: bool = True,
+             on_chunk=None) -> Trajectory:
     """Run `steps` AB2 steps from `positions`, saving a frame every `save_every` steps.
 
     Frames are taken at steps 0, save_every, ..., steps. With `out` (a path), frames go to an H5MD
@@ -332,8 +334,10 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     `resume=True` continues bit-identically (save_every, chunk_steps and `parameters` other than
     steps and command must then match the original run; steps may grow). An existing `out` is
     refused unless `overwrite=True`. With `handle_signals`, SIGINT/SIGTERM stop the run after the
-    current chunk (checkpoint written) by raising RunInterrupted. Returns a Trajectory of the frames
-    of this call (all frames of the file when resuming).
+    current chunk (checkpoint written) by raising RunInterrupted. `on_chunk(step, health, positions)`,
+    if given, is called after every chunk with the step reached, that chunk's health (see
+    integrate.advance_frames; host scalars) and the frames' positions (F, N, 3). Returns a Trajectory of
+    the frames of this call (all frames of the file when resuming).
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a dipjax.Scene, not {type(scene).__name__}")
@@ -400,6 +404,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                 pos, vel, stp = (np.asarray(f) for f in frames)
                 bad, unstable = int(bad), int(chunk_health["unstable_step"])
                 _accumulate(health, chunk_health)
+                if on_chunk is not None:
+                    on_chunk(int(new.step), {k: np.asarray(v).item() for k, v in chunk_health.items()}, pos)
                 if bad >= 0 or unstable >= 0:
                     first = min(s for s in (bad, unstable) if s >= 0)
                     good = stp <= first  # the frame at the start of the bad step's block is still good
@@ -515,6 +521,11 @@ def _resume(out, checkpoint, scene: Scene, nf, save_every, chunk_steps, params):
         raise FileNotFoundError(f"no checkpoint {checkpoint}: this run cannot be resumed; start it again "
                                 "without resume")
     arrays, attrs = io.load_checkpoint(checkpoint)
+    missing = [k for k in ("run_id", "scene", "capacity", "save_every", "chunk_steps") if k not in attrs]
+    missing += [k for k in ("positions", "velocity", "step", "key") if k not in arrays]
+    if missing:
+        raise ValueError(f"the checkpoint {checkpoint} lacks {', '.join(missing)} (damaged, or written by another "
+                         "program or dipjax version): it cannot resume this run")
     file_id = io.read_run_id(out)
     if attrs.get("run_id") is None or attrs.get("run_id") != file_id:
         raise ValueError(f"the checkpoint {checkpoint} belongs to another run than {os.fspath(out)} (run ids "

@@ -373,7 +373,7 @@ def _loop(state, scene, batch, capacity, writers, members, steps, save_every, ch
     start = int(np.asarray(state.step)[0])
     if start > steps:
         raise ValueError(f"the checkpoint is at step {start}, beyond steps={steps}")
-    bar = driver._Progress(b * steps, b * start, progress)
+    bar = driver._Progress(b * steps, b * start, progress, unit="member-step")
     guard = driver.stop_on_signals() if handle_signals else contextlib.nullcontext(driver.StopFlag())
     chunk_frames = max(1, chunk_steps // save_every)
     try:
