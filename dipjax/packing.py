@@ -150,6 +150,11 @@ def _fire(x: np.ndarray, geo: _Geometry, d: float, clear: float, max_iter: int) 
 
     With walls, a centre closer than d/2 to a wall overlaps it by d/2 - z. Returns the positions
     (unwrapped in the periodic directions). Raises RuntimeError if the configuration jams first.
+
+    Hand-written rather than jax-md's minimize.fire_descent: on the same quench (N = 400, phi = 0.3,
+    same FIRE parameters) this NumPy/cKDTree loop took 0.13 s, jax-md 3.2 s plus 4.5 s of compilation
+    (benchmarks/results/fire.json, CPU); the packing is host-side NumPy throughout (the Monte Carlo
+    too), and walls need their own overlap term, which jax-md's energies lack.
     """
     n = len(x)
     x = x.copy()

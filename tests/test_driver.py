@@ -160,3 +160,15 @@ def test_wrong_types_name_the_parameter(scene, start, kwargs, fragment):
     args = dict(steps=20, save_every=10) | kwargs
     with pytest.raises(ValueError, match=fragment):
         driver.simulate(scene, start, args.pop("steps"), **args)
+
+
+def test_on_chunk_sees_every_chunk_with_its_health_and_frames(scene, start, full):
+    seen = []
+    traj = driver.simulate(scene, start, STEPS, save_every=SAVE, chunk_steps=CHUNK,
+                           on_chunk=lambda step, health, pos: seen.append((step, health, pos.shape)))
+    assert [s for s, _, _ in seen] == [40, 80, 120]
+    assert all(shape == (CHUNK // SAVE, 60, 3) for _, _, shape in seen)
+    # the run's health is the maximum over its chunks
+    assert max(h["max_overlap"] for _, h, _ in seen) == traj.health["max_overlap"]
+    assert max(h["max_sweeps"] for _, h, _ in seen) == traj.health["max_sweeps"] >= 1
+    np.testing.assert_array_equal(traj.positions, full.positions)  # a file or none: the same bits
