@@ -192,7 +192,9 @@ def velocity(positions, idx, scene: Scene):
                      c_s, c_t)
 
 
-_jit_ewald_sum = jax.jit(ewald_sum, static_argnums=(5, 6, 7, 8, 9))
+#: Neighbour-list skin of periodic_sums_fn: positions may move this much / 2 between calls
+#: before the list is rebuilt.
+SUMS_SKIN = 0.5
 
 
 def periodic_sums(positions, box, tol=1e-6):
@@ -200,30 +202,70 @@ def periodic_sums(positions, box, tol=1e-6):
 
     positions (N, 3) and box (3,) in sphere radii; tol the relative RMS error of each sum.
     Returns (u_s, u_t), each (N, 3): u_s = sum_b sum_p S(x_b - x_a + p):zz and the same with T.
-    Parameters are tuned per sum (host side, from tuning.choose_ewald); evaluation is jitted.
+    A convenience wrapper of `periodic_sums_fn(box, N, tol)`, which is cached: repeated calls with
+    the same box, N, tol and dtype reuse its tuned parameters, neighbour list and compiled program.
     """
     positions = jnp.asarray(positions)
     box_np = np.asarray(box, dtype=float).reshape(-1)
     if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] < 1:
         raise ValueError(f"positions has shape {positions.shape}: an (N, 3) array with N >= 1 is required")
-    if not np.all(np.isfinite(np.asarray(positions))):
-        raise ValueError("positions contain NaN or Inf: every coordinate must be finite")
+    if box_np.shape != (3,):
+        raise ValueError(f"box={box!r}: three finite positive box lengths are required")
+    return periodic_sums_fn(tuple(box_np), positions.shape[0], float(tol), str(positions.dtype))(positions)
+
+
+@functools.lru_cache(maxsize=16)
+def periodic_sums_fn(box, n, tol=1e-6, dtype="float64"):
+    """The fast path of `periodic_sums`: a function positions (n, 3) -> (u_s, u_t).
+
+    box: (Lx, Ly, Lz); n: spheres; tol: relative RMS error of each sum; dtype: of the positions.
+    Parameters are tuned once (host side, tuning.choose_ewald, per sum); the returned function keeps
+    one neighbour list (skin SUMS_SKIN, reallocated only when it overflows) and runs list update and
+    both sums in one jitted program. Cached per (box, n, tol, dtype). Its `choices` attribute holds the
+    tuned tuning.EwaldChoice of each sum.
+    """
+    box_np = np.asarray(box, dtype=float).reshape(-1)
     if box_np.shape != (3,) or not np.all(np.isfinite(box_np)) or np.any(box_np <= 0):
         raise ValueError(f"box={box!r}: three finite positive box lengths are required")
     if not (1e-12 <= float(tol) <= 1e-1):
         raise ValueError(f"tol={tol!r}: the tolerance must lie in [1e-12, 1e-1]")
-    field = jnp.asarray([0.0, 0.0, 1.0], positions.dtype)
-    box_j = jnp.asarray(box_np, positions.dtype)
-    wrapped = jnp.mod(positions, box_j)
-    out = []
-    for c_s, c_t in ((1.0, 0.0), (0.0, 1.0)):
-        choice = tuning.choose_ewald(positions.shape[0], tuple(box_np), float(tol), c_s, c_t)
-        displacement, _ = space.periodic(box_np)
-        nbrs = partition.neighbor_list(displacement, box_np, choice.r_cut, format=partition.Dense).allocate(wrapped)
-        out.append(_jit_ewald_sum(positions, nbrs.idx, box_j, jnp.asarray(choice.xi, positions.dtype), field,
-                                  choice.r_cut, choice.grid, choice.order, c_s, c_t))
-    return tuple(out)
+    kernels = ((1.0, 0.0), (0.0, 1.0))
+    choices = [tuning.choose_ewald(int(n), tuple(box_np), float(tol), c_s, c_t, 0.0, SUMS_SKIN) for c_s, c_t in kernels]
+    cutoff = max(c.r_cut for c in choices)
+    displacement, _ = space.periodic(box_np)
+    few_cells = bool(np.min(box_np) / (cutoff + SUMS_SKIN) < neighbors.CELLS_PER_SIDE)
+    builder = partition.neighbor_list(displacement, box_np, cutoff, dr_threshold=SUMS_SKIN, format=partition.Dense,
+                                      disable_cell_list=few_cells)
+    box_j = jnp.asarray(box_np, dtype)
+    field = jnp.asarray([0.0, 0.0, 1.0], dtype)
 
+    @jax.jit
+    def evaluate(positions, nbrs):
+        wrapped = jnp.mod(positions, box_j)
+        nbrs = nbrs.update(wrapped)
+        sums = tuple(ewald_sum(wrapped, nbrs.idx, box_j, jnp.asarray(c.xi, dtype), field, c.r_cut, c.grid, c.order,
+                               c_s, c_t) for c, (c_s, c_t) in zip(choices, kernels))
+        return sums, nbrs
+
+    state = {}
+
+    def sums(positions):
+        positions = jnp.asarray(positions, dtype)
+        if positions.shape != (n, 3):
+            raise ValueError(f"positions has shape {positions.shape}: this function takes ({n}, 3)")
+        if not np.all(np.isfinite(np.asarray(positions))):
+            raise ValueError("positions contain NaN or Inf: every coordinate must be finite")
+        if "nbrs" not in state:
+            state["nbrs"] = builder.allocate(jnp.mod(positions, box_j))
+        out, nbrs = evaluate(positions, state["nbrs"])
+        if nbrs.did_buffer_overflow:
+            state["nbrs"] = builder.allocate(jnp.mod(positions, box_j))
+            out, nbrs = evaluate(positions, state["nbrs"])
+        state["nbrs"] = nbrs
+        return out
+
+    sums.choices = tuple(choices)  # the tuned parameters of (u_s, u_t)
+    return sums
 
 
 #: A posteriori mesh check: the reference mesh is this much finer per axis, at spline order 8 (its

@@ -113,6 +113,15 @@ def test_periodic_sums_separately():
     assert rel_rms(u_t, reference(0.3, c_s=0.0, c_t=1.0)) <= 1e-6
     with pytest.raises(ValueError, match="NaN"):
         ewald.periodic_sums(np.full((3, 3), np.nan), (L, L, L))
+    # the fast path: one cached function per (box, N, tol, dtype), its list kept between calls
+    fn = ewald.periodic_sums_fn((L, L, L), x.shape[0], 1e-6)
+    assert fn is ewald.periodic_sums_fn((L, L, L), x.shape[0], 1e-6)
+    # a rigid shift within the skin gives the same sums, up to the mesh error (tol 1e-6 RMS; 1e-5 of
+    # the largest velocity leaves room for the worst sphere)
+    moved = np.mod(x + 0.1, L)
+    np.testing.assert_allclose(fn(moved)[1], u_t, rtol=0, atol=1e-5 * float(np.max(np.abs(u_t))))
+    with pytest.raises(ValueError, match="this function takes"):
+        fn(x[:10])
 
 
 def test_mean_velocity_is_zero():
