@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dipjax import Scene, ewald, integrate, neighbors, observables
+from dipjax import Scene, ewald, gradients, integrate, neighbors, observables, sweep
+from dipjax.scene import SPHERE_VOLUME
 
 BOX = (12.0, 12.0, 11.0)
 STEPS = 20
@@ -124,3 +125,75 @@ def test_stresslet_pressure_gradient():
     assert float(g[0]) == pytest.approx(float(fd_e), rel=1e-6)
     assert float(jnp.sum(g[1] * direction)) == pytest.approx(float(fd_x), rel=1e-6)
     assert float(g[2]) == pytest.approx(float(fd_t), rel=1e-6)
+
+
+# ------------------------------------------------------------------------------ dipjax.gradients
+def _dilute_state(walls=False, steps=0):
+    scene = Scene.create(20, BOX, walls=walls, tol=1e-3, dt=0.02)
+    state = integrate.init_state(scene, _contact_configuration(BOX[2]))
+    if steps:
+        state, _ = jax.jit(lambda s: integrate.rollout(s, scene, steps))(state)
+    return scene, state
+
+
+def test_lyapunov_tangent_matches_twin_trajectory():
+    """The tangent's total log growth over 100 steps equals that of a twin trajectory started
+    1e-7 away along the same direction (linear regime: relative error ~1e-7, over a growth of
+    order 1, so agreement to 1e-4 in the log); a uniform translation is a symmetry of the periodic
+    dynamics, so its growth is zero (up to the mesh's breaking of that symmetry)."""
+    scene, state = _dilute_state(steps=20)
+    rng = np.random.default_rng(5)
+    dx = jnp.asarray(rng.normal(size=state.positions.shape))
+    dx = dx / jnp.linalg.norm(dx)
+    est = gradients.lyapunov(scene, state, 100, renormalize_every=10, transient=0.0, tangent=(dx, 0 * dx))
+    total = float(np.sum(est.rates)) * 10 * float(scene.dt)
+    eps = 1e-7
+    run = jax.jit(lambda s: integrate.rollout(s, scene, 100, autodiff="forward"))
+    a, _ = run(state)
+    b, _ = run(integrate.State(state.positions + eps * dx, state.velocity, state.nbrs, state.step, state.key))
+    d = jnp.sqrt(jnp.sum((b.positions - a.positions) ** 2) + jnp.sum((scene.dt * (b.velocity - a.velocity)) ** 2))
+    assert total == pytest.approx(float(jnp.log(d / eps)), abs=1e-4)
+    assert abs(total) > 1e-2  # the tangent did change size
+    shift = jnp.ones_like(dx) / jnp.sqrt(dx.size)
+    still = gradients.lyapunov(scene, state, 100, renormalize_every=10, transient=0.0, tangent=(shift, 0 * shift))
+    # SPME's mesh breaks translation invariance at the level of its error: measured ~1.5e-9 per unit
+    # time, 1e8 below the exponents of the chaotic dynamics (~0.1)
+    assert np.max(np.abs(still.rates)) < 1e-6
+
+
+def test_pathwise_window_gradient_matches_finite_differences():
+    """The pathwise estimator's core (value_and_grad of the window-averaged Pi w.r.t. chi, starts
+    carried to the box box_of(chi) in box-scaled coordinates, vmapped) against central differences
+    of the same window means; h = 1e-6 on chi = 0.18 (Lz ~ 11): errors ~1e-9 relative."""
+    n, phi = 20, 20 * SPHERE_VOLUME / (BOX[0] * BOX[1] * BOX[2])
+    box_fn = lambda c: gradients.box_of(n, phi, c)  # noqa: E731
+    chi = 2.0 / BOX[2]
+    np.testing.assert_allclose(np.asarray(box_fn(chi)), sweep.member_box(n, phi, chi), rtol=1e-12)
+    scene, state = _dilute_state(walls=True, steps=10)
+    starts = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), state)
+    starts = integrate.State(starts.positions.at[1].add(0.01), starts.velocity, starts.nbrs, starts.step, starts.key)
+    scene = scene.replace(box=box_fn(chi))
+    grads, values, flags = gradients.pathwise_gradients(scene, starts, box_fn, chi, 15)
+    assert bool(jnp.all(flags.ok))
+    h = 1e-6
+    plus = gradients.pathwise_gradients(scene, starts, box_fn, chi + h, 15)[1]
+    minus = gradients.pathwise_gradients(scene, starts, box_fn, chi - h, 15)[1]
+    np.testing.assert_allclose(np.asarray(grads), np.asarray((plus - minus) / (2 * h)), rtol=1e-6)
+    assert float(jnp.min(jnp.abs(grads))) > 1e-6
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    (dict(wrt="lz"), "wrt='lz' is not allowed"), (dict(method="adjoint"), "method='adjoint'"),
+    (dict(observable="entropy"), "observable='entropy'"), (dict(replicas=1), "replicas=1"),
+    (dict(chi=1.5), "chi=1.5"), (dict(phi=0.7), "phi=0.7"),
+])
+def test_pressure_derivative_bad_input(kwargs, fragment):
+    args = dict(n=20, phi=0.1, chi=0.1)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=fragment.replace("(", r"\(")):
+        gradients.pressure_derivative(**args)
+
+
+def test_unpackable_volume_fraction_is_one_line():
+    with pytest.raises(ValueError, match="cannot be packed"):
+        gradients.pressure_derivative(200, 0.6, 0.9)

@@ -1,0 +1,433 @@
+"""Sensitivities of the particle pressure: chaos diagnostic, two estimators of d<Pi>/dchi (or
+d<Pi>/dphi), and the confinement at which <Pi> takes a target value (optax).
+
+The dynamics is chaotic. A tangent (or adjoint) of a trajectory grows like exp(lambda t), lambda
+the largest Lyapunov exponent (`lyapunov`), so the end-to-end gradient of a long time average
+explodes: its variance grows like exp(2 lambda t) and it is *not* an estimator of d<Pi>/dchi.
+This module therefore offers
+
+* method="fd": ensemble finite differences with common random numbers. Replicas at chi - delta,
+  chi, chi + delta start from the same box-scaled packing, burn in, average Pi over a long run;
+  the slope (Pi(chi + delta) - Pi(chi - delta)) / (2 delta) per replica, mean and standard error
+  over the replicas. Unbiased up to O(delta^2); the baseline.
+* method="pathwise": jax.grad of the Pi averaged over a short window (one to MAX_WINDOW_LYAPUNOV
+  Lyapunov times), started from many points of steady-state trajectories (vmapped), averaged over
+  the starts; error from the spread of the per-replica means. Short windows miss the slow
+  relaxation of the structure after a change of chi (a bias, measured against "fd" in
+  benchmarks/gradients.py); long ones explode. A window beyond MAX_WINDOW_LYAPUNOV Lyapunov times
+  is refused.
+
+Every estimate carries an error bar. Geometry: at fixed N and phi, wrt="chi" changes Lz = 2 / chi
+between walls with Lx = Ly = sqrt(V / Lz) (V = N (4/3) pi / phi); wrt="phi" scales a periodic cube
+(no walls). A state is carried to a nearby box in box-scaled coordinates: x / L per axis, and
+between walls (z - 1) / (Lz - 2), so spheres touching a wall keep touching it.
+Units: Pi in eps E0^2, chi dimensionless, times eta / (eps E0^2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dipjax import contact, integrate, observables, packing
+from dipjax.analysis import REGISTRY
+from dipjax.scene import SPHERE_VOLUME, Scene
+
+#: Stress parts of each pressure `dipjax analyze` reports (Pi = -tr(sum of parts) / 3).
+PRESSURES = {"pressure": ("icep", "h"), "pressure_contact": ("p",), "pressure_total": ("icep", "h", "p")}
+#: Longest pathwise window, in Lyapunov times: the gradient's variance grows like exp(2 t / T_L).
+MAX_WINDOW_LYAPUNOV = 3.0
+WRT = ("chi", "phi")
+METHODS = ("fd", "pathwise")
+
+
+# ------------------------------------------------------------------------------------- geometry
+def box_of(n: int, phi, chi=None):
+    """Box (3,) of n spheres at volume fraction phi: with chi, Lz = 2/chi and Lx = Ly = sqrt(V/Lz);
+    without, a cube. Differentiable in phi and chi (jnp)."""
+    volume = n * SPHERE_VOLUME / phi
+    if chi is None:
+        side = volume ** (1.0 / 3.0)
+        return jnp.stack([side, side, side])
+    lz = 2.0 / chi
+    lxy = jnp.sqrt(volume / lz)
+    return jnp.stack([lxy, lxy, lz])
+
+
+def rescale(positions, old_box, new_box, walls: bool):
+    """Carry positions (N, 3) from old_box to new_box in box-scaled coordinates (x / L; between walls
+    (z - 1) / (Lz - 2) in z). Differentiable in both boxes."""
+    ratio = new_box / old_box
+    x = positions * ratio
+    if walls:
+        z = 1.0 + (positions[:, 2] - 1.0) * (new_box[2] - 2.0) / (old_box[2] - 2.0)
+        x = x.at[:, 2].set(z)
+    return x
+
+
+# ------------------------------------------------------------------------------------- pressure
+def _stress_parts(x, u, idx, scene: Scene, parts):
+    """{part: Sigma (3, 3)} at positions x (velocity u evaluated there, for the contact part)."""
+    volume = scene.box[0] * scene.box[1] * scene.box[2]
+    out = {}
+    if "icep" in parts or "h" in parts:
+        s = observables.stresslets(x, scene.box, scene.field)
+        out["icep"], out["h"] = (observables.particle_stress(s.icep, volume), observables.particle_stress(s.h, volume))
+    if "p" in parts:  # as dipjax analyze: the projection of an Euler move from (x, u)
+        _, disp, _ = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)
+        out["p"] = observables.particle_stress(observables.contact_stresslet(x, idx, disp, scene), volume)
+    return out
+
+
+def pressure_of(x, u, idx, scene: Scene, observable: str = "pressure"):
+    """The pressure `observable` (a PRESSURES name, as `dipjax analyze` reports it) of one frame."""
+    parts = PRESSURES[observable]
+    sigma = _stress_parts(x, u, idx, scene, parts)
+    return observables.particle_pressure(sum(sigma[p] for p in parts))
+
+
+REMAT = ("nested", "step", "none")
+
+
+def window_pressure(state: integrate.State, scene: Scene, steps: int, observable: str = "pressure",
+                    autodiff: str = "reverse", segment: int | None = None, remat: str = "nested"):
+    """Pi averaged over `steps` steps from `state` (each step's frame: positions and the velocity
+    evaluated there). Returns (mean Pi, final state, StepFlags). Pure; jit/vmap/grad it.
+
+    Reverse mode keeps only segment-boundary states and, while one segment is recomputed, that
+    segment's states (two-level jax.checkpoint, segment default ~sqrt(steps)): memory
+    O((steps / segment + segment) x state) at ~2 extra forward passes. remat="step" checkpoints
+    each step only (O(steps x state)); "none" keeps every intermediate (for measurements).
+    """
+    if remat not in REMAT:
+        _fail("remat", remat, f"choose one of {REMAT}")
+    one = lambda s: integrate.step(s, scene, autodiff=autodiff)  # noqa: E731
+    if remat != "none":
+        one = jax.checkpoint(one)
+
+    def body(carry, _):
+        s, flags, total = carry
+        new, u, info = one(s)
+        pi = pressure_of(s.positions, u, new.nbrs.idx, scene, observable)
+        return (new, integrate._update_flags(flags, s, new, u, info), total + pi), None
+
+    def run(carry, length):
+        return jax.lax.scan(body, carry, None, length=length)[0]
+
+    if remat != "nested":
+        final, flags, total = run((state, integrate.no_flags(), jnp.zeros((), state.positions.dtype)), steps)
+        return total / steps, final, flags
+    segment = max(1, int(math.isqrt(steps))) if segment is None else int(segment)
+    whole = jax.checkpoint(lambda c: run(c, segment))
+    carry = (state, integrate.no_flags(), jnp.zeros((), state.positions.dtype))
+    carry = jax.lax.scan(lambda c, _: (whole(c), None), carry, None, length=steps // segment)[0]
+    if steps % segment:
+        carry = jax.checkpoint(lambda c: run(c, steps % segment))(carry)
+    final, flags, total = carry
+    return total / steps, final, flags
+
+
+# ------------------------------------------------------------------------------------- Lyapunov
+class LyapunovEstimate(NamedTuple):
+    """Largest Lyapunov exponent (1 / time units) with its standard error; lyapunov_time = 1 /
+    exponent; rates (blocks,) the growth rate of each renormalisation block (after the discarded
+    transient); flags the StepFlags of the run; renormalize_every (steps)."""
+
+    exponent: float
+    error: float
+    lyapunov_time: float
+    rates: np.ndarray
+    flags: Any
+    renormalize_every: int
+
+
+def _tangent_blocks(state, tangent, scene, blocks, every):
+    def f(x, v, s):
+        new, u, info = integrate.step(integrate.State(x, v, s.nbrs, s.step, s.key), scene, autodiff="forward")
+        return (new.positions, new.velocity), (new, u, info)
+
+    def inner(carry, _):
+        s, (dx, dv), flags = carry
+        _, tangent, (new, u, info) = jax.jvp(lambda x, v: f(x, v, s), (s.positions, s.velocity), (dx, dv),
+                                             has_aux=True)
+        return (new, tangent, integrate._update_flags(flags, s, new, u, info)), None
+
+    def block(carry, _):
+        carry, _ = jax.lax.scan(inner, carry, None, length=every)
+        s, (dx, dv), flags = carry
+        norm = jnp.sqrt(jnp.sum(dx * dx) + jnp.sum((scene.dt * dv) ** 2))
+        return (s, (dx / norm, dv / norm), flags), jnp.log(norm)
+
+    (final, _, flags), logs = jax.lax.scan(block, (state, tangent, integrate.no_flags()), None, length=blocks)
+    return final, logs, flags
+
+
+_tangent_blocks_jit = jax.jit(_tangent_blocks, static_argnames=("blocks", "every"))
+
+
+def lyapunov(scene: Scene, state: integrate.State, steps: int, *, renormalize_every: int = 10,
+             transient: float = 0.2, seed: int = 0, tangent=None) -> LyapunovEstimate:
+    """Largest Lyapunov exponent of the dynamics from `state`, by forward-mode tangent propagation.
+
+    A random tangent (positions and the AB2 velocity memory, unit norm with velocities weighted by
+    dt) is pushed through `steps` steps with jax.jvp (contact projection in its forward-mode
+    form) in a lax.scan, renormalised every `renormalize_every` steps; the first `transient`
+    fraction of the blocks (alignment with the leading direction) is discarded. Exponent = mean
+    log growth per unit time, error from the blocks' autocorrelation (observables.mean_error).
+    state should be in steady state (burned in). tangent: optional initial (dx, dv), each (N, 3),
+    instead of the random one. Returns LyapunovEstimate.
+    """
+    blocks = int(steps) // int(renormalize_every)
+    if blocks < 10:
+        raise ValueError(f"steps={steps} gives {blocks} renormalisation blocks of {renormalize_every} steps; "
+                         "at least 10 are needed")
+    if not (0 <= transient < 0.9):
+        raise ValueError(f"transient={transient} is not allowed: a fraction in [0, 0.9)")
+    if tangent is None:
+        k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+        dx = jax.random.normal(k1, state.positions.shape, state.positions.dtype)
+        dv = jax.random.normal(k2, state.velocity.shape, state.velocity.dtype)
+    else:
+        dx, dv = (jnp.asarray(t, state.positions.dtype) for t in tangent)
+    norm = jnp.sqrt(jnp.sum(dx * dx) + jnp.sum((scene.dt * dv) ** 2))
+    _, logs, flags = _tangent_blocks_jit(state, (dx / norm, dv / norm), scene, blocks=blocks,
+                                         every=int(renormalize_every))
+    rates = np.asarray(logs)[int(transient * blocks):] / (int(renormalize_every) * float(scene.dt))
+    est = observables.mean_error(rates)
+    exponent = float(est.mean)
+    return LyapunovEstimate(exponent, float(est.error), (1.0 / exponent) if exponent > 0 else math.inf, rates,
+                            jax.tree_util.tree_map(np.asarray, flags), int(renormalize_every))
+
+
+# ------------------------------------------------------------------------------------- estimators
+@dataclasses.dataclass(frozen=True)
+class Derivative:
+    """An estimate of d<Pi>/d(wrt) with its standard error (units eps E0^2 per unit chi or phi);
+    pressure: <Pi> at the point with its error; details: method, windows, replicas, cost, Lyapunov
+    time, per-replica values."""
+
+    value: float
+    error: float
+    pressure: float
+    pressure_error: float
+    details: dict
+
+
+def _fail(name, value, allowed):
+    raise ValueError(f"{name}={value!r} is not allowed: {allowed}")
+
+
+def _check_args(n, phi, chi, wrt, method, observable, replicas):
+    if wrt not in WRT:
+        _fail("wrt", wrt, f"choose one of {WRT}")
+    if method not in METHODS:
+        _fail("method", method, f"choose one of {METHODS}")
+    if observable not in PRESSURES:
+        _fail("observable", observable, f"choose a pressure that dipjax analyze reports: {tuple(PRESSURES)}")
+    assert observable in REGISTRY  # one list of names with analyze
+    if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or replicas < 2:
+        _fail("replicas", replicas, "an error bar needs at least 2 replicas")
+    if wrt == "chi" and (chi is None or not (0 < float(chi) < 1)):
+        _fail("chi", chi, "the confinement 2a/Lz must lie in (0, 1) (Lz > one diameter)")
+    if not (0 < float(phi) < packing.PHI_RCP):
+        _fail("phi", phi, f"the volume fraction must lie in (0, {packing.PHI_RCP})")
+
+
+def _geometry(n, phi, chi, wrt):
+    """(parameter value, box function p -> box, walls)."""
+    if wrt == "chi":
+        return float(chi), (lambda c: box_of(n, phi, c)), True
+    return float(phi), (lambda p: box_of(n, p)), False
+
+
+def _packings(n, box, walls, replicas, seed):
+    box_np = np.asarray(box, float)
+    if float(n * SPHERE_VOLUME / np.prod(box_np)) > packing.max_phi(box_np, walls):
+        raise ValueError(f"phi={n * SPHERE_VOLUME / np.prod(box_np):.4g} cannot be packed in the box "
+                         f"{np.round(box_np, 3).tolist()} (walls={walls}): at most {packing.max_phi(box_np, walls):.4g}")
+    return [packing.random_packing(n, box_np, walls=walls, seed=seed + r) for r in range(replicas)]
+
+
+def _batch(n, boxes, walls, scene_kwargs):
+    from dipjax import sweep
+    return sweep.batch_scene(n, np.asarray(boxes, float), walls=walls, **scene_kwargs)
+
+
+def _run_batch(batch, positions, fn):
+    """fn(state, scene) vmapped over the batch; reallocates the neighbour list on overflow."""
+    from dipjax import sweep
+    capacity = None
+    while True:
+        state, _, capacity = sweep.init_batch(batch, positions, capacity=capacity)
+        out = fn(state, batch.scene)
+        if not bool(np.any(np.asarray(out[-1].overflow))):
+            return out
+        capacity = int(math.ceil(capacity * 1.5)) + 1
+
+
+def _fold(flags):
+    """StepFlags with a leading axis folded into one."""
+    return integrate.StepFlags(jnp.any(flags.overflow, 0), jnp.any(flags.contact_capped, 0),
+                               jnp.max(flags.max_sweeps, 0), jnp.max(flags.first_nonfinite_step, 0))
+
+
+def _merge(a, b):
+    """Two StepFlags combined (either went wrong: it went wrong)."""
+    return integrate.StepFlags(a.overflow | b.overflow, a.contact_capped | b.contact_capped,
+                               jnp.maximum(a.max_sweeps, b.max_sweeps),
+                               jnp.where(a.first_nonfinite_step >= 0, a.first_nonfinite_step, b.first_nonfinite_step))
+
+
+@jax.jit
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def pressure_derivative(n: int, phi: float, chi: float | None = None, *, wrt: str = "chi", method: str = "fd",
+                        observable: str = "pressure", replicas: int = 8, steps: int = 3000, burn_in: int = 1000,
+                        window: int | None = None, window_lyapunov: float = 1.0, starts: int = 4, delta: float | None = None,
+                        lyapunov_steps: int = 400, seed: int = 0, sample_every: int = 10,
+                        **scene_kwargs) -> Derivative:
+    """d<Pi>/dchi (wrt="chi", walls, fixed N and phi: Lz = 2/chi, Lx = Ly = sqrt(V/Lz)) or d<Pi>/dphi
+    (wrt="phi", periodic cube, fixed N) with a standard error.
+
+    method="fd": `replicas` packings at the point, each carried (box-scaled) to p - delta, p, p + delta
+    (delta default 0.2 p), run burn_in steps, then Pi averaged over `steps` steps (every
+    sample_every); per-replica slope by central difference; mean and spread error over replicas.
+    method="pathwise": `replicas` trajectories at p burn in, then `starts` window starts per replica
+    spaced by steps // starts; at each, jax.grad of Pi averaged over `window` steps (default
+    window_lyapunov Lyapunov times, measured with `lyapunov` over lyapunov_steps); mean and error over the
+    replicas' means. A window longer than MAX_WINDOW_LYAPUNOV Lyapunov times (or a non-chaotic
+    run) is refused: long backpropagation through chaos explodes. Short windows are biased low in
+    structural relaxation: compare with "fd".
+    observable: a pressure `dipjax analyze` reports (PRESSURES). scene_kwargs go to Scene.create
+    (tol, dt, near_field, ...).
+    """
+    _check_args(n, phi, chi, wrt, method, observable, replicas)
+    p0, box_fn, walls = _geometry(n, phi, chi, wrt)
+    t0 = time.perf_counter()
+    box0 = np.asarray(box_fn(p0))
+    xs = _packings(n, box0, walls, replicas, seed)
+    if method == "fd":
+        return _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_every, scene_kwargs, t0, wrt)
+    return _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, window_lyapunov, starts,
+                     lyapunov_steps, scene_kwargs, t0, wrt, seed)
+
+
+def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_every, scene_kwargs, t0, wrt):
+    delta = 0.2 * p0 if delta is None else float(delta)
+    if not (0 < delta < p0):
+        _fail("delta", delta, f"a step in (0, {p0:g})")
+    ps = (p0 - delta, p0, p0 + delta)
+    boxes = [np.asarray(box_fn(p)) for p in ps]
+    box0 = boxes[1]
+    batch = _batch(n, [b for _ in xs for b in boxes], walls, scene_kwargs)
+    positions = [np.asarray(rescale(jnp.asarray(x), jnp.asarray(box0), jnp.asarray(b), walls)) for x in xs
+                 for b in boxes]
+    samples = max(1, steps // sample_every)
+
+    def run(state, scene):
+        state, burn_flags = integrate.rollout(state, scene, burn_in)
+
+        def block(carry, _):
+            s, flags = carry
+            pi, s, f = window_pressure(s, scene, sample_every, observable)
+            return (s, _merge(flags, f)), pi
+
+        (state, flags), pis = jax.lax.scan(block, (state, burn_flags), None, length=samples)
+        return pis, flags
+
+    pis, flags = _run_batch(batch, positions, jax.jit(jax.vmap(run)))
+    _check_flags(flags)
+    pis = np.asarray(pis).reshape(len(xs), 3, samples)
+    means = pis.mean(axis=-1)
+    slopes = (means[:, 2] - means[:, 0]) / (2 * delta)
+    r = len(xs)
+    return Derivative(float(slopes.mean()), float(slopes.std(ddof=1) / math.sqrt(r)), float(means[:, 1].mean()),
+                      float(means[:, 1].std(ddof=1) / math.sqrt(r)),
+                      dict(method="fd", wrt=wrt, point=p0, delta=delta, replicas=r, burn_in=burn_in, steps=steps,
+                           slopes=slopes.tolist(), pressures=means.tolist(), simulated_steps=3 * r * (burn_in + steps),
+                           wall_seconds=time.perf_counter() - t0))
+
+
+def _check_flags(flags):
+    f = jax.tree_util.tree_map(np.asarray, flags)
+    if np.any(f.contact_capped) or np.any(f.first_nonfinite_step >= 0):
+        raise FloatingPointError(f"a run went wrong (contact capped: {bool(np.any(f.contact_capped))}, first "
+                                 f"non-finite step: {int(np.max(f.first_nonfinite_step))}); reduce dt")
+
+
+def pathwise_gradients(scene: Scene, starts: integrate.State, box_fn, p0: float, window: int,
+                       observable: str = "pressure"):
+    """jax.grad of the window-averaged Pi w.r.t. the parameter p at p0, for a batch of start states
+    (leading axis B, at box box_fn(p0)), each restarted (Euler first step) in box-scaled
+    coordinates at box_fn(p). Returns (gradients (B,), window means (B,), StepFlags batched)."""
+    walls = scene.walls
+
+    def one(p, start):
+        box = box_fn(p)
+        sc = scene.replace(box=box)
+        x = rescale(start.positions, scene.box, box, walls)
+        s = integrate.State(x, jnp.zeros_like(x), start.nbrs, jnp.zeros_like(start.step), start.key)
+        mean, _, flags = window_pressure(s, sc, window, observable)
+        return mean, flags
+
+    grad = jax.value_and_grad(one, has_aux=True)
+    (values, flags), grads = jax.vmap(grad, in_axes=(None, 0))(jnp.asarray(p0, scene.real_dtype), starts)
+    return grads, values, flags
+
+
+_pathwise_jit = jax.jit(pathwise_gradients, static_argnames=("box_fn", "window", "observable"))
+
+
+def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, window_lyapunov, starts,
+              lyapunov_steps, scene_kwargs, t0, wrt, seed):
+    box0 = np.asarray(box_fn(p0))
+    batch = _batch(n, [box0] * len(xs), walls, scene_kwargs)
+    scene = batch.members[0]
+    spacing = max(1, steps // starts)
+
+    def run(state, scene_b):
+        state, flags = integrate.rollout(state, scene_b, burn_in)
+
+        def seg(s, _):
+            s, f = integrate.rollout(s, scene_b, spacing)
+            return s, (s, f)
+
+        _, (states, fl) = jax.lax.scan(seg, state, None, length=starts)
+        return states, state, _merge(flags, _fold(fl))
+
+    states, burned, flags = _run_batch(batch, xs, jax.jit(jax.vmap(run)))
+    _check_flags(flags)
+    lyap = lyapunov(scene, _take(burned, 0), lyapunov_steps, seed=seed)
+    if not (lyap.exponent > 2 * lyap.error):
+        raise ValueError(f"the Lyapunov exponent {lyap.exponent:.3g} +- {lyap.error:.2g} is not resolved from "
+                         "zero here: raise lyapunov_steps (the pathwise window is chosen from it)")
+    t_l = lyap.lyapunov_time
+    if window is None:
+        window = max(1, int(round(float(window_lyapunov) * t_l / float(scene.dt))))
+    window_tl = window * float(scene.dt) / t_l
+    if window_tl > MAX_WINDOW_LYAPUNOV:
+        raise ValueError(f"window={window} steps is {window_tl:.2g} Lyapunov times (T_L = {t_l:.3g}); the pathwise "
+                         f"gradient explodes beyond {MAX_WINDOW_LYAPUNOV:g}: use window <= "
+                         f"{int(MAX_WINDOW_LYAPUNOV * t_l / float(scene.dt))}")
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), states)
+    grads, values, gflags = _pathwise_jit(scene, flat, box_fn, p0, int(window), observable)
+    _check_flags(gflags)
+    r = len(xs)
+    g = np.asarray(grads).reshape(r, starts)
+    v = np.asarray(values).reshape(r, starts)
+    per_replica = g.mean(axis=1)
+    return Derivative(float(per_replica.mean()), float(per_replica.std(ddof=1) / math.sqrt(r)), float(v.mean()),
+                      float(v.mean(axis=1).std(ddof=1) / math.sqrt(r)),
+                      dict(method="pathwise", wrt=wrt, point=p0, window=int(window), window_lyapunov_times=window_tl,
+                           lyapunov_exponent=lyap.exponent, lyapunov_error=lyap.error, lyapunov_time=t_l,
+                           replicas=r, starts=starts, burn_in=burn_in, gradients=g.tolist(),
+                           gradient_std=float(g.std(ddof=1)),
+                           simulated_steps=r * (burn_in + starts * spacing) + lyapunov_steps,
+                           gradient_steps=r * starts * int(window), wall_seconds=time.perf_counter() - t0))
