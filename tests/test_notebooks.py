@@ -1,4 +1,5 @@
-"""The notebooks execute end to end (at a small size)."""
+"""The notebooks execute end to end at their small (CI) size, without overwriting the committed,
+executed copies. The paper-reproduction notebooks share one run cache per test session."""
 import os
 import pathlib
 
@@ -10,16 +11,34 @@ nbclient = pytest.importorskip("nbclient")
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
 
+@pytest.fixture(scope="session")
+def run_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("notebook_runs")
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes(path, monkeypatch):
+def test_notebook_executes(path, monkeypatch, run_cache):
     monkeypatch.setenv("DIPJAX_NOTEBOOK_N", "60")
     monkeypatch.setenv("DIPJAX_NOTEBOOK_STEPS", "300")
+    monkeypatch.setenv("DIPJAX_SIZE", "small")
+    monkeypatch.setenv("DIPJAX_CACHE", str(run_cache))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
-    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+    nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
                             resources={"metadata": {"path": str(path.parent)}}).execute()
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert not [o for o in outputs if o.get("output_type") == "error"]
+    errors = [f"{o.get('ename')}: {o.get('evalue')}" for o in outputs if o.get("output_type") == "error"]
+    assert not errors, errors
+
+
+def test_committed_notebooks_carry_their_outputs():
+    """A reader sees every figure without running anything: each committed notebook is executed."""
+    for path in NOTEBOOKS:
+        nb = nbformat.read(path, as_version=4)
+        code = [c for c in nb.cells if c.cell_type == "code"]
+        assert code and all(c.get("outputs") for c in code[:1]), f"{path.name} is committed without outputs"
+        assert any(o.get("data", {}).get("image/png") for c in code for o in c.get("outputs", [])), \
+            f"{path.name} holds no figure"
 
 
 def test_there_are_notebooks():

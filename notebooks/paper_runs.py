@@ -1,0 +1,137 @@
+"""Runs behind the paper-reproduction notebooks: one cached H5MD run per (phi, chi, n, steps, seed).
+
+Sizes (environment variable DIPJAX_SIZE):
+  small   CI: n = 120, 300 steps, two volume fractions and two confinements (about a minute);
+  medium  what the committed notebooks show: n = 200, 2000 steps (t = 10), six volume fractions,
+          five confinements;
+  paper   the paper's box (L = 20 periodic, n from phi; Lz = 2/chi with walls), 10000 steps.
+A run already in the cache with the same parameters is reused, so the notebooks share runs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import dipjax  # noqa: E402
+from dipjax import Scene, packing  # noqa: E402
+from dipjax.scene import SPHERE_VOLUME  # noqa: E402
+
+SIZES = {
+    "small": dict(n=120, steps=300, phis=(0.1, 0.3), chis=(0.1, 0.2), chi_phis=(0.1,), save_every=10),
+    "medium": dict(n=200, steps=2000, phis=(0.05, 0.1, 0.2, 0.3, 0.4, 0.5), chis=(0.05, 0.1, 0.15, 0.2, 0.25),
+                   chi_phis=(0.05, 0.1, 0.2), save_every=10),
+    "paper": dict(n=None, steps=10000, phis=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6),
+                  chis=(0.05, 0.1, 0.15, 0.2, 0.25), chi_phis=(0.05, 0.1, 0.15, 0.2, 0.25), save_every=10),
+}
+DT = 0.005
+PAPER_BOX = 20.0
+CACHE = pathlib.Path(os.environ.get("DIPJAX_CACHE", pathlib.Path(__file__).parent / ".cache"))
+
+
+def size() -> str:
+    name = os.environ.get("DIPJAX_SIZE", "small")
+    if name not in SIZES:
+        raise ValueError(f"DIPJAX_SIZE={name!r}: choose one of {tuple(SIZES)}")
+    return name
+
+
+def settings() -> dict:
+    return dict(SIZES[size()], size=size(), dt=DT)
+
+
+def scene_for(phi: float, chi: float | None = None) -> Scene:
+    """The Scene of one run: n spheres at phi, periodic, or between walls at confinement chi = 2/Lz."""
+    s = settings()
+    if chi is None:
+        if s["n"] is None:
+            return Scene.from_box((PAPER_BOX,) * 3, phi, dt=DT)
+        return Scene.from_phi(s["n"], phi, dt=DT)
+    lz = 2.0 / chi
+    n = s["n"] if s["n"] is not None else int(round(phi * PAPER_BOX ** 2 * lz / SPHERE_VOLUME))
+    lxy = math.sqrt(n * SPHERE_VOLUME / phi / lz)
+    return Scene.create(n, (lxy, lxy, lz), walls=True, dt=DT)
+
+
+def run(phi: float, chi: float | None = None, seed: int = 0) -> pathlib.Path:
+    """Path of the cached run at (phi, chi, seed), simulated first if it is not in the cache."""
+    s = settings()
+    scene = scene_for(phi, chi)
+    tag = f"phi{phi:g}_" + ("periodic" if chi is None else f"chi{chi:g}") + f"_n{scene.n}_steps{s['steps']}_seed{seed}"
+    CACHE.mkdir(parents=True, exist_ok=True)
+    path = CACHE / f"{tag}.h5"
+    done = CACHE / f"{tag}.json"
+    if done.exists() and path.exists():
+        return path
+    for stale in (path, pathlib.Path(str(path) + ".ckpt")):
+        if stale.exists():
+            stale.unlink()
+    t0 = time.perf_counter()
+    dipjax.simulate(scene, packing.pack(scene, seed=seed), s["steps"], save_every=s["save_every"], out=str(path),
+                    parameters=dict(seed=seed, phi=phi, chi=-1.0 if chi is None else chi))
+    done.write_text(json.dumps(dict(phi=phi, chi=chi, seed=seed, n=scene.n, steps=s["steps"], dt=DT,
+                                    wall_s=round(time.perf_counter() - t0, 1))))
+    return path
+
+
+def wall_times() -> dict:
+    """Wall time (s) of every cached run, keyed by file name."""
+    return {p.stem: json.loads(p.read_text())["wall_s"] for p in sorted(CACHE.glob("*.json"))}
+
+
+if __name__ == "__main__":
+    import sys
+
+    s = settings()
+    which = sys.argv[1:] or ["phi", "chi"]
+    if "phi" in which:
+        for phi in s["phis"]:
+            print(run(phi), flush=True)
+            print(run(phi, chi=0.1), flush=True)
+    if "chi" in which:
+        for phi in s["chi_phis"]:
+            for chi in s["chis"]:
+                print(run(phi, chi=chi), flush=True)
+
+
+RESULTS = pathlib.Path(__file__).parent.parent / "benchmarks" / "results" / "paper"
+
+
+def skip_steps() -> int:
+    """Transient dropped before averaging: the first fifth of the run (the paper drops 100 steps)."""
+    return settings()["steps"] // 5
+
+
+def analyze(phi: float, chi: float | None = None, seed: int = 0, observables=None) -> dict:
+    """dipjax.analyze of the cached run at (phi, chi, seed) (simulated first if needed)."""
+    kwargs = {} if observables is None else dict(observables=tuple(observables))
+    return dipjax.analyze(str(run(phi, chi, seed)), skip=skip_steps(), **kwargs)
+
+
+def value(results: dict, name: str):
+    """(value, error) of one observable as NumPy arrays (error None where it has none)."""
+    import numpy as np
+
+    r = results[name]
+    return np.asarray(r["value"]), (None if r.get("error") is None else np.asarray(r["error"]))
+
+
+def save(name: str, data: dict, fig=None) -> None:
+    """Store a figure's numbers (and PNG) under benchmarks/results/paper/<size>/ (not in CI's small size)."""
+    if size() == "small":
+        return
+    out = RESULTS / size()
+    out.mkdir(parents=True, exist_ok=True)
+    meta = dict(size=size(), settings={k: v for k, v in settings().items()}, jax=jax.__version__,
+                dipjax=dipjax.__version__, device=str(jax.devices()[0]), dtype="float64",
+                command=f"DIPJAX_SIZE={size()} python notebooks/src/execute.py notebooks/<notebook>.ipynb",
+                run_wall_s=wall_times())
+    with open(out / f"{name}.json", "w") as fh:
+        json.dump(dict(meta=meta, data=data), fh, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    if fig is not None:
+        fig.savefig(out / f"{name}.png", dpi=120, bbox_inches="tight")

@@ -1,0 +1,149 @@
+"""Writes the paper-reproduction notebooks 02, 04, 05 and 06 (python notebooks/src/make_paper_notebooks.py).
+
+Each runs small by default (CI) and larger with DIPJAX_SIZE=medium or DIPJAX_SIZE=paper; runs are
+cached in notebooks/.cache by notebooks/paper_runs.py and shared between the notebooks."""
+import nbformat as nbf
+
+SETUP = """import jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+import matplotlib.pyplot as plt
+import dipjax
+from dipjax import plot as dplot
+import paper_runs as pr
+
+S = pr.settings()
+print("size:", S["size"], {k: S[k] for k in ("n", "steps", "dt", "phis")}, "transient dropped:", pr.skip_steps(), "steps")"""
+
+SIZE_NOTE = ("Sizes: `DIPJAX_SIZE=small` (CI, default), `medium` (what the committed outputs show) or `paper`\n"
+             "(the paper's L = 20 box; hours on a laptop). The committed outputs state their size in the first\n"
+             "printed line. Error bars are block errors with the integrated correlation time; where a run is too\n"
+             "short for them, dipjax marks the observable unconverged and the error is a lower bound (printed).")
+
+
+def notebook(title, intro, cells):
+    out = [nbf.v4.new_markdown_cell(f"# {title}\n\n{intro}\n\n{SIZE_NOTE}"), nbf.v4.new_code_cell(SETUP)]
+    for kind, text in cells:
+        out.append(nbf.v4.new_markdown_cell(text) if kind == "md" else nbf.v4.new_code_cell(text))
+    return nbf.v4.new_notebook(cells=out, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
+                                                                   "language": "python"}})
+
+
+DYNAMICS = notebook(
+    "Suspension dynamics: MSD, velocity autocorrelation, relaxation time, mean gap (paper Figs. 1-4)",
+    "Periodic suspensions at several volume fractions, DEP + ICEP with the near field (the paper's method).",
+    [("code", """res = {phi: pr.analyze(phi, observables=("msd", "vacf", "relaxation_time", "mean_gap")) for phi in S["phis"]}
+fig = dplot.msd({f"phi={phi:g}": (r["msd"]["time"], r["msd"]["value"]) for phi, r in res.items()})
+fig2 = dplot.velocity_autocorrelation({f"phi={phi:g}": (r["vacf"]["time"], r["vacf"]["value"]) for phi, r in res.items()})"""),
+     ("md", "Relaxation time (first global minimum of C_uu) and mean interparticle gap against phi (paper Figs. 3, 4)."),
+     ("code", """phis = np.array(S["phis"])
+tau = np.array([res[p]["relaxation_time"]["value"] for p in phis])
+gap = np.array([pr.value(res[p], "mean_gap")[0] for p in phis])
+gap_err = np.array([pr.value(res[p], "mean_gap")[1] for p in phis])
+fig3, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2))
+a1.loglog(phis, tau[:, 0], "o-", label="x"); a1.loglog(phis, tau[:, 1], "s-", label="z")
+a1.set_xlabel("phi"); a1.set_ylabel("relaxation time"); a1.legend()
+a2.errorbar(phis, gap, yerr=gap_err, marker="o"); a2.set_xscale("log"); a2.set_yscale("log")
+a2.set_xlabel("phi"); a2.set_ylabel("mean gap h / a")
+fig3.tight_layout()
+for p, t, g, e in zip(phis, tau, gap, gap_err):
+    print(f"phi={p:5.3f}  tau_x={t[0]:.3g}  tau_z={t[1]:.3g}  mean gap={g:.4g} +- {e:.2g}  "
+          f"(gap converged: {res[p]['mean_gap']['converged']})")
+pr.save("dynamics", dict(phi=phis, relaxation_time_xz=tau, mean_gap=gap, mean_gap_error=gap_err), fig3)"""),
+     ("md", "The paper reports tau ~ phi^-0.5 (dilute), ~phi^-1 (semi-dilute), a rise between phi = 0.35 and 0.475, and\n"
+            "h ~ phi^-1/3 in the dilute regime. Compare with the printed numbers: they are what dipjax measured.")])
+
+MICRO = notebook(
+    "Microstructure: pair distribution maps and entropy (paper Figs. 5-6)",
+    "g(sgn(x) r, z) of periodic suspensions, and the normalised entropy deviation 1 - S/S_max.",
+    [("code", """res = {phi: pr.analyze(phi, observables=("pair_distribution", "entropy")) for phi in S["phis"]}
+from dipjax.observables import Distribution
+dists = []
+for phi, r in res.items():
+    g = np.asarray(r["pair_distribution"]["value"])
+    dists.append(Distribution(g=g, valid=np.isfinite(g), edges=tuple(r["pair_distribution"]["edges"])))
+fig = dplot.pair_distribution_map(dists, labels=[f"phi={p:g}" for p in res], vmax=3.0)"""),
+     ("code", """phis = np.array(S["phis"])
+ent = np.array([float(res[p]["entropy"]["value"]) for p in phis])
+fig2, ax = plt.subplots(figsize=(4, 3.2))
+ax.loglog(phis, ent, "o-"); ax.set_xlabel("phi"); ax.set_ylabel("1 - S/S_max")
+for p, e in zip(phis, ent):
+    print(f"phi={p:5.3f}  1 - S/S_max = {e:.4g}")
+pr.save("microstructure", dict(phi=phis, entropy_deviation=ent), fig2)"""),
+     ("md", "The paper: the maximum of g sits at the poles at phi = 0.1-0.2 and moves to the equator above phi ~ 0.3;\n"
+            "1 - S/S_max falls as phi^-0.75 up to phi = 0.2 and rises after.")])
+
+STRESS = notebook(
+    "Particle stress and pressure against volume fraction (paper Figs. 7-8), with the contact and exact stresslets",
+    "Normal stresses from the paper's eqs. 11-12 (ICEP and hydrodynamic parts), the paper's pressure\n"
+    "Pi = -tr(Sigma^ICEP + Sigma^H)/3, the contact pressure -tr(Sigma^P)/3 beside it (never mixed in), and the\n"
+    "pressure from the exact two-sphere stresslets (R < 4) beside the paper's far-field formulas.",
+    [("code", """names = ("stress_icep", "stress_h", "stress_p", "pressure", "pressure_contact", "pressure_exact", "stress_exact")
+res = {phi: pr.analyze(phi, observables=names) for phi in S["phis"]}
+phis = np.array(S["phis"])
+def stack(name):
+    v = np.array([pr.value(res[p], name)[0] for p in phis]); e = np.array([pr.value(res[p], name)[1] for p in phis])
+    return v, e
+(si, sie), (sh, she) = stack("stress_icep"), stack("stress_h")
+fig = dplot.normal_stresses(phis, {"ICEP": si, "H": sh}, {"ICEP": sie, "H": she})"""),
+     ("code", """(pi, pie), (pc, pce), (px, pxe) = stack("pressure"), stack("pressure_contact"), stack("pressure_exact")
+fig2 = dplot.pressure(phis, {"Pi (paper, eqs. 11-12)": pi, "Pi exact stresslets": px, "contact -tr Sigma^P/3": pc},
+                      {"Pi (paper, eqs. 11-12)": pie, "Pi exact stresslets": pxe, "contact -tr Sigma^P/3": pce})
+for k, p in enumerate(phis):
+    conv = res[p]["pressure"]["converged"]
+    print(f"phi={p:5.3f}  Pi = {pi[k]:+.3e} +- {pie[k]:.1e}{'' if conv else ' (unconverged: lower bound)'}  "
+          f"Pi_exact = {px[k]:+.3e} +- {pxe[k]:.1e}  contact = {pc[k]:+.3e} +- {pce[k]:.1e}  "
+          f"S^H_xx = {sh[k,0,0]:+.2e}  S^H_zz = {sh[k,2,2]:+.2e}  S^ICEP_zz = {si[k,2,2]:+.2e}")
+pr.save("stress_pressure", dict(phi=phis, pressure=pi, pressure_error=pie, pressure_contact=pc,
+                                pressure_contact_error=pce, pressure_exact=px, pressure_exact_error=pxe,
+                                stress_icep=si, stress_icep_error=sie, stress_h=sh, stress_h_error=she), fig2)"""),
+     ("md", "The paper: S^H_xx > 0 and S^H_zz, S^ICEP_zz < 0 in dilute suspensions, sign changes near phi = 0.325,\n"
+            "Pi > 0 below phi ~ 0.3 and < 0 above, minimum at 0.45, and a contact stress of at most O(1e-4).\n"
+            "docs/contact_stress.md measures the contact stress and explains why dipjax's is far larger.")])
+
+CONFINE = notebook(
+    "Confinement: walls at z = 0 and Lz = 2a/chi (paper Figs. 10-12)",
+    "Normal stresses and Pi of confined (chi = 0.1) against periodic suspensions over phi, normal stresses against\n"
+    "chi at phi = 0.1, and Pi against chi for phi <= 0.25. Long-range hydrodynamics stay periodic, as in the paper;\n"
+    "contact acts between spheres and with the walls. The wall contact forces are not part of Sigma^P here\n"
+    "(dipjax's Sigma^P sums sphere-sphere contacts).",
+    [("code", """names = ("stress_icep", "stress_h", "pressure", "pressure_contact")
+phis = np.array(S["phis"])
+per = {p: pr.analyze(p, observables=names) for p in phis}
+con = {p: pr.analyze(p, chi=0.1, observables=names) for p in phis}
+def stack(res, keys, name):
+    return (np.array([pr.value(res[k], name)[0] for k in keys]), np.array([pr.value(res[k], name)[1] for k in keys]))
+tot = lambda res, keys: tuple(a + b for a, b in zip(stack(res, keys, "stress_icep"), stack(res, keys, "stress_h")))
+(tp, tpe), (tc, tce) = tot(per, phis), tot(con, phis)
+fig = dplot.normal_stresses(phis, {"periodic": tp, "chi=0.1": tc}, {"periodic": tpe, "chi=0.1": tce})
+pp, ppe = stack(per, phis, "pressure"); pc, pce = stack(con, phis, "pressure")
+fig2 = dplot.pressure(phis, {"periodic": pp, "chi = 0.1": pc}, {"periodic": ppe, "chi = 0.1": pce})
+for k, p in enumerate(phis):
+    print(f"phi={p:5.3f}  Pi periodic = {pp[k]:+.3e} +- {ppe[k]:.1e}   Pi chi=0.1 = {pc[k]:+.3e} +- {pce[k]:.1e}")"""),
+     ("code", """chis = np.array(S["chis"])
+res_chi = {(p, c): pr.analyze(p, chi=c, observables=names) for p in S["chi_phis"] for c in chis}
+p0 = S["chi_phis"][0] if 0.1 not in S["chi_phis"] else 0.1
+(sig, sige) = tot(res_chi, [(p0, c) for c in chis])
+fig3, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
+for i, lab in ((0, "xx"), (1, "yy"), (2, "zz")):
+    a1.errorbar(chis, sig[:, i, i], yerr=sige[:, i, i], marker="o", capsize=2, label=f"Sigma^p_{lab}")
+a1.set_xlabel("chi"); a1.set_title(f"normal stresses, phi = {p0:g}"); a1.legend(fontsize=7); a1.axhline(0, color="0.6", lw=0.5)
+table = {}
+for p in S["chi_phis"]:
+    v, e = stack(res_chi, [(p, c) for c in chis], "pressure")
+    a2.errorbar(chis, v, yerr=e, marker="o", capsize=2, label=f"phi = {p:g}")
+    table[p] = (v, e)
+a2.axhline(0, color="0.6", lw=0.5); a2.set_xlabel("chi"); a2.set_ylabel("Pi"); a2.legend(fontsize=7)
+fig3.tight_layout()
+for p, (v, e) in table.items():
+    print(f"phi={p:g}: " + "  ".join(f"chi={c:g}: {x:+.2e}+-{s:.1e}" for c, x, s in zip(chis, v, e)))
+pr.save("confinement", dict(phi=phis, pressure_periodic=pp, pressure_periodic_error=ppe, pressure_chi01=pc,
+                            pressure_chi01_error=pce, chis=chis,
+                            pressure_vs_chi={str(p): dict(value=v, error=e) for p, (v, e) in table.items()},
+                            stress_vs_chi=sig, stress_vs_chi_error=sige), fig3)"""),
+     ("md", "The paper: with walls Sigma_zz rises and Pi falls, turning negative earlier (phi ~ 0.2 at chi = 0.1), and\n"
+            "Pi(chi) falls and turns negative for every phi <= 0.25. Compare with the printed numbers.")])
+
+for name, nb in (("02_dynamics", DYNAMICS), ("04_microstructure", MICRO), ("05_stress_pressure", STRESS),
+                 ("06_confinement", CONFINE)):
+    nbf.write(nb, f"notebooks/{name}.ipynb")
