@@ -39,7 +39,11 @@ def main(argv=None):
     p.add_argument("--tol", type=float, default=1e-4)
     p.add_argument("--no-near-field", action="store_true")
     p.add_argument("--note", default="")
+    p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
     args = p.parse_args(argv)
+    if args.plot_only:
+        with open(os.path.join(HERE, "results", "sweep.json")) as fh:
+            return plot(json.load(fh))
     import jax
     import numpy as np
 
@@ -69,7 +73,31 @@ def main(argv=None):
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "sweep.json"), "w") as fh:
         json.dump(result, fh, indent=1)
+    plot(result)
     print(json.dumps(result, indent=1))
+
+
+def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
+    """Stacked sequential run times against the one batched run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    bottom = 0.0
+    for phi, t in zip(result["phis"], result["sequential_each_s"]):
+        ax.bar(0, t, bottom=bottom, color="0.75", edgecolor="k")
+        ax.text(0, bottom + t / 2, f"phi {phi:g}", ha="center", va="center", fontsize=7)
+        bottom += t
+    ax.bar(1, result["batched_s"], color="tab:blue", edgecolor="k")
+    ax.set_xticks([0, 1], [f"{result['members']} x dipjax run", "dipjax sweep"])
+    ax.set_ylabel("wall time incl. compilation (s)")
+    ax.set_title(f"N = {result['n']}, {result['steps']} steps: ratio {result['ratio_batched_over_sequential']:.2f}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -80,8 +80,8 @@ def plan(n: int, phis, *, chis=None, seeds: int = 1, walls: bool = False, first_
         raise ValueError("the list of volume fractions is empty: give at least one phi")
     if chis is not None and not walls:
         raise ValueError("chi (confinement) is only meaningful with walls: add walls=True / --walls")
-    chis = [float(c) for c in chis] if chis is not None else ([0.1] if walls else [None])
-    if walls and not chis:
+    chis = [float(c) for c in chis] if chis is not None else [None]  # walls without chi: a cubic box
+    if not chis:
         raise ValueError("the list of confinements chi is empty: give at least one chi")
     if isinstance(seeds, bool) or not isinstance(seeds, (int, np.integer)) or seeds < 1:
         raise ValueError(f"seeds={seeds!r} is not allowed: the number of replicas must be a positive integer")
