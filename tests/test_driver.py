@@ -172,3 +172,17 @@ def test_on_chunk_sees_every_chunk_with_its_health_and_frames(scene, start, full
     assert max(h["max_overlap"] for _, h, _ in seen) == traj.health["max_overlap"]
     assert max(h["max_sweeps"] for _, h, _ in seen) == traj.health["max_sweeps"] >= 1
     np.testing.assert_array_equal(traj.positions, full.positions)  # a file or none: the same bits
+
+
+def test_resume_of_a_corrupted_run_file_is_one_clear_error(scene, start, tmp_path, monkeypatch):
+    path = tmp_path / "torn.h5"
+    _interrupted_run(scene, start, path, 40, monkeypatch)
+    size = os.path.getsize(path)
+    with open(path, "r+b") as fh:  # a torn file: its second half is gone
+        fh.truncate(size // 2)
+    with pytest.raises(ValueError, match="cannot be opened as HDF5"):
+        driver.simulate(scene, None, STEPS, save_every=SAVE, out=path, resume=True, parameters=dict(seed=5))
+    with h5py.File(path, "w") as f:  # a foreign HDF5 file in its place
+        f["something"] = 1
+    with pytest.raises(ValueError, match="is not a dipjax H5MD trajectory"):
+        driver.simulate(scene, None, STEPS, save_every=SAVE, out=path, resume=True, parameters=dict(seed=5))
