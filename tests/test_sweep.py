@@ -290,7 +290,7 @@ def test_box_derivative_is_an_affine_deformation():
     def mean_z2(lz):
         box = scene.box.at[2].set(lz)
         start = integrate.State(box * s0, state.velocity, state.nbrs, state.step, state.key)
-        end = integrate.rollout(start, scene.replace(box=box), 4)
+        end, _ = integrate.rollout(start, scene.replace(box=box), 4)
         return jnp.mean((end.positions[:, 2] - box[2] / 2) ** 2)
 
     lz, h = float(scene.box[2]), 1e-4
@@ -321,6 +321,6 @@ def test_sweep_command_refuses_a_directory_of_another_sweep(tmp_path, capsys):
 
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "sweep.json").write_text(json.dumps(dict(n=40, members=[])))
-    assert cli.main(["sweep", "--phi", "0.1", "--n", "40", "--steps", "10", "--out", str(tmp_path / "d")]) == 2
+    assert cli.main(["sweep", "--phi", "0.1", "--n", "40", "--steps", "50", "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip()
     assert "a different sweep" in err and len(err.splitlines()) == 1
