@@ -279,11 +279,12 @@ def _pair_stresslet_components(R, mechanism):
     return jnp.where(Rb > r_far, beyond, jnp.where(Rb > float(tab.R_near[-1]), far, near))
 
 
-def far_field_stresslet_components(R, mechanism):
-    """Leading-order (R^-3) pair-stresslet components (..., 6) at R (...): FAR_STRESSLET_COEFFICIENTS."""
-    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
+def far_field_stresslet_components(R, mechanisms):
+    """Leading-order (R^-3) pair-stresslet components (..., 6) at R (...), summed over `mechanisms`
+    (a name or a tuple of names): FAR_STRESSLET_COEFFICIENTS."""
+    coef = sum(np.asarray(FAR_STRESSLET_COEFFICIENTS[m]) for m in _check_mechanisms(mechanisms))
     R = jnp.asarray(R)
-    return jnp.asarray(FAR_STRESSLET_COEFFICIENTS[mechanism], R.dtype) * (math.pi / R**3)[..., None]
+    return jnp.asarray(coef, R.dtype) * (math.pi / R**3)[..., None]
 
 
 def pair_stresslets(R_vec, field, mechanism):
@@ -354,27 +355,38 @@ def _near_functions(r, dep, icep):
 
 
 @functools.cache
-def _near_stresslet_series(mechanism, max_degree=64, rel_tol=1e-10):
-    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of one mechanism's six pair-stresslet
-    components, re-fitted from the table series and truncated where the coefficients fall below
-    rel_tol of the largest: for the observables' pair loop. Built on first use (host numpy)."""
+def _near_stresslet_series(mechanisms, max_degree=64, rel_tol=1e-10):
+    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the six pair-stresslet components
+    summed over `mechanisms` (a tuple), re-fitted from the table series and truncated where the
+    coefficients fall below rel_tol of the largest: for the observables' pair loop. Built on first
+    use (host numpy)."""
     tab = tables()
     r_min = float(tab.R_near[0])
     s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
     nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
     s = 0.5 * (nodes + 1.0) * (s1 - s0) + s0
     t = (2.0 * s - sum(tab.s_range)) / (tab.s_range[1] - tab.s_range[0])  # CUTOFF < R_MAX: near table
-    v = np.polynomial.chebyshev.chebval(t, tab.coef_near[f"stresslet_{mechanism}"]).T
+    v = sum(np.polynomial.chebyshev.chebval(t, tab.coef_near[f"stresslet_{m}"]).T for m in mechanisms)
     c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(6)], axis=1)
     big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
     return (r_min, s0, s1), c[: int(np.nonzero(big)[0].max()) + 1]
 
 
-def near_stresslet_components(r, mechanism):
-    """Pair-stresslet components (..., 6) for R_MIN <= r < CUTOFF (held at R_MIN below; r must be
-    below CUTOFF), an unrolled Clenshaw sum that XLA fuses into elementwise kernels."""
-    _check_mechanism(mechanism, STRESSLET_MECHANISMS)
-    (r_min, s0, s1), c = _near_stresslet_series(mechanism)
+def _check_mechanisms(mechanisms):
+    """A non-empty tuple of distinct STRESSLET_MECHANISMS (one string is one mechanism)."""
+    mechanisms = (mechanisms,) if isinstance(mechanisms, str) else tuple(mechanisms)
+    if not mechanisms or len(set(mechanisms)) != len(mechanisms) or any(m not in STRESSLET_MECHANISMS
+                                                                        for m in mechanisms):
+        raise ValueError(f"mechanisms={mechanisms!r}: a non-empty selection of distinct names from "
+                         f"{STRESSLET_MECHANISMS}")
+    return mechanisms
+
+
+def near_stresslet_components(r, mechanisms):
+    """Pair-stresslet components (..., 6) summed over `mechanisms` (a name or a tuple of names) for
+    R_MIN <= r < CUTOFF (held at R_MIN below; r must be below CUTOFF): an unrolled Clenshaw sum
+    that XLA fuses into elementwise kernels."""
+    (r_min, s0, s1), c = _near_stresslet_series(_check_mechanisms(mechanisms))
     t = (2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0)
     t = jnp.clip(t, -1.0, 1.0)
     out = []

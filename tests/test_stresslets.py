@@ -306,33 +306,37 @@ def test_stresslets_exact_against_a_direct_pair_loop():
     from dipjax.observables import exact
     x, box = _config()
     e = np.array([0.1, 0.2, 1.0])
-    got = exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), e)
-    assert not bool(got.overflow)
     n, cutoff = len(x), box[0] / 2
-    ref = {m: np.zeros((n, 3, 3)) for m in ts.STRESSLET_MECHANISMS}
-    for a in range(n):
-        for b in range(n):
-            R = x[b] - x[a]
-            R = R - box * np.round(R / box)
-            r = np.linalg.norm(R)
-            if a == b or r >= cutoff:
-                continue
-            for m in ts.STRESSLET_MECHANISMS:
-                if r < 4.0:   # exact pair stresslet (table interpolation)
-                    S = np.asarray(nf.pair_stresslets(jnp.asarray(R), e, m))[0]
-                else:         # the hand-derived leading term, rotated to R
-                    comp = np.asarray(nf.far_field_stresslet_components(jnp.asarray(r), m))
-                    S = np.asarray(nf.stresslet_tensor(jnp.asarray(comp), jnp.asarray(R / r), jnp.asarray(e / np.linalg.norm(e))))
-                ref[m][a] += S
-    # the observable's near series is a refit of the table series truncated at 1e-10 of its largest
-    # coefficient: agreement to ~1e-9 of each mechanism's largest value
+    a, b = np.nonzero(~np.eye(n, dtype=bool))
+    R = x[b] - x[a]
+    R = R - box * np.round(R / box)
+    r = np.linalg.norm(R, axis=1)
+    keep = r < cutoff
+    a, R, r = a[keep], R[keep], r[keep]
+    near = r < 4.0
+    eu = jnp.asarray(e / np.linalg.norm(e))
+    ref = {}
     for m in ts.STRESSLET_MECHANISMS:
-        np.testing.assert_allclose(np.asarray(getattr(got, m)), ref[m], atol=1e-9 * np.max(np.abs(ref[m])))
-    st = exact.stress_exact(jnp.asarray(x), jnp.asarray(box), e)
-    sig_h = ref["h"].sum(0) / box.prod()
-    np.testing.assert_allclose(np.asarray(st.h), sig_h, atol=1e-9 * np.max(np.abs(sig_h)))
+        S = np.zeros((len(r), 3, 3))
+        S[near] = np.asarray(nf.pair_stresslets(jnp.asarray(R[near]), e, m))[:, 0]   # table interpolation
+        comp = np.asarray(nf.far_field_stresslet_components(jnp.asarray(r[~near]), m))  # hand-derived R^-3
+        S[~near] = np.asarray(nf.stresslet_tensor(jnp.asarray(comp), jnp.asarray(R[~near] / r[~near, None]), eu))
+        ref[m] = np.zeros((n, 3, 3))
+        np.add.at(ref[m], a, S)
+    # the observable's near series is a refit of the table series truncated at 1e-10 of its largest
+    # coefficient: agreement to ~1e-9 of the largest value
+    for mechs in (("dep",), ("icep", "h")):
+        got = exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), e, mechanisms=mechs)
+        assert not bool(got.overflow)
+        want = sum(ref[m] for m in mechs)
+        np.testing.assert_allclose(np.asarray(got.stresslets), want, atol=1e-9 * np.max(np.abs(want)))
+    st = exact.stress_exact(jnp.asarray(x), jnp.asarray(box), e)      # default: icep + h
+    sig = (ref["icep"] + ref["h"]).sum(0) / box.prod()
+    np.testing.assert_allclose(np.asarray(st.sigma), sig, atol=1e-9 * np.max(np.abs(sig)))
     pi = float(exact.pressure_exact(st))
-    assert abs(pi + np.trace((ref["icep"] + ref["h"]).sum(0)) / box.prod() / 3) < 1e-8 * abs(pi)
+    assert abs(pi + np.trace(sig) / 3) < 1e-8 * abs(pi)
+    with pytest.raises(ValueError, match="mechanisms"):
+        exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), e, mechanisms=("icep", "icep"))
 
 
 def test_stresslets_exact_overflow_flag_and_bad_input():
@@ -344,6 +348,7 @@ def test_stresslets_exact_overflow_flag_and_bad_input():
         exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=0)
 
 
+@pytest.mark.slow  # compiles the gradient of the whole pair loop: ~15 s idle, minutes when loaded
 def test_pressure_exact_gradient_matches_finite_difference():
     from dipjax.observables import exact
     x, box = _config(n=12, L=9.0, seed=2)
@@ -356,3 +361,19 @@ def test_pressure_exact_gradient_matches_finite_difference():
         fd = (float(f(x.at[a, k].add(h))) - float(f(x.at[a, k].add(-h)))) / (2 * h)
         # central differences, O(h^2) + rounding ~1e-10 relative to the pressure scale
         assert abs(g[a, k] - fd) < 1e-6 * max(1.0, abs(fd)), (a, k, g[a, k], fd)
+
+
+def test_analyze_reports_the_exact_pressure_beside_the_paper():
+    from dipjax import Scene, analysis, packing
+    from dipjax.driver import Trajectory
+    from dipjax.observables import exact
+    scene = Scene.from_phi(60, 0.3, tol=1e-3, dt=0.01)
+    frames = np.stack([packing.random_packing(60, np.asarray(scene.box), seed=s) for s in range(4)])
+    steps = np.arange(4) * 10
+    traj = Trajectory(frames, np.zeros_like(frames), steps, steps * scene.dt, scene)
+    res = analysis.analyze(traj, scene, observables=("pressure", "pressure_exact", "stress_exact"), skip=0)
+    per_frame = [float(exact.pressure_exact(exact.stress_exact(jnp.asarray(f), scene.box, scene.field)))
+                 for f in frames]
+    np.testing.assert_allclose(float(np.asarray(res["pressure_exact"]["value"])), np.mean(per_frame), rtol=1e-12)
+    assert np.asarray(res["stress_exact"]["value"]).shape == (3, 3)
+    assert np.isfinite(float(np.asarray(res["pressure"]["value"])))

@@ -17,10 +17,11 @@ Mechanisms: icep (the ICEO slip's own stresslet), h (hydrodynamic interactions i
 problem), dep (Maxwell-traction moment + the DEP motion's hydrodynamic stresslet). Units:
 stresslets eps E0^2 a^3, stresses and pressures eps E0^2.
 
-Cost: the far-field part is one pass of 17 pair reductions shared by the three mechanisms; the
+Cost: one pass over the pairs; the chosen mechanisms are summed in the pair functions (their
+components add), so the far field takes 11 pair reductions, as many as the paper's two sums. The
 exact correction (exact - far field) is evaluated only on the pairs closer than 4, compacted per
 chunk of targets into a fixed budget (near_per_particle per target); `overflow` says when a chunk
-had more near pairs than its budget (then the result misses some corrections: raise the budget).
+had more near pairs than its budget (then some corrections are missing: raise the budget).
 """
 from __future__ import annotations
 
@@ -36,32 +37,31 @@ from dipjax import nearfield
 from dipjax.observables._common import (_check_box, _check_cutoff, _check_field, _check_positions,
                                         _default_chunk, _scan_targets)
 
-#: Mechanisms of the exact stresslets, in the order of ExactStresslets.
+#: Mechanisms of the exact stresslets (nearfield.STRESSLET_MECHANISMS); the paper's Sigma^p is icep + h.
 EXACT_MECHANISMS = nearfield.STRESSLET_MECHANISMS
-#: Default budget of near pairs (|R| < 4) per target in the compacted correction: random close
-#: packing has about 40 centres within 4a of a sphere (n 4 pi 4^3/3 at n = 0.153).
-NEAR_PER_PARTICLE = 64
+PAPER_MECHANISMS = ("icep", "h")
+#: Default budget of near pairs (|R| < 4) per target, pooled over a chunk of targets in the
+#: compacted correction: random close packing has about 40 centres within 4a of a sphere
+#: (n 4 pi (4^3 - 2^3)/3 at n = 0.153), hard-sphere packings at phi = 0.5 have 32.
+NEAR_PER_PARTICLE = 48
 
 
 class ExactStresslets(NamedTuple):
-    """Per-particle pair stresslets (N, 3, 3) in eps E0^2 a^3, and the budget flag."""
-    icep: jax.Array
-    h: jax.Array
-    dep: jax.Array
+    """Per-particle pair stresslets (N, 3, 3) summed over the chosen mechanisms, in eps E0^2 a^3,
+    and the budget flag (True: some near pairs were left out; raise near_per_particle)."""
+    stresslets: jax.Array
     overflow: jax.Array
 
 
 class ExactStress(NamedTuple):
-    """Particle stresses Sigma = sum_a S_a / V (3, 3) in eps E0^2, and the budget flag."""
-    icep: jax.Array
-    h: jax.Array
-    dep: jax.Array
+    """Particle stress Sigma = sum_a S_a / V (3, 3) in eps E0^2, and the budget flag."""
+    sigma: jax.Array
     overflow: jax.Array
 
 
 def _invariants(components):
     """(f1..f6) of S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (en + ne) + f6 ee from the six
-    components (nearfield.stresslet_tensor), for numpy constants."""
+    components (as nearfield.stresslet_tensor), for numpy constants."""
     zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross = components
     f4 = yy_perp
     f6 = xx_perp - yy_perp
@@ -72,14 +72,15 @@ def _invariants(components):
     return f1, f2, f3, f4, f5, f6
 
 
-@functools.partial(jax.jit, static_argnames=("chunk", "budget"))
-def _exact_core(positions, box, e, cutoff, chunk, budget):
-    dt = positions.dtype
+@functools.partial(jax.jit, static_argnames=("chunk", "budget", "mechanisms"))
+def _exact_core(positions, box, e, cutoff, chunk, budget, mechanisms):
     n = positions.shape[0]
+    dt = positions.dtype
     eye = jnp.eye(3, dtype=dt)
     ee = jnp.outer(e, e)
     near_cut2 = float(nearfield.CUTOFF) ** 2
-    far_f = {m: _invariants(np.asarray(nearfield.FAR_STRESSLET_COEFFICIENTS[m]) * math.pi) for m in EXACT_MECHANISMS}
+    far = sum(np.asarray(nearfield.FAR_STRESSLET_COEFFICIENTS[m]) for m in mechanisms) * math.pi
+    f1, f2, f3, f4, f5, f6 = (float(f) for f in _invariants(far))
 
     def body(overflow, R, valid, _):
         x, y, z = R
@@ -89,73 +90,73 @@ def _exact_core(positions, box, e, cutoff, chunk, budget):
         w = jnp.where(ok, inv**3, 0.0)                                   # R^-3
         h = (x * inv, y * inv, z * inv)
         c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]
-        wc2 = w * c * c
-        pairs = [(i, j) for i in range(3) for j in range(i, 3)]
-        q2 = {ij: jnp.sum(wc2 * h[ij[0]] * h[ij[1]], axis=1) for ij in pairs}
-        q0 = {ij: jnp.sum(w * h[ij[0]] * h[ij[1]], axis=1) for ij in pairs}
-        sym = lambda q: jnp.stack([jnp.stack([q[min(i, j), max(i, j)] for j in range(3)], -1)  # noqa: E731
-                                   for i in range(3)], -2)
-        Q2, Q0 = sym(q2), sym(q0)
-        s2, s0 = jnp.sum(wc2, axis=1), jnp.sum(w, axis=1)
+        c2 = c * c
+        # far field for every pair: 11 reductions, as many as the paper's two sums
+        wnn = w * (f1 * c2 + f3)
+        q = {(i, j): jnp.sum(wnn * h[i] * h[j], axis=1) for i in range(3) for j in range(i, 3)}
+        nn = jnp.stack([jnp.stack([q[min(i, j), max(i, j)] for j in range(3)], -1) for i in range(3)], -2)
+        iso = jnp.sum(w * (f2 * c2 + f4), axis=1)
         v = jnp.stack([jnp.sum(w * c * h[i], axis=1) for i in range(3)], axis=1)
         ve = v[:, :, None] * e[None, None, :]
-        ve = ve + jnp.swapaxes(ve, 1, 2)
-        out = {}
-        for m in EXACT_MECHANISMS:
-            f1, f2, f3, f4, f5, f6 = far_f[m]
-            out[m] = (f1 * Q2 + f3 * Q0 + (f2 * s2 + f4 * s0)[:, None, None] * eye + f5 * ve
-                      + (f6 * s0)[:, None, None] * ee)
+        s0 = jnp.sum(w, axis=1)
+        out = nn + iso[:, None, None] * eye + f5 * (ve + jnp.swapaxes(ve, 1, 2)) + (f6 * s0)[:, None, None] * ee
         # exact - far field on the near pairs, compacted into `budget` slots
         near = ok & (r2 < near_cut2)
-        count = jnp.sum(near)
-        (flat,) = jnp.nonzero(near.ravel(), size=budget, fill_value=0)
-        used = jnp.arange(budget) < count
-        tgt = flat // n
+        # compaction by a gather (binary search in the running count) rather than jnp.nonzero's
+        # scatter: slot k holds the (k+1)-th near pair of the chunk (measured ~2x cheaper on CPU)
+        running = jnp.cumsum(near.ravel().astype(jnp.int32))
+        count = running[-1]
+        slots = jnp.arange(1, budget + 1, dtype=jnp.int32)
+        flat = jnp.minimum(jnp.searchsorted(running, slots, side="left", method="scan_unrolled"), near.size - 1)
+        used = slots <= count
         Rn = jnp.stack([x.ravel()[flat], y.ravel()[flat], z.ravel()[flat]], -1)
-        Rn = jnp.where(used[:, None], Rn, 3.0 * e)                        # safe separation when unused
+        Rn = jnp.where(used[:, None], Rn, 3.0 * e)                        # a safe separation when unused
         rn = jnp.sqrt(jnp.sum(Rn * Rn, axis=-1))
-        rhat = Rn / rn[:, None]
-        for m in EXACT_MECHANISMS:
-            d = nearfield.near_stresslet_components(rn, m) - nearfield.far_field_stresslet_components(rn, m)
-            S = nearfield.stresslet_tensor(jnp.where(used[:, None], d, 0.0), rhat, e)
-            out[m] = out[m] + jax.ops.segment_sum(S, tgt, num_segments=chunk)
+        d = (nearfield.near_stresslet_components(rn, mechanisms)
+             - nearfield.far_field_stresslet_components(rn, mechanisms))
+        S = nearfield.stresslet_tensor(jnp.where(used[:, None], d, 0.0), Rn / rn[:, None], e)
+        out = out + jax.ops.segment_sum(S, flat // n, num_segments=chunk)
         return overflow | (count > budget), out
 
     overflow, out = _scan_targets(body, jnp.asarray(False), positions, box, chunk)
-    return ExactStresslets(out["icep"], out["h"], out["dep"], overflow)
+    return ExactStresslets(out, overflow)
 
 
-def stresslets_exact(positions, box, field, cutoff=None, *, chunk=None, near_per_particle=NEAR_PER_PARTICLE):
-    """Pair stresslets of each particle from the exact two-sphere solutions (|R| < 4) and their
-    leading far-field terms (4 <= |R| < cutoff); module docstring for the approximations.
+def stresslets_exact(positions, box, field, cutoff=None, *, mechanisms=PAPER_MECHANISMS, chunk=None,
+                     near_per_particle=NEAR_PER_PARTICLE):
+    """Pair stresslets of each particle, summed over `mechanisms`, from the exact two-sphere
+    solutions (|R| < 4) and their leading far-field terms (4 <= |R| < cutoff); the module
+    docstring names the approximations.
 
     positions (N, 3) in a; box (3,); field (3,) direction (normalised here); cutoff default
-    min(box)/2 -> ExactStresslets(icep, h, dep: (N, 3, 3) in eps E0^2 a^3, overflow: bool).
+    min(box)/2; mechanisms: names from EXACT_MECHANISMS (default icep + h, the paper's Sigma^p)
+    -> ExactStresslets(stresslets (N, 3, 3) in eps E0^2 a^3, overflow bool).
     """
     positions = _check_positions(positions)
     box = _check_box(box, positions.dtype)
     e = _check_field(field, positions.dtype)
     cutoff = _check_cutoff(cutoff, box, positions.dtype)
     chunk = _default_chunk(positions.shape[0], chunk)
+    mechanisms = nearfield._check_mechanisms(mechanisms)
     if isinstance(near_per_particle, bool) or not isinstance(near_per_particle, (int, np.integer)) \
             or near_per_particle < 1:
         raise ValueError(f"near_per_particle={near_per_particle!r}: a positive int is required")
-    return _exact_core(positions, box, e, cutoff, chunk=chunk, budget=int(chunk * near_per_particle))
+    return _exact_core(positions, box, e, cutoff, chunk=chunk, budget=int(chunk * near_per_particle),
+                       mechanisms=mechanisms)
 
 
-def stress_exact(positions, box, field, cutoff=None, *, chunk=None, near_per_particle=NEAR_PER_PARTICLE):
-    """Particle stresses Sigma = sum_a S_a / V of each mechanism from `stresslets_exact`:
-    ExactStress(icep, h, dep: (3, 3) in eps E0^2, overflow). The paper's Sigma^p is icep + h."""
-    s = stresslets_exact(positions, box, field, cutoff, chunk=chunk, near_per_particle=near_per_particle)
-    volume = jnp.prod(jnp.asarray(box, s.icep.dtype))
-    return ExactStress(*(jnp.sum(t, axis=0) / volume for t in (s.icep, s.h, s.dep)), s.overflow)
+def stress_exact(positions, box, field, cutoff=None, *, mechanisms=PAPER_MECHANISMS, chunk=None,
+                 near_per_particle=NEAR_PER_PARTICLE):
+    """Particle stress Sigma = sum_a S_a / V from `stresslets_exact` (same arguments):
+    ExactStress(sigma (3, 3) in eps E0^2, overflow)."""
+    s = stresslets_exact(positions, box, field, cutoff, mechanisms=mechanisms, chunk=chunk,
+                         near_per_particle=near_per_particle)
+    return ExactStress(jnp.sum(s.stresslets, axis=0) / jnp.prod(jnp.asarray(box, s.stresslets.dtype)), s.overflow)
 
 
-def pressure_exact(stress: ExactStress, *, include_dep=False):
-    """Particle pressure Pi = -(1/3) tr(Sigma_icep + Sigma_h [+ Sigma_dep]) of an ExactStress (any
-    leading axes) -> (...) in eps E0^2."""
-    sigma = stress.icep + stress.h + (stress.dep if include_dep else 0.0)
-    return -jnp.trace(sigma, axis1=-2, axis2=-1) / 3.0
+def pressure_exact(stress: ExactStress):
+    """Particle pressure Pi = -(1/3) tr Sigma of an ExactStress (any leading axes) -> (...) in eps E0^2."""
+    return -jnp.trace(stress.sigma, axis1=-2, axis2=-1) / 3.0
 
 
 def stress_comparison(positions, box, field, cutoff=None):
@@ -171,7 +172,7 @@ def stress_comparison(positions, box, field, cutoff=None):
     box = _check_box(box, positions.dtype)
     volume = float(jnp.prod(box))
     paper = paper_stress.stresslets(positions, box, field, cutoff)
-    ex = stress_exact(positions, box, field, cutoff)
+    parts = {m: stress_exact(positions, box, field, cutoff, mechanisms=(m,)) for m in EXACT_MECHANISMS}
 
     def block(icep, h):
         tot = icep + h
@@ -181,8 +182,10 @@ def stress_comparison(positions, box, field, cutoff=None):
         return d
 
     out = {"paper": block(jnp.sum(paper.icep, 0) / volume, jnp.sum(paper.h, 0) / volume),
-           "exact": block(ex.icep, ex.h), "overflow": bool(ex.overflow)}
-    pi_dep = float(-jnp.trace(ex.dep) / 3.0)
-    out["dep"] = {**{f"dep_{a}{a}": float(ex.dep[i, i]) for i, a in enumerate("xyz")}, "Pi_dep": pi_dep,
+           "exact": block(parts["icep"].sigma, parts["h"].sigma),
+           "overflow": any(bool(p.overflow) for p in parts.values())}
+    dep = parts["dep"].sigma
+    pi_dep = float(-jnp.trace(dep) / 3.0)
+    out["dep"] = {**{f"dep_{a}{a}": float(dep[i, i]) for i, a in enumerate("xyz")}, "Pi_dep": pi_dep,
                   "Pi_dep_over_Pi_exact": pi_dep / out["exact"]["Pi"] if out["exact"]["Pi"] != 0 else float("nan")}
     return out

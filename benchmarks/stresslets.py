@@ -1,0 +1,105 @@
+"""Exact two-sphere stresslets (dipjax.observables.exact) against the paper's eqs. 11-12.
+
+    python benchmarks/stresslets.py [--n 1000] [--repeat 15] [--science-n 500]
+
+1. Cost: per-frame time of `stresslets_exact` (all three mechanisms) and of the paper's
+   `observables.stresslets` (icep + h), side by side in one process, jitted, N = n at phi = 0.3
+   from a hard-sphere packing (target: exact <= 1.5x paper).
+2. Science (no dynamics): at phi = 0.1 ... 0.5 from hard-sphere packings (dipjax.packing: an
+   equilibrium hard-sphere structure, not the field-driven one of the paper's runs), the paper's
+   and the exact normal stresses and Pi, and the DEP stress with Pi_dep / Pi_exact.
+
+Writes benchmarks/results/stresslets.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
+import jax.numpy as jnp
+import numpy as np
+
+from dipjax import neighbors, packing
+from dipjax.observables import exact, stress
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+Z = jnp.array([0.0, 0.0, 1.0])
+
+
+def box_for(n, phi):
+    return np.full(3, (n * 4.0 / 3.0 * np.pi / phi) ** (1.0 / 3.0))
+
+
+def timed(fns, repeat):
+    """{name: (min, median)} wall time of each fn() (blocked), after one warm-up call each
+    (compilation), the calls interleaved round by round so that load changes hit all alike; the
+    minimum is the least load-sensitive figure on a shared machine."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())
+    ts = {k: [] for k in fns}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            ts[k].append(time.perf_counter() - t0)
+    return {k: (float(np.min(v)), float(np.median(v))) for k, v in ts.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=15)
+    ap.add_argument("--science-n", type=int, default=500)
+    ap.add_argument("--phis", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5])
+    args = ap.parse_args(argv)
+
+    box = box_for(args.n, 0.3)
+    x = jnp.asarray(packing.random_packing(args.n, box, seed=0))
+    b = jnp.asarray(box)
+    t = timed({"paper": lambda: stress.stresslets(x, b, Z),
+               "exact": lambda: exact.stresslets_exact(x, b, Z),
+               "exact_dep": lambda: exact.stresslets_exact(x, b, Z, mechanisms=exact.EXACT_MECHANISMS),
+               "exact_far_only": lambda: exact.stresslets_exact(x, b, Z, near_per_particle=1)}, args.repeat)
+    ov = bool(exact.stresslets_exact(x, b, Z).overflow)
+    cost = {"n": args.n, "phi": 0.3, "repeat": args.repeat, "seconds_min_median": t,
+            "ratio_exact_over_paper_min": t["exact"][0] / t["paper"][0],
+            "ratio_exact_over_paper_median": t["exact"][1] / t["paper"][1],
+            "ratio_exact_with_dep_over_paper_min": t["exact_dep"][0] / t["paper"][0], "overflow": ov,
+            "what": "per frame, (N, 3, 3) per-particle stresslets. paper: observables.stresslets (icep and h); "
+                    "exact: observables.exact.stresslets_exact (icep + h summed; exact_dep: with dep; "
+                    "exact_far_only: budget of 1 near pair per target, i.e. the far-field pass plus the "
+                    "near-pair compaction without the near-field evaluation: the cost split)"}
+    print(json.dumps(cost, indent=1), flush=True)
+
+    science = []
+    for phi in args.phis:
+        bx = box_for(args.science_n, phi)
+        xs = packing.random_packing(args.science_n, bx, seed=1)
+        res = exact.stress_comparison(jnp.asarray(xs), jnp.asarray(bx), Z)
+        gaps = np.asarray(jnp.linalg.norm(neighbors.minimum_image(xs[:, None] - xs[None], jnp.asarray(bx)), axis=-1))
+        gaps = gaps[np.triu_indices(len(xs), 1)] - 2.0
+        res.update({"phi": phi, "n": args.science_n, "near_pairs_per_particle": float(2 * np.sum(gaps < 2.0) / len(xs)),
+                    "mean_nearest_gap": float(np.mean(np.sort(gaps)[:len(xs)]))})
+        science.append(res)
+        print(json.dumps(res), flush=True)
+
+    out = {"benchmark": "stresslets", "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+           "dtype": "float64", "jax": jax.__version__, "python": platform.python_version(),
+           "machine": f"{platform.machine()} {os.cpu_count()} cores, shared with other jobs (loaded)",
+           "cost": cost, "science": science,
+           "notes": "Exact: two-sphere pair stresslets for R < 4, their O(R^-3) far field beyond (the paper's "
+                    "tensor forms with the solver's coefficients), pairwise additive; configurations are "
+                    "hard-sphere packings, not field-driven suspensions."}
+    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+    with open(os.path.join(HERE, "results", "stresslets.json"), "w") as fh:
+        json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
