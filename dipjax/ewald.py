@@ -21,8 +21,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_md import partition, space
-
 from dipjax import neighbors, tensors, tuning
 from dipjax.scene import Scene
 
@@ -231,11 +229,8 @@ def periodic_sums_fn(box, n, tol=1e-6, dtype="float64"):
         raise ValueError(f"tol={tol!r}: the tolerance must lie in [1e-12, 1e-1]")
     kernels = ((1.0, 0.0), (0.0, 1.0))
     choices = [tuning.choose_ewald(int(n), tuple(box_np), float(tol), c_s, c_t, 0.0, SUMS_SKIN) for c_s, c_t in kernels]
-    cutoff = max(c.r_cut for c in choices)
-    displacement, _ = space.periodic(box_np)
-    few_cells = bool(np.min(box_np) / (cutoff + SUMS_SKIN) < neighbors.CELLS_PER_SIDE)
-    builder = partition.neighbor_list(displacement, box_np, cutoff, dr_threshold=SUMS_SKIN, format=partition.Dense,
-                                      disable_cell_list=few_cells)
+    cutoff = max(c.r_cut for c in choices) + SUMS_SKIN
+    builder = neighbors._neighbor_fn(tuple(box_np), cutoff, SUMS_SKIN, 1.25)
     box_j = jnp.asarray(box_np, dtype)
     field = jnp.asarray([0.0, 0.0, 1.0], dtype)
 

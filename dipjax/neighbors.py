@@ -19,19 +19,30 @@ wasting candidates in slab boxes (walls: Lz << Lx); the custom displacement keep
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import warnings
 
+from typing import TYPE_CHECKING
+
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
 
 from dipjax.scene import Scene
 
-# jax-md's Dense pruning scatters int64 into an int32 buffer under x64; JAX warns about the cast,
-# which is exact here (indices < N). Silence only that message.
-warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
+if TYPE_CHECKING:
+    from jax_md import partition
+
+
+@contextlib.contextmanager
+def _exact_index_cast():
+    """jax-md's Dense pruning scatters int64 into an int32 buffer under x64; JAX warns about the
+    cast, which is exact here (indices < N). Silence only that message, only around jax-md's calls
+    (no process-wide filter)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
+        yield
 
 
 #: Boxes narrower than this many list cutoffs build the list without cells.
@@ -67,6 +78,8 @@ def to_layout(positions, box, layout):
 
 @functools.lru_cache(maxsize=32)
 def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
+    from jax_md import partition  # on first use: importing jax-md imports (and compiles) all of it
+
     layout = np.asarray(layout)
     inverse = 1.0 / layout
 
@@ -95,11 +108,13 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
         if rebuild:  # a reference half a box away, beyond any skin: jax-md takes its rebuild branch
             b = jnp.asarray(layout, u.dtype)
             nbrs = dataclasses.replace(nbrs, reference_position=jnp.mod(u + 0.5 * b, b))
-        return inner.update(u, nbrs, **kwargs)
+        with _exact_index_cast():
+            return inner.update(u, nbrs, **kwargs)
 
     def allocate(positions, extra_capacity: int = 0, box=None):
         u, kwargs = scaled(positions, box)
-        return dataclasses.replace(inner.allocate(u, extra_capacity, **kwargs), update_fn=update)
+        with _exact_index_cast():
+            return dataclasses.replace(inner.allocate(u, extra_capacity, **kwargs), update_fn=update)
 
     return partition.NeighborListFns(allocate, update)
 
