@@ -2,9 +2,13 @@
 `dipjax analyze run.h5 [--observables ...] [--skip N]` computes the observables into it.
 
     dipjax run --phi 0.3 --n 400 --steps 2000 --out run.h5 [--walls --chi 0.1] [--dt 0.005]
-               [--tol 1e-4] [--seed 0] [--save-every 50] [--no-near-field] [--resume]
+               [--tol 1e-4] [--seed 0] [--save-every 50] [--checkpoint-every N] [--no-near-field]
+               [--resume] [--force]
 
-A bad argument gets a one-line error (exit status 2), never a traceback.
+A bad argument gets a one-line error (exit status 2), never a traceback; --help and argument
+errors answer before JAX is imported. An existing --out is never replaced without --force.
+SIGINT/SIGTERM stop `run` after the current chunk with its frames and checkpoint saved (exit 130 /
+143; a second signal exits at once); `--resume` continues bit for bit.
 """
 from __future__ import annotations
 

@@ -459,7 +459,7 @@ def _trajectory(frames_pos, frames_vel, frames_step, dt, scene, state, health) -
 def _failure(first, bad, chunk_health, scene, good_step, checkpoint) -> FloatingPointError:
     kept = f"; the last good state (step {good_step}) is kept" + (f" in {checkpoint}" if checkpoint else "")
     dt = float(scene.dt)
-    if first == bad and int(chunk_health["unstable_step"]) != bad:
+    if first == bad:  # a NaN/Inf (the same step is also flagged unstable: its displacement is NaN)
         return FloatingPointError(f"a NaN or Inf appeared in the positions or velocities at step {bad} "
                                   f"(t = {bad * dt:g}){kept}. Reduce dt or check the input.")
     moved, overlap = float(chunk_health["max_displacement"]), float(chunk_health["max_overlap"])
