@@ -85,7 +85,7 @@ def main(argv=None):
         gaps = np.asarray(jnp.linalg.norm(neighbors.minimum_image(xs[:, None] - xs[None], jnp.asarray(bx)), axis=-1))
         gaps = gaps[np.triu_indices(len(xs), 1)] - 2.0
         res.update({"phi": phi, "n": args.science_n, "near_pairs_per_particle": float(2 * np.sum(gaps < 2.0) / len(xs)),
-                    "mean_nearest_gap": float(np.mean(np.sort(gaps)[:len(xs)]))})
+                    "pressure_by_gap": exact.pressure_by_gap(xs, bx, np.asarray(Z))})
         science.append(res)
         print(json.dumps(res), flush=True)
 
@@ -99,6 +99,35 @@ def main(argv=None):
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "stresslets.json"), "w") as fh:
         json.dump(out, fh, indent=1)
+    plot(science, os.path.join(HERE, "results", "stresslets.png"))
+
+
+def plot(science, path):
+    """Pi against phi (paper, exact, DEP) and, at the middle phi, Pi by gap."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    phi = [s["phi"] for s in science]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    a1.plot(phi, [s["paper"]["Pi"] for s in science], "o-", label="paper eqs. 11-12")
+    a1.plot(phi, [s["exact"]["Pi"] for s in science], "s-", label="exact (icep + h)")
+    a1.plot(phi, [s["dep"]["Pi_dep"] for s in science], "^-", label="DEP (exact)")
+    a1.set_xlabel("phi (hard-sphere packings)")
+    a1.set_ylabel("Pi  [eps E0^2]")
+    a1.legend(fontsize=8)
+    mid = science[len(science) // 2]
+    g = mid["pressure_by_gap"]
+    labels = [f"{lo:g}-{hi:.3g}" for lo, hi in zip(g["edges"][:-1], g["edges"][1:])]
+    k = np.arange(len(labels))
+    a2.bar(k - 0.27, g["paper"], 0.27, label="paper")
+    a2.bar(k, g["exact"], 0.27, label="exact")
+    a2.bar(k + 0.27, g["dep"], 0.27, label="DEP")
+    a2.set_xticks(k, labels, rotation=45, fontsize=7)
+    a2.set_xlabel(f"gap |R| - 2 (phi = {mid['phi']})")
+    a2.set_ylabel("share of Pi")
+    a2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":

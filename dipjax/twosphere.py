@@ -10,6 +10,10 @@ electrolyte under a uniform unit field e, thin Debye layers:
   DEP:       F_i = -(1/2) oint |grad_s phi|^2 n dA (Maxwell stress, E.n = 0); torque-free, no slip.
 The relative velocity V = U_b - U_a = [A cos^2 th + B sin^2 th] R_hat + C sin th cos th th_hat,
 th the angle between R and e, th_hat = dR_hat/dth.
+Stresslets (Batchelor's particle moment int [x sigma.n - (u n + n u)] dA of each sphere): six
+scalar functions of R per mechanism, read off each sphere's degree-2 Lamb pressure coefficient
+plus the partner's pressure at its centre (`solve`, `_hydrodynamic_moment`); the m = 2 Stokes
+problem (the cos 2 phi part of the perpendicular field squared) is solved for them only.
 
 Method: twin multipole expansions, with the re-expansion done by quadrature. Around each centre
 the disturbance is a truncated sum (degrees n = 1..L) of decaying solid harmonics r^-(n+1) Y_n^m
@@ -46,6 +50,9 @@ problem stays regular (insulating spheres: finite field in the gap, finite DEP f
         across the gap); their gap shear exerts a log(1/eps) traction that also drives motions
         lubrication resists only weakly.
 Below the last tabulated point (R < 2.001) `dipjax.nearfield` holds the R = 2.001 values.
+Tables: 64 nodes on [2.001, 8] (Chebyshev-Lobatto in log(R - 2)) and 16 on [8, 50] (in 2/R),
+velocities and stresslets from the same solves; `python -m dipjax.twosphere` regenerates them
+(439 s on the loaded 2-core machine, most of it in the ten nodes below R = 2.003).
 """
 from __future__ import annotations
 

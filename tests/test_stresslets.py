@@ -377,3 +377,17 @@ def test_analyze_reports_the_exact_pressure_beside_the_paper():
     np.testing.assert_allclose(float(np.asarray(res["pressure_exact"]["value"])), np.mean(per_frame), rtol=1e-12)
     assert np.asarray(res["stress_exact"]["value"]).shape == (3, 3)
     assert np.isfinite(float(np.asarray(res["pressure"]["value"])))
+
+
+def test_pressure_by_gap_sums_to_the_totals():
+    from dipjax.observables import exact
+    from dipjax.observables import stress as paper
+    x, box = _config()
+    d = exact.pressure_by_gap(x, box, Z)
+    assert len(d["exact"]) == len(d["paper"]) == len(d["pairs"]) == len(d["edges"]) - 1
+    tot = float(exact.pressure_exact(exact.stress_exact(jnp.asarray(x), jnp.asarray(box), Z)))
+    dep = float(exact.pressure_exact(exact.stress_exact(jnp.asarray(x), jnp.asarray(box), Z, mechanisms=("dep",))))
+    s = paper.stresslets(jnp.asarray(x), jnp.asarray(box), Z)
+    pi_paper = float(-np.trace(np.asarray(s.icep + s.h).sum(0)) / 3 / box.prod())
+    # host numpy on the table series against the jitted refit series: 1e-8 relative
+    np.testing.assert_allclose([sum(d["exact"]), sum(d["dep"]), sum(d["paper"])], [tot, dep, pi_paper], rtol=1e-8)

@@ -189,3 +189,46 @@ def stress_comparison(positions, box, field, cutoff=None):
     out["dep"] = {**{f"dep_{a}{a}": float(dep[i, i]) for i, a in enumerate("xyz")}, "Pi_dep": pi_dep,
                   "Pi_dep_over_Pi_exact": pi_dep / out["exact"]["Pi"] if out["exact"]["Pi"] != 0 else float("nan")}
     return out
+
+
+def pressure_by_gap(positions, box, field, edges=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0, 2.0), cutoff=None):
+    """Where the exact and the paper's pressures come from: the pair contributions to Pi binned by
+    the gap h = |R| - 2 (pairs with |R| < cutoff; the last bin runs to the cutoff).
+
+    Returns {"edges": gap edges (a), "pairs": pairs per particle in each bin, "exact", "paper",
+    "dep": each bin's share of Pi = -tr(sum over its pairs of S_a + S_b)/(3V), eps E0^2}; the bins
+    sum to the totals of stress_exact / the paper's sums. Host numpy over all pairs (N^2 memory:
+    a diagnostic for N up to a few thousand, not for the analysis loop).
+    """
+    from dipjax.observables.stress import ICEP_PREFACTOR
+    x = np.asarray(_check_positions(positions), float)
+    box = np.asarray(box, float)
+    e = np.asarray(field, float) / np.linalg.norm(field)
+    cutoff = float(np.min(box) / 2 if cutoff is None else cutoff)
+    n = len(x)
+    i, j = np.triu_indices(n, 1)
+    R = x[j] - x[i]
+    R = R - box * np.round(R / box)
+    r = np.linalg.norm(R, axis=1)
+    keep = r < cutoff
+    R, r = R[keep], r[keep]
+    c = (R @ e) / r
+    near = r < float(nearfield.CUTOFF)
+
+    def trace(mechanisms):
+        comp = np.array(nearfield.far_field_stresslet_components(jnp.asarray(r), mechanisms))
+        comp[near] = sum(np.asarray(nearfield.pair_stresslet_components(jnp.asarray(r[near]), m)) for m in mechanisms)
+        f1, f2, f3, f4, f5, f6 = _invariants(comp.T)
+        return f1 * c * c + 3 * (f2 * c * c + f4) + f3 + 2 * f5 * c * c + f6   # tr S of one sphere
+
+    # the paper's eq. 11 trace (eq. 12 is traceless): (9/16) R^-3 (2 - 6 c^2) per sphere
+    paper_tr = ICEP_PREFACTOR * (2.0 - 6.0 * c * c) / r**3
+    vol = float(np.prod(box))
+    edges = np.asarray(edges, float)
+    bins = np.digitize(r - 2.0, edges[1:])  # bin k: edges[k] <= gap < edges[k+1] (the last: < cutoff - 2)
+    out = {"edges": edges.tolist() + [cutoff - 2.0],
+           "pairs": (np.bincount(bins, minlength=len(edges)) * 2.0 / n).tolist()}
+    for name, tr in (("exact", trace(PAPER_MECHANISMS)), ("dep", trace(("dep",))), ("paper", paper_tr)):
+        # two spheres per pair, equal stresslets: Pi share = -2 tr S / (3 V)
+        out[name] = (np.bincount(bins, weights=-2.0 * tr / (3.0 * vol), minlength=len(edges))).tolist()
+    return out
