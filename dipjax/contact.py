@@ -196,16 +196,3 @@ _sweeps_vjp.defvjp(_sweeps_fwd, _sweeps_bwd)
 
 def _sweeps_reverse(start, box, idx, *, walls, tol, max_sweeps, with_displacements):
     return _sweeps_vjp(start, box, idx, walls, tol, max_sweeps, with_displacements)
-
-
-def interparticle_stresslet(positions, idx, pair_displacement, scene: Scene):
-    """S^P_a = (1/2) sum_b R_ab F_ab, the contact-force stresslet of each sphere, (N, 3, 3).
-
-    F_ab = 6 pi (displacement of a by b) / dt is the contact force on a from b (R_ab = x_b - x_a),
-    so summing over spheres gives sum_pairs R_ab F_ab = -sum_a x_a F_a, the paper's S^P = -x F^P;
-    each pair's virial is split equally between its two spheres.
-    """
-    R, _ = neighbors.pair_displacements(positions, idx, scene.box)
-    force = DRAG * pair_displacement / scene.dt
-    S = 0.5 * jnp.einsum("nmi,nmj->nij", R, force)
-    return 0.5 * (S + jnp.swapaxes(S, -1, -2))

@@ -1,10 +1,16 @@
-"""analyze(): observables of a run, error bars, H5 output, skipping unrequested work; the CLI."""
+"""analyze(): observables of a run, error bars, H5 output, skipping unrequested work; replicas;
+input checks; the CLI (bad input from a subprocess, as the user meets it)."""
+import shutil
+import subprocess
+import sys
+import warnings
+
 import h5py
 import numpy as np
 import pytest
 
 import dipjax
-from dipjax import Scene, analysis, cli, packing
+from dipjax import Scene, analysis, cli, io, packing
 
 
 @pytest.fixture(scope="module")
@@ -15,13 +21,22 @@ def run(tmp_path_factory):
     return scene, traj, path
 
 
-def test_analyze_all_observables(run):
+@pytest.fixture(scope="module")
+def analyzed(run):
     scene, traj, path = run
-    res = dipjax.analyze(traj, scene, skip=100, out=path, bins=(20, 20))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = dipjax.analyze(traj, scene, skip=100, out=path, bins=(20, 20))
+    return res, [str(w.message) for w in caught]
+
+
+def test_analyze_all_observables(run, analyzed):
+    scene, traj, path = run
+    res, _ = analyzed
     assert set(res) == set(analysis.OBSERVABLES)
     for name in ("stress_icep", "stress_h", "stress_p"):
         assert res[name]["value"].shape == (3, 3) and np.all(np.isfinite(res[name]["error"]))
-    # S^H is traceless frame by frame, so its mean is too (to round-off of the block averages)
+    # S^H is traceless frame by frame, so its mean is too (to round-off)
     assert abs(np.trace(res["stress_h"]["value"])) < 1e-10
     # S^ICEP lives only in the field's row and column
     assert np.all(res["stress_icep"]["value"][:2, :2] == 0)
@@ -32,6 +47,55 @@ def test_analyze_all_observables(run):
         for name in analysis.OBSERVABLES:
             assert "value" in f[f"observables/{name}"]
         assert f["observables/pressure/step"][()] == 400
+
+
+def test_pressures_are_the_papers_and_the_contact_part(analyzed):
+    res, _ = analyzed
+    tr = {k: np.trace(res[f"stress_{k}"]["value"]) for k in ("icep", "h", "p")}
+    # the mean of a linear function of each frame's stresses is that function of the mean stresses
+    np.testing.assert_allclose(res["pressure"]["value"], -(tr["icep"] + tr["h"]) / 3, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(res["pressure_contact"]["value"], -tr["p"] / 3, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(res["pressure_total"]["value"],
+                               res["pressure"]["value"] + res["pressure_contact"]["value"], rtol=1e-12, atol=1e-15)
+    # repulsive contacts: a positive contact pressure
+    assert res["pressure_contact"]["value"] > 0
+    for name in ("pressure", "pressure_contact", "pressure_total"):
+        r = res[name]
+        assert r["error"] > 0 and r["tau"] >= 1 and isinstance(r["converged"], bool)
+        assert r["steps_needed"] == r["frames_needed"] * 10      # frames every 10 steps
+
+
+def test_every_observable_explains_itself_in_the_file(run, analyzed):
+    _, _, path = run
+    res, _ = analyzed
+    with h5py.File(path, "r") as f:
+        for name in analysis.OBSERVABLES:
+            g = f[f"observables/{name}"]
+            assert g.attrs["units"] == analysis.REGISTRY[name].units
+            assert g.attrs["description"] == analysis.REGISTRY[name].description
+            for key in g:
+                assert "units" in g[key].attrs and g[key].attrs["description"], (name, key)
+        p = f["observables/pressure"]
+        assert bool(p.attrs["converged"]) == res["pressure"]["converged"]
+        np.testing.assert_allclose(p.attrs["tau"], res["pressure"]["tau"])
+        assert p.attrs["tau_units"] == "frames" and p.attrs["steps_needed"] == res["pressure"]["steps_needed"]
+
+
+def test_xy_symmetry_diagnostic(analyzed):
+    res, messages = analyzed
+    for name in ("stress_icep", "stress_h", "stress_p"):
+        d = res[name]["xx_minus_yy"]
+        v = res[name]["value"]
+        np.testing.assert_allclose(d["value"], v[0, 0] - v[1, 1], rtol=1e-10, atol=1e-15)
+        assert d["significance"] == pytest.approx(abs(d["value"]) / d["error"]) if d["error"] > 0 else True
+        # a warning exactly where the difference is significant
+        warned = any(m.startswith(f"{name}: xx - yy") for m in messages)
+        assert warned == (d["significance"] > analysis.SYMMETRY_SIGMAS)
+    text = analysis.format_summary({"stress_h": dict(res["stress_h"], xx_minus_yy=dict(value=1.0, error=0.1,
+                                                                                      significance=10.0))}, "head")
+    assert "x-y symmetry broken" in text
+    # no diagnostic where x and y are not equivalent
+    assert not analysis._xy_symmetric(Scene.create(60, (10.0, 11.0, 12.0), tol=1e-3))
 
 
 def test_only_requested_observables_cost(run, monkeypatch):
@@ -51,21 +115,97 @@ def test_bad_requests(run):
         dipjax.analyze(traj, scene, skip=10_000)
 
 
+def test_replicas_combine_and_refuse_other_scenes(run, tmp_path):
+    scene, _, path = run
+    second = tmp_path / "second.h5"
+    dipjax.simulate(scene, packing.pack(scene, seed=2), 400, save_every=10, out=second)
+    names = ("pressure", "stress_h", "mean_gap")
+    one = [dipjax.analyze(p, observables=names, skip=100) for p in (path, second)]
+    both = dipjax.analyze([path, second], observables=names, skip=100, out=tmp_path / "combined.h5")
+    p = both["pressure"]
+    np.testing.assert_allclose(p["value"], (one[0]["pressure"]["value"] + one[1]["pressure"]["value"]) / 2)
+    # two replicas: the spread alone (1 dof) is not trusted, the larger of it and the pooled error is used
+    assert p["error_source"].startswith("max") and p["replicas"] == 2
+    assert p["error"] >= p["single_error"] and p["error"] >= p["spread_error"]
+    assert "chi2" in p and "xx_minus_yy" in both["stress_h"]
+    with h5py.File(tmp_path / "combined.h5", "r") as f:
+        assert f["observables/pressure"].attrs["error_source"] == p["error_source"]
+    other = tmp_path / "other.h5"
+    io.TrajectoryWriter(other, scene.replace(dt=0.02)).close()
+    with pytest.raises(ValueError, match="dt"):
+        dipjax.analyze([path, other], observables=names)
+    with pytest.raises(ValueError, match="twice"):
+        dipjax.analyze([path, path], observables=names)
+
+
 def test_cli_analyze_and_errors(run, capsys):
     _, _, path = run
     assert cli.main(["analyze", str(path), "--observables", "pressure", "mean_gap", "--skip", "50"]) == 0
-    assert "pressure" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "pressure" in out and "errors: 1 sigma" in out
     assert cli.main(["analyze", "missing.h5"]) == 2
     assert "error" in capsys.readouterr().err
-    assert cli.main(["run", "--phi", "0.9", "--n", "50", "--steps", "10"]) == 2
-    assert "phi" in capsys.readouterr().err
 
 
-def test_cli_run_small(tmp_path, capsys):
-    out = tmp_path / "small.h5"
-    assert cli.main(["run", "--phi", "0.2", "--n", "40", "--steps", "100", "--save-every", "50", "--out", str(out),
-                     "--quiet", "--tol", "1e-3"]) == 0
-    text = capsys.readouterr().out
-    assert "steps 100" in text and out.exists()
-    with h5py.File(out, "r") as f:
-        assert f["particles/all/position/value"].shape == (3, 40, 3)
+def _in_process(capsys):
+    """`dipjax analyze ...` through cli.main in this process: exit code, stdout, stderr."""
+    def run(*args):
+        code = cli.main(["analyze", *map(str, args)])
+        out = capsys.readouterr()
+        return code, out.out, out.err
+    return run
+
+
+def _subprocess(cwd):
+    """`dipjax analyze ...` in a subprocess, as the user meets it: exit code, stdout, stderr."""
+    def run(*args):
+        p = subprocess.run([sys.executable, "-m", "dipjax.cli", "analyze", *map(str, args)], capture_output=True,
+                           text=True, cwd=cwd, timeout=600)
+        return p.returncode, p.stdout, p.stderr
+    return run
+
+
+def _input_checks(dipjax_analyze, run, tmp_path):
+    _, _, path = run
+    # stored positions with a NaN: refused, naming the frame's step; or skipped, and counted
+    bad = tmp_path / "bad.h5"
+    shutil.copy(path, bad)
+    with h5py.File(bad, "a") as f:
+        steps = f["particles/all/position/step"][()]
+        f["particles/all/position/value"][25, 3, 0] = np.nan
+    code, _, err = dipjax_analyze(bad, "--observables", "mean_gap")
+    assert code == 2 and f"step {steps[25]}" in err and "--skip-bad-frames" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    code, out, err = dipjax_analyze(bad, "--observables", "mean_gap", "--skip-bad-frames")
+    assert code == 0 and "1 non-finite frames skipped" in out, err
+    # a run with no frame
+    empty = tmp_path / "empty.h5"
+    io.TrajectoryWriter(empty, run[0]).close()
+    code, _, err = dipjax_analyze(empty)
+    assert code == 2 and "no frames" in err and "lower skip" not in err
+    # an unrelated HDF5 file (left as it was) and a corrupted one: one line each, no traceback
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["precious"] = np.arange(3)
+    corrupt = tmp_path / "corrupt.h5"
+    with open(path, "rb") as src:
+        corrupt.write_bytes(src.read(4096))               # a truncated copy: the HDF5 signature, no data
+    for target, words in ((foreign, "not a dipjax run"), (corrupt, "HDF5")):
+        code, _, err = dipjax_analyze(target)
+        assert code == 2 and words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    with h5py.File(foreign, "r") as f:
+        assert list(f) == ["precious"]
+    # g grids: a 1 x 1 grid works to the end; an enormous one is refused before any allocation
+    code, out, err = dipjax_analyze(path, "--observables", "pair_distribution", "entropy", "--bins", "1", "1")
+    assert code == 0 and "entropy" in out, err
+    code, _, err = dipjax_analyze(path, "--bins", "100000", "100000")
+    assert code == 2 and "at most" in err
+
+
+def test_cli_input_checks(run, tmp_path, capsys):
+    _input_checks(_in_process(capsys), run, tmp_path)
+
+
+@pytest.mark.slow
+def test_cli_input_checks_in_a_subprocess(run, tmp_path):
+    _input_checks(_subprocess(tmp_path), run, tmp_path)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import dipjax
-from dipjax import Scene, contact, ewald, integrate, mobility, neighbors, packing
+from dipjax import Scene, contact, ewald, integrate, mobility, neighbors, observables, packing
 
 
 def _idx(scene, x):
@@ -64,7 +64,7 @@ def test_contact_projection_resolves_cluster():
     fixed, disp, info = contact.project(squeezed, idx, scene, with_displacements=True)
     assert bool(info.converged) and int(info.sweeps) > 1
     assert float(contact.max_overlap(fixed, idx, scene)) < 1e-9
-    S = contact.interparticle_stresslet(squeezed, idx, disp, scene)
+    S = observables.contact_stresslet(squeezed, idx, disp, scene)
     assert float(jnp.trace(S.sum(axis=0))) < 0  # repulsive contact forces: compressive virial
 
 

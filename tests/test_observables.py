@@ -293,6 +293,24 @@ def test_interparticle_stresslet_virial():
     assert ob.particle_pressure(ob.particle_stress(rep, 100.0)) > 0
 
 
+def test_contact_stresslet_of_a_projection():
+    """contact_stresslet (dense neighbour list -> interparticle_stresslet) against the direct
+    per-slot sum S_a = (1/2) sum_b sym(R_ab F_ab), F_ab = 6 pi (displacement of a by b) / dt."""
+    from dipjax import Scene, contact, neighbors, packing
+    scene = Scene.from_phi(100, 0.5, tol=1e-3, near_field=False)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(packing.pack(scene, seed=2) + rng.normal(scale=0.02, size=(100, 3)))
+    idx = neighbors.neighbor_fn(scene).allocate(jnp.mod(x, scene.box)).idx
+    disp = contact.project(x, idx, scene, with_displacements=True)[1]
+    R, _ = neighbors.pair_displacements(x, idx, scene.box)
+    direct = 0.5 * np.einsum("nmi,nmj->nij", R, contact.DRAG * np.asarray(disp) / float(scene.dt))
+    direct = 0.5 * (direct + np.swapaxes(direct, 1, 2))
+    s = ob.contact_stresslet(x, idx, disp, scene)
+    # the projection's pushes are antisymmetric per pair, so even per sphere the two agree (round-off)
+    np.testing.assert_allclose(s, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
+    assert float(np.trace(np.sum(direct, 0))) < 0           # repulsive contacts: compressive
+
+
 def test_isolated_stresslet_and_flag():
     e = np.array([1.0, 2.0, 2.0]) / 3.0
     s0 = ob.isolated_stresslet(e * 5)                 # direction only

@@ -5,8 +5,11 @@ streaming), and the combination of independent replicas.
 Every estimate says whether the data support it. `mean_error` follows emcee's
 `autocorr.integrated_time` (Sokal 1997; Goodman & Weare 2010): tau = 1 + 2 sum_{k=1}^{M} rho(k)
 with the smallest window M >= c tau(M) (c = SOKAL_C), and it calls the estimate converged only if
-such a window exists and the series is at least MIN_TAUS = 50 tau long. If not, the error is a
-lower bound and `samples_needed` says how long the observed correlation asks for.
+such a window exists, the series is at least MIN_TAUS = 50 tau long, and blocked estimates at the
+largest block sizes (Flyvbjerg-Petersen) plateau at tau instead of growing past it (correlation
+beyond the window). If not, the error is a lower bound and `samples_needed` says how long the
+observed correlation asks for. No single-series test sees all long memory (fractional Gaussian
+noise with Hurst exponent near 1 passes); replicas (combine_replicas' chi2) are the stronger check.
 """
 from __future__ import annotations
 
@@ -25,6 +28,8 @@ SOKAL_C = 5.0
 #: A series shorter than MIN_TAUS integrated autocorrelation times gives no trustworthy error
 #: (emcee's default tol: the relative error of tau is then ~ sqrt(2 (2M + 1) / n) <~ 0.45).
 MIN_TAUS = 50.0
+#: Block counts at which the window estimate is checked for a plateau (see _block_plateau).
+PLATEAU_BLOCKS = (32, 64, 128)
 #: Fewest replicas whose spread alone gives the error of their mean (R - 1 = 3 degrees of
 #: freedom: the error's own relative error ~ 1/sqrt(2 (R - 1)) = 41%); fewer use the larger of
 #: the spread and the pooled single-run errors.
@@ -36,8 +41,9 @@ class SeriesEstimate(NamedTuple):
 
     mean; error: standard error of the mean, sqrt(var tau / n) (a lower bound where not converged);
     tau: integrated autocorrelation time in samples (1 + 2 sum rho; >= 1, see mean_error);
-    converged: Sokal's window was found and n >= MIN_TAUS tau; samples_needed: MIN_TAUS tau, the
-    run length (samples) the observed correlation asks for; n: samples used.
+    converged: Sokal's window was found, n >= MIN_TAUS tau and the block plateau test passed;
+    samples_needed: MIN_TAUS tau, the run length (samples) the observed correlation asks for;
+    n: samples used.
     """
     mean: jax.Array
     error: jax.Array
@@ -54,8 +60,9 @@ def _autocorr_normalized(x):
     size = 1 << int(math.ceil(math.log2(2 * t)))
     f = jnp.fft.rfft(xc, n=size, axis=0)
     acf = jnp.fft.irfft(f * jnp.conj(f), n=size, axis=0)[:t]
+    varies = jnp.max(x, axis=0) > jnp.min(x, axis=0)               # exact: the mean's round-off is not variation
     var0 = acf[0]
-    return acf / jnp.where(var0 > 0, var0, 1.0), var0 > 0
+    return acf / jnp.where(varies & (var0 > 0), var0, 1.0), varies & (var0 > 0)
 
 
 @functools.partial(jax.jit, static_argnames=("c", "min_taus"))
@@ -71,8 +78,27 @@ def _mean_error_core(x, c, min_taus):
     tau = jnp.where(varies, jnp.maximum(tau, 1.0), 1.0)
     var = jnp.var(x, axis=0, ddof=1)
     error = jnp.where(varies, jnp.sqrt(var * tau / t), 0.0)
-    converged = (found & (t >= min_taus * tau)) | ~varies
+    plateau = _block_plateau(x, tau, jnp.where(varies, var, 1.0))
+    converged = (found & (t >= min_taus * tau) & plateau) | ~varies
     return jnp.mean(x, axis=0), error, tau, converged, jnp.ceil(min_taus * tau)
+
+
+def _block_plateau(x, tau, var):
+    """Flyvbjerg-Petersen check of the window estimate: at the largest block sizes b that leave M =
+    PLATEAU_BLOCKS blocks, the blocked tau_b = b var(block means) / var must not exceed tau by more
+    than 3 of its standard errors, sqrt(2 / (M - 1)) relative. Correlation beyond Sokal's window
+    (long memory) makes tau_b keep growing with b; short memory makes it plateau at tau."""
+    t = x.shape[0]
+    ok = jnp.ones(x.shape[1:], bool)
+    for m in PLATEAU_BLOCKS:
+        if t < 2 * m:
+            continue
+        b = 1 << int(math.floor(math.log2(t / m)))
+        blocks = t // b
+        means = x[: blocks * b].reshape((blocks, b) + x.shape[1:]).mean(axis=1)
+        tau_b = b * jnp.var(means, axis=0, ddof=1) / var
+        ok = ok & (tau_b <= tau * (1.0 + 3.0 * math.sqrt(2.0 / (blocks - 1))))
+    return ok
 
 
 def autocorrelation(series):
@@ -87,7 +113,8 @@ def mean_error(series, *, c=SOKAL_C, min_taus=MIN_TAUS) -> SeriesEstimate:
     autocorrelation time (Sokal's automatic window, as emcee.autocorr.integrated_time), per element.
 
     tau = 1 + 2 sum_{k=1}^{M} rho(k) with M the first lag where M >= c tau(M); converged when such
-    an M exists and T >= min_taus tau. tau is floored at 1 (anticorrelation is not credited);
+    an M exists, T >= min_taus tau, and the blocked tau at the largest block sizes does not exceed
+    tau beyond its noise (_block_plateau). tau is floored at 1 (anticorrelation is not credited);
     a constant series has error 0 and is converged. See SeriesEstimate.
     """
     x = _as_series(series)
