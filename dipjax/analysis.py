@@ -82,6 +82,14 @@ REGISTRY: dict[str, Observable] = {
     "stress_p": Observable(frozenset({"contact"}), STRESS_UNITS,
                            "contact-force particle stress Sigma^P = -n<x F^P> of the contact projection, 3x3",
                            lambda q: q["p"]),
+    "stress_exact": Observable(frozenset({"stress_exact"}), STRESS_UNITS,
+                               "particle stress n<S^ICEP + S^H> from the exact two-sphere stresslets (R < 4; "
+                               "corrected R^-3 far field beyond), 3x3; NaN if the near-pair budget overflowed",
+                               lambda q: np.where(q["exact_overflow"], np.nan, q["exact"])),
+    "pressure_exact": Observable(frozenset({"stress_exact"}), STRESS_UNITS,
+                                 "Pi = -tr(Sigma^ICEP + Sigma^H)/3 from the exact two-sphere stresslets "
+                                 "(observables.exact); NaN if the near-pair budget overflowed",
+                                 lambda q: np.where(q["exact_overflow"], np.nan, -np.trace(q["exact"]) / 3.0)),
     "mean_gap": Observable(frozenset({"gap"}), "a", "mean interparticle gap <min_b |R_ab|> - 2 (paper Fig. 4)",
                            lambda q: q["gap"]),
     "pair_distribution": Observable(frozenset({"g"}), "1",
@@ -186,8 +194,18 @@ def _gap_quantities(scene, volume):
     return lambda x, u, idx: {"gap": obs.mean_gap(jnp.mod(x, scene.box), scene.box)}
 
 
+def _exact_stress_quantities(scene, volume):
+    from dipjax.observables import exact
+
+    def compute(x, u, idx):
+        st = exact.stress_exact(x, scene.box, scene.field)
+        return {"exact": st.sigma, "exact_overflow": st.overflow}
+    return compute
+
+
 #: per-frame quantity -> builder(scene, volume) of a function (x, u, neighbour idx) -> {key: array}
-FRAME_QUANTITIES = {"stress": _stress_quantities, "contact": _contact_quantities, "gap": _gap_quantities}
+FRAME_QUANTITIES = {"stress": _stress_quantities, "contact": _contact_quantities, "gap": _gap_quantities,
+                    "stress_exact": _exact_stress_quantities}
 
 
 # ---------------------------------------------------------------------------------------- analyze
