@@ -155,6 +155,15 @@ def check_positions(scene: Scene, positions, nbrs=None) -> np.ndarray:
     coordinates wrapped into the box.
 
     nbrs: a neighbour list already built for these positions (else one is allocated)."""
+    x = _checked_coordinates(scene, positions)
+    if nbrs is None:
+        nbrs = allocate(neighbors.neighbor_fn(scene), jnp.asarray(np.mod(x, np.asarray(scene.box))), None, scene.box)
+    _check_overlap(scene, x, nbrs)
+    return x
+
+
+def _checked_coordinates(scene: Scene, positions) -> np.ndarray:
+    """check_positions without the overlap test (which needs a neighbour list)."""
     x = np.asarray(_as_float_array(positions, "positions"))
     if x.shape != (scene.n, 3):
         raise ValueError(f"positions has shape {x.shape}: the scene needs ({scene.n}, 3)")
@@ -177,19 +186,19 @@ def check_positions(scene: Scene, positions, nbrs=None) -> np.ndarray:
                              f"found z in [{z.min():g}, {z.max():g}]")
     from scipy.spatial import cKDTree
 
-    folded = np.mod(x, box)
-    pairs = cKDTree(folded, boxsize=box).query_pairs(1e-9, output_type="ndarray")
+    pairs = cKDTree(np.mod(x, box), boxsize=box).query_pairs(1e-9, output_type="ndarray")
     if len(pairs):
         i, j = sorted(int(k) for k in pairs[0])
         raise ValueError(f"spheres {i} and {j} have coincident centres ({len(pairs)} such pair(s)): "
                          "centres must be at least 2 radii apart")
-    if nbrs is None:
-        nbrs = neighbors.neighbor_fn(scene).allocate(jnp.asarray(folded))
+    return x
+
+
+def _check_overlap(scene: Scene, x: np.ndarray, nbrs) -> None:
     depth = float(_max_overlap(jnp.asarray(x), nbrs.idx, scene))
     if not depth <= 1e-6:
         raise ValueError(f"initial spheres overlap by up to {depth:.3g} radii: overlaps deeper than 1e-6 are not "
                          "allowed (use dipjax.packing.pack for a hard-sphere configuration)")
-    return x
 
 
 def _as_float_array(value, name):
@@ -367,10 +376,11 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
             refuse_existing(out, overwrite)
         chunk_steps = chunk_steps or default_checkpoint_every(scene.n, save_every)
         check_memory(scene, max(1, chunk_steps // save_every))
-        x = check_positions(scene, positions)
+        x = _checked_coordinates(scene, positions)
         check_dt(scene)
         fresh = init_state(scene, x, key, nf)
         state = _restore(_state_arrays(fresh), scene, nf, int(fresh.nbrs.max_occupancy))
+        _check_overlap(scene, x, state.nbrs)
         writer, run_id = None, None
         if out is not None:
             if os.path.exists(checkpoint):

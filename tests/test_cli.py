@@ -172,4 +172,6 @@ def test_ctrl_c_while_starting_is_one_line(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err, err
-    assert len(err.strip().splitlines()) == 1 and "interrupted" in err
+    # one line (two if the signal lands after JAX loaded: the stop notice, then the exit message)
+    lines = err.strip().splitlines()
+    assert 1 <= len(lines) <= 2 and all(line.startswith("dipjax") for line in lines) and "interrupted" in lines[-1]
