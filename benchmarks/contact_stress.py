@@ -60,7 +60,7 @@ def _contact_record(state, scene: Scene, distance: float):
     scaled = scene.replace(box=scene.box * scale)
     projected = contact.project(moved * scale, idx, scaled, with_displacements=True)
     x_new, disp = projected[0] / scale, projected[1] / scale
-    sp = contact.interparticle_stresslet(moved, idx, disp, scene).sum(0)      # (3, 3), sum over spheres
+    sp = obs.contact_stresslet(moved, idx, disp, scene).sum(0)      # (3, 3), sum over spheres
     R, valid = neighbors.pair_displacements(moved, idx, scene.box)
     r = jnp.sqrt(jnp.maximum(jnp.sum(R * R, -1), 1e-30))
     rhat = R / r[..., None]
@@ -69,6 +69,11 @@ def _contact_record(state, scene: Scene, distance: float):
     inc_b = increment[jnp.minimum(idx, scene.n - 1)]
     w_total = -jnp.sum((inc_b - increment[:, None, :]) * rhat, -1)             # approach rate, > 0 closing
     w_pair = jnp.sum(2.0 * _two_body_velocity(R, scene) * rhat, -1)           # -(U_b - U_a).R_hat, U_b = -U_a
+    # the same approach rate from the near-field corrections alone (all bodies, and the pair's own)
+    u_nf = mobility.near_field_velocity(x, idx, scene) if scene.near_field else jnp.zeros_like(u)
+    w_nf = -jnp.sum((u_nf[jnp.minimum(idx, scene.n - 1)] - u_nf[:, None, :]) * rhat, -1)
+    w_nf_pair = (jnp.sum(2.0 * nearfield.pair_correction(R, scene.field, scene.dep, scene.icep) * rhat, -1)
+                 if scene.near_field else jnp.zeros_like(w_nf))
     virial = jnp.where(touching, 0.5 * force * r, 0.0)                         # R.F/2 per slot
     share = jnp.clip(jnp.where(touching & (w_total > 0), w_pair / jnp.where(w_total > 0, w_total, 1.0), 0.0), 0, 1)
     # What a potential evaluated on the saved (projected) configuration would report: the force
@@ -80,6 +85,8 @@ def _contact_record(state, scene: Scene, distance: float):
     record = dict(sp=sp, sp_after_trace=sp_after, virial=jnp.sum(virial), virial_pair=jnp.sum(virial * share),
                   contacts=jnp.sum(touching) / 2, w_total=jnp.sum(jnp.where(touching, w_total, 0.0)) / 2,
                   w_pair=jnp.sum(jnp.where(touching, w_pair, 0.0)) / 2,
+                  w_nf=jnp.sum(jnp.where(touching, w_nf, 0.0)) / 2,
+                  w_nf_pair=jnp.sum(jnp.where(touching, w_nf_pair, 0.0)) / 2,
                   overlap=2.0 - jnp.min(jnp.where(valid, r, jnp.inf)))
     new = integrate.State(x_new, u, nbrs, state.step + 1, state.key)
     return new, (record, nbrs.did_buffer_overflow)
@@ -133,6 +140,9 @@ def run_case(n, phi, dt, near_field, distance, burn, sample, seed=0, chunk=250):
     nc = max(float(np.sum(contacts)), 1.0)
     out["mean_approach_rate_total"] = float(np.sum(rec["w_total"]) / nc)
     out["mean_approach_rate_two_body"] = float(np.sum(rec["w_pair"]) / nc)
+    # of the velocities at the step's start (AB2 mixes in the previous step's; the rates above use the increment)
+    out["mean_approach_rate_near_field_all_bodies"] = float(np.sum(rec["w_nf"]) / nc)
+    out["mean_approach_rate_near_field_two_body"] = float(np.sum(rec["w_nf_pair"]) / nc)
     out["deepest_overlap_before_projection"] = float(np.max(rec["overlap"]))
     return out
 
@@ -167,6 +177,8 @@ def main():
     ap.add_argument("--out", default=os.path.join(HERE, "results", "contact_stress.json"))
     ap.add_argument("--figure", default=os.path.join(HERE, "..", "docs", "figures", "contact_stress.png"))
     ap.add_argument("--plot-only", action="store_true", help="redraw the figure from --out")
+    ap.add_argument("--mechanism", action="store_true",
+                    help="only the reference case (N = 200, dt = 0.005, near field on), into contact_mechanism.json")
     args = ap.parse_args()
     if args.plot_only:
         with open(args.out) as fh:
@@ -179,6 +191,9 @@ def main():
               dict(dt=0.005, near_field=True, distance=2.005, n=n0),
               dict(dt=0.005, near_field=False, distance=2.005, n=n0)]
     cases += [dict(dt=0.005, near_field=True, distance=2.0, n=n) for n in ((100, 400) if not args.quick else (150,))]
+    if args.mechanism:
+        cases = cases[1:2]
+        args.out = os.path.join(os.path.dirname(args.out), "contact_mechanism.json")
     results = []
     for c in cases:
         steps_scale = 0.005 / c["dt"]        # same simulated time for every dt
@@ -192,8 +207,9 @@ def main():
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(dict(meta=meta, phi=phi, results=results), fh, indent=1)
-    plot(results, args.figure)
-    print(f"written {args.out} and {args.figure}")
+    if not args.mechanism:
+        plot(results, args.figure)
+    print(f"written {args.out}")
 
 
 if __name__ == "__main__":
