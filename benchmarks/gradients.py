@@ -111,33 +111,49 @@ def cost(quick):
                      "time / forward-window time")
 
 
-def estimators(quick):
-    """fd and pathwise d<Pi>/dchi at the same point; pathwise for several windows (bias curve)."""
-    n, phi = (40, 0.1) if quick else (60, 0.1)
-    out = dict(n=n, phi=phi, points=[])
-    for chi in (0.1, 0.2):
-        kw = dict(tol=1e-3)
-        fd = gradients.pressure_derivative(n, phi, chi, method="fd", replicas=4 if quick else 8,
-                                           steps=400 if quick else 1500, burn_in=300 if quick else 1000, **kw)
+def estimators(quick, chis=(0.1, 0.2)):
+    """fd and pathwise d<Pi>/dchi at the same point. The pathwise gradients for every window come
+    from one forward-mode pass per start (gradients.pathwise_curve); windows are reported in
+    Lyapunov times (measured at the point), with the bias against fd as z = difference / combined
+    standard error."""
+    n, phi = 60, 0.1
+    reps, burn, steps = (3, 200, 300) if quick else (4, 500, 1000)
+    out = dict(n=n, phi=phi, tol=1e-3, dt=0.005, replicas=reps, burn_in=burn, fd_steps=steps, points=[])
+    for chi in chis:
+        fd = gradients.pressure_derivative(n, phi, chi, method="fd", replicas=reps, steps=steps, burn_in=burn,
+                                           tol=1e-3)
         print(f"fd chi={chi}: {fd.value:.3g} +- {fd.error:.2g} ({fd.details['wall_seconds']:.0f} s)", flush=True)
         point = dict(chi=chi, fd=dict(value=fd.value, error=fd.error, pressure=fd.pressure,
-                                      pressure_error=fd.pressure_error, details=fd.details), pathwise=[])
-        for lyap_windows in ((0.25, 0.5) if quick else (0.25, 0.5, 1.0)):
-            try:
-                pw = gradients.pressure_derivative(n, phi, chi, method="pathwise", replicas=4 if quick else 8,
-                                                   starts=2 if quick else 4, steps=200 if quick else 800,
-                                                   burn_in=300 if quick else 1000, window_lyapunov=lyap_windows,
-                                                   lyapunov_steps=400 if quick else 1000, **kw)
-                d = dict(value=pw.value, error=pw.error, details=pw.details,
-                         z=(pw.value - fd.value) / math.hypot(pw.error, fd.error))
-                print(f"pathwise chi={chi} window={pw.details['window']} ({lyap_windows} T_L): {pw.value:.3g} +- "
-                      f"{pw.error:.2g}; z vs fd = {d['z']:.2f} ({pw.details['wall_seconds']:.0f} s)", flush=True)
-            except ValueError as exc:
-                d = dict(window_lyapunov_times=lyap_windows, refused=str(exc))
-                print("pathwise refused:", exc, flush=True)
-            point["pathwise"].append(d)
+                                      pressure_error=fd.pressure_error, details=fd.details))
+        t = time.perf_counter()
+        starts_per = 2
+        scene, starts = gradients.steady_starts(n, phi, chi, replicas=reps, starts=starts_per, burn_in=burn,
+                                                spacing=250, tol=1e-3)
+        lyap = gradients.lyapunov(scene, jax.tree_util.tree_map(lambda a: a[0], starts), 300 if quick else 800,
+                                  renormalize_every=20)
+        t_l = lyap.lyapunov_time if lyap.exponent > 0 else math.inf
+        w_max = int(min(1.5 * t_l / float(scene.dt), 400 if quick else 1500))
+        box_fn = lambda c: gradients.box_of(n, phi, c)  # noqa: E731
+        dpi, _, flags = gradients.pathwise_curve(scene, starts, box_fn, chi, w_max)
+        wall = time.perf_counter() - t
+        g = np.cumsum(np.asarray(dpi), axis=1) / np.arange(1, w_max + 1)
+        per_rep = g.reshape(reps, starts_per, -1).mean(1)
+        rows = []
+        for frac in (0.05, 0.1, 0.25, 0.5, 1.0, 1.5):
+            w = int(round(frac * t_l / float(scene.dt)))
+            if not 1 <= w <= w_max:
+                continue
+            v, e = float(per_rep[:, w - 1].mean()), float(per_rep[:, w - 1].std(ddof=1) / math.sqrt(reps))
+            rows.append(dict(window=w, window_lyapunov_times=frac, value=v, error=e,
+                             variance_over_starts=float(g[:, w - 1].var(ddof=1)),
+                             z=(v - fd.value) / math.hypot(e, fd.error)))
+            print(f"pathwise chi={chi} window={w} ({frac} T_L): {v:.3g} +- {e:.2g}; z vs fd = {rows[-1]['z']:.2f}",
+                  flush=True)
+        point["pathwise"] = dict(lyapunov_exponent=lyap.exponent, lyapunov_error=lyap.error, lyapunov_time=t_l,
+                                 starts=reps * starts_per, max_window=w_max, ok=bool(np.all(np.asarray(flags.ok))),
+                                 wall_seconds=wall, windows=rows)
         out["points"].append(point)
-    return out
+        yield out
 
 
 def _plot(results):
@@ -159,8 +175,8 @@ def _plot(results):
         axes[1].legend()
     if "estimators" in results:
         for p in results["estimators"]["points"]:
-            pw = [x for x in p["pathwise"] if "value" in x]
-            axes[2].errorbar([x["details"]["window_lyapunov_times"] for x in pw], [x["value"] for x in pw],
+            pw = p["pathwise"]["windows"]
+            axes[2].errorbar([x["window_lyapunov_times"] for x in pw], [x["value"] for x in pw],
                              [x["error"] for x in pw], fmt="o-", label=f"pathwise chi={p['chi']}")
             axes[2].axhspan(p["fd"]["value"] - p["fd"]["error"], p["fd"]["value"] + p["fd"]["error"], alpha=0.2)
         axes[2].set_xlabel("window (Lyapunov times)")
@@ -180,13 +196,14 @@ def main():
         with open(OUT) as f:
             results = json.load(f)
     for name in args.sections:
-        section = globals()[name](args.quick)
-        section["meta"] = _meta()
-        section["quick"] = args.quick
-        results[name] = section
-        os.makedirs(os.path.dirname(OUT), exist_ok=True)
-        with open(OUT, "w") as f:
-            json.dump(results, f, indent=1)
+        run = globals()[name](args.quick)
+        for section in (run if name == "estimators" else [run]):  # estimators: saved after each point
+            section["meta"] = _meta()
+            section["quick"] = args.quick
+            results[name] = section
+            os.makedirs(os.path.dirname(OUT), exist_ok=True)
+            with open(OUT, "w") as f:
+                json.dump(results, f, indent=1)
     _plot(results)
 
 

@@ -245,11 +245,15 @@ def _geometry(n, phi, chi, wrt):
     return float(phi), (lambda p: box_of(n, p)), False
 
 
-def _packings(n, box, walls, replicas, seed):
-    box_np = np.asarray(box, float)
+def _packable(n, box_np, walls):
     if float(n * SPHERE_VOLUME / np.prod(box_np)) > packing.max_phi(box_np, walls):
         raise ValueError(f"phi={n * SPHERE_VOLUME / np.prod(box_np):.4g} cannot be packed in the box "
                          f"{np.round(box_np, 3).tolist()} (walls={walls}): at most {packing.max_phi(box_np, walls):.4g}")
+
+
+def _packings(n, box, walls, replicas, seed):
+    box_np = np.asarray(box, float)
+    _packable(n, box_np, walls)
     return [packing.random_packing(n, box_np, walls=walls, seed=seed + r) for r in range(replicas)]
 
 
@@ -319,13 +323,10 @@ def pressure_derivative(n: int, phi: float, chi: float | None = None, *, wrt: st
                      lyapunov_steps, scene_kwargs, t0, wrt, seed)
 
 
-def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_every, scene_kwargs, t0, wrt):
-    delta = 0.2 * p0 if delta is None else float(delta)
-    if not (0 < delta < p0):
-        _fail("delta", delta, f"a step in (0, {p0:g})")
-    ps = (p0 - delta, p0, p0 + delta)
+def _ensemble_pressure(n, ps, box_fn, walls, xs, box0, observable, steps, burn_in, sample_every, scene_kwargs):
+    """<Pi> per replica (R, len(ps)): each packing in xs (at box0) carried to every box_fn(p)
+    (common random numbers), burn_in steps, then Pi averaged over `steps` steps."""
     boxes = [np.asarray(box_fn(p)) for p in ps]
-    box0 = boxes[1]
     batch = _batch(n, [b for _ in xs for b in boxes], walls, scene_kwargs)
     positions = [np.asarray(rescale(jnp.asarray(x), jnp.asarray(box0), jnp.asarray(b), walls)) for x in xs
                  for b in boxes]
@@ -344,8 +345,16 @@ def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_ever
 
     pis, flags = _run_batch(batch, positions, jax.jit(jax.vmap(run)))
     _check_flags(flags)
-    pis = np.asarray(pis).reshape(len(xs), 3, samples)
-    means = pis.mean(axis=-1)
+    return np.asarray(pis).reshape(len(xs), len(ps), samples).mean(axis=-1)
+
+
+def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_every, scene_kwargs, t0, wrt):
+    delta = 0.2 * p0 if delta is None else float(delta)
+    if not (0 < delta < p0):
+        _fail("delta", delta, f"a step in (0, {p0:g})")
+    ps = (p0 - delta, p0, p0 + delta)
+    means = _ensemble_pressure(n, ps, box_fn, walls, xs, np.asarray(box_fn(p0)), observable, steps, burn_in,
+                               sample_every, scene_kwargs)
     slopes = (means[:, 2] - means[:, 0]) / (2 * delta)
     r = len(xs)
     return Derivative(float(slopes.mean()), float(slopes.std(ddof=1) / math.sqrt(r)), float(means[:, 1].mean()),
@@ -353,6 +362,24 @@ def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_ever
                       dict(method="fd", wrt=wrt, point=p0, delta=delta, replicas=r, burn_in=burn_in, steps=steps,
                            slopes=slopes.tolist(), pressures=means.tolist(), simulated_steps=3 * r * (burn_in + steps),
                            wall_seconds=time.perf_counter() - t0))
+
+
+def mean_pressure(n: int, phi: float, chis, *, observable: str = "pressure", replicas: int = 4, steps: int = 3000,
+                  burn_in: int = 1000, sample_every: int = 10, seed: int = 0, **scene_kwargs):
+    """<Pi>(chi) on a grid of confinements at fixed N and phi (walls; Lz = 2/chi, Lx = Ly = sqrt(V/Lz)):
+    `replicas` packings made at chis[0], carried to every chi in box-scaled coordinates (common
+    random numbers), burn_in steps, Pi averaged over `steps`. Returns (means (len(chis),), standard
+    errors over the replicas (len(chis),), per-replica means (replicas, len(chis)))."""
+    chis = [float(c) for c in np.atleast_1d(chis)]
+    for c in chis:
+        _check_args(n, phi, c, "chi", "fd", observable, replicas)
+    box_fn = lambda c: box_of(n, phi, c)  # noqa: E731
+    box0 = np.asarray(box_fn(chis[0]))
+    xs = _packings(n, box0, True, replicas, seed)
+    for c in chis:
+        _packable(n, np.asarray(box_fn(c)), True)
+    m = _ensemble_pressure(n, chis, box_fn, True, xs, box0, observable, steps, burn_in, sample_every, scene_kwargs)
+    return m.mean(axis=0), m.std(axis=0, ddof=1) / math.sqrt(replicas), m
 
 
 def _check_flags(flags):
@@ -385,12 +412,42 @@ def pathwise_gradients(scene: Scene, starts: integrate.State, box_fn, p0: float,
 _pathwise_jit = jax.jit(pathwise_gradients, static_argnames=("box_fn", "window", "observable"))
 
 
-def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, window_lyapunov, starts,
-              lyapunov_steps, scene_kwargs, t0, wrt, seed):
-    box0 = np.asarray(box_fn(p0))
+def pathwise_curve(scene: Scene, starts: integrate.State, box_fn, p0: float, steps: int,
+                   observable: str = "pressure"):
+    """dPi_t/dp at every step t = 1..steps after each start, by forward mode (one jax.jvp pass
+    serves every window: the window-W pathwise gradient is the mean of the first W values, equal
+    to pathwise_gradients' reverse-mode result). starts and box_fn as for pathwise_gradients.
+    Returns (dpi (B, steps), pi (B, steps), StepFlags batched)."""
+    walls = scene.walls
+
+    def one(start):
+        def trajectory(p):
+            box = box_fn(p)
+            sc = scene.replace(box=box)
+            x = rescale(start.positions, scene.box, box, walls)
+            s = integrate.State(x, jnp.zeros_like(x), start.nbrs, jnp.zeros_like(start.step), start.key)
+
+            def body(carry, _):
+                s, flags = carry
+                new, u, info = integrate.step(s, sc, autodiff="forward")
+                pi = pressure_of(s.positions, u, new.nbrs.idx, sc, observable)
+                return (new, integrate._update_flags(flags, s, new, u, info)), pi
+
+            (_, flags), pis = jax.lax.scan(body, (s, integrate.no_flags()), None, length=steps)
+            return pis, flags
+
+        p = jnp.asarray(p0, scene.real_dtype)
+        pis, dpis, flags = jax.jvp(trajectory, (p,), (jnp.ones_like(p),), has_aux=True)
+        return dpis, pis, flags
+
+    return jax.vmap(one)(starts)
+
+
+_curve_jit = jax.jit(pathwise_curve, static_argnames=("box_fn", "steps", "observable"))
+
+
+def _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs):
     batch = _batch(n, [box0] * len(xs), walls, scene_kwargs)
-    scene = batch.members[0]
-    spacing = max(1, steps // starts)
 
     def run(state, scene_b):
         state, flags = integrate.rollout(state, scene_b, burn_in)
@@ -404,6 +461,30 @@ def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, wind
 
     states, burned, flags = _run_batch(batch, xs, jax.jit(jax.vmap(run)))
     _check_flags(flags)
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), states)
+    return batch.members[0], flat, burned
+
+
+def steady_starts(n: int, phi: float, chi: float | None = None, *, replicas: int = 4, starts: int = 4,
+                  burn_in: int = 1000, spacing: int = 200, seed: int = 0, **scene_kwargs):
+    """Window starts for the pathwise estimator: `replicas` packings (seeds seed, seed+1, ...) at
+    the point (walls with chi; a periodic cube without) run burn_in steps, then `starts` states
+    every `spacing` steps. Returns (scene, starts batched with leading axis replicas * starts,
+    replica-major)."""
+    wrt = "phi" if chi is None else "chi"
+    _check_args(n, phi, chi, wrt, "pathwise", "pressure", replicas)
+    p0, box_fn, walls = _geometry(n, phi, chi, wrt)
+    box0 = np.asarray(box_fn(p0))
+    scene, flat, _ = _steady_starts(n, box0, walls, _packings(n, box0, walls, replicas, seed), burn_in, starts,
+                                    spacing, scene_kwargs)
+    return scene, flat
+
+
+def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, window_lyapunov, starts,
+              lyapunov_steps, scene_kwargs, t0, wrt, seed):
+    box0 = np.asarray(box_fn(p0))
+    spacing = max(1, steps // starts)
+    scene, flat, burned = _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs)
     lyap = lyapunov(scene, _take(burned, 0), lyapunov_steps, seed=seed)
     if not (lyap.exponent > 2 * lyap.error):
         raise ValueError(f"the Lyapunov exponent {lyap.exponent:.3g} +- {lyap.error:.2g} is not resolved from "
@@ -416,7 +497,6 @@ def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, wind
         raise ValueError(f"window={window} steps is {window_tl:.2g} Lyapunov times (T_L = {t_l:.3g}); the pathwise "
                          f"gradient explodes beyond {MAX_WINDOW_LYAPUNOV:g}: use window <= "
                          f"{int(MAX_WINDOW_LYAPUNOV * t_l / float(scene.dt))}")
-    flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), states)
     grads, values, gflags = _pathwise_jit(scene, flat, box_fn, p0, int(window), observable)
     _check_flags(gflags)
     r = len(xs)
@@ -431,3 +511,63 @@ def _pathwise(n, p0, box_fn, walls, xs, observable, steps, burn_in, window, wind
                            gradient_std=float(g.std(ddof=1)),
                            simulated_steps=r * (burn_in + starts * spacing) + lyapunov_steps,
                            gradient_steps=r * starts * int(window), wall_seconds=time.perf_counter() - t0))
+
+
+# ------------------------------------------------------------------------------------- optax
+@dataclasses.dataclass(frozen=True)
+class Confinement:
+    """The confinement chi at which <Pi> = target: chi with its standard error (from the pressure's
+    error over the slope), converged (the residual fell within the noise), history (per iteration:
+    chi, Pi, Pi error, slope, slope error)."""
+
+    chi: float
+    error: float
+    converged: bool
+    history: list
+
+
+def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, optimizer=None,
+                      bracket=(0.05, 0.5), max_iter: int = 20, patience: int = 2, noise_sigmas: float = 2.0,
+                      replicas: int = 4, bracket_steps: int = 1000, burn_in: int = 500, seed: int = 0,
+                      **pathwise_kwargs) -> Confinement:
+    """Stochastic root search for <Pi>(chi) = target at fixed N and phi (walls) with an optax optimiser
+    on the loss (Pi - target)^2, whose gradient 2 (Pi - target) dPi/dchi comes from the pathwise
+    estimator (pressure_derivative(method="pathwise"), fresh seeds each iteration).
+
+    First the bracket is checked: <Pi> - target at its two ends (mean_pressure, common random
+    numbers) must differ in sign beyond noise_sigmas standard errors, else one ValueError line.
+    Stops when |Pi - target| <= noise_sigmas x its error for `patience` iterations in a row (the
+    residual is noise), or after max_iter (converged False). optimizer default optax.adam(0.01);
+    chi is kept inside the bracket.
+    """
+    import optax
+
+    lo, hi = (float(b) for b in bracket)
+    if not (0 < lo < float(chi0) < hi < 1):
+        _fail("chi0", chi0, f"the start must lie inside the bracket ({lo:g}, {hi:g}) within (0, 1)")
+    ends, errs, _ = mean_pressure(n, phi, [lo, hi], replicas=replicas, steps=bracket_steps, burn_in=burn_in,
+                                  seed=seed, **{k: v for k, v in pathwise_kwargs.items() if k in ("tol", "dt")})
+    res = ends - target
+    if not (res[0] * res[1] < 0 and min(abs(res[0]) / errs[0], abs(res[1]) / errs[1]) > noise_sigmas):
+        raise ValueError(f"no sign change of <Pi> - target in chi in [{lo:g}, {hi:g}]: <Pi> = {ends[0]:.3g} +- "
+                         f"{errs[0]:.2g} and {ends[1]:.3g} +- {errs[1]:.2g} against target {target:g}")
+    opt = optimizer or optax.adam(0.01)
+    chi = jnp.asarray(float(chi0))
+    opt_state = opt.init(chi)
+    history, calm = [], 0
+    for it in range(int(max_iter)):
+        est = pressure_derivative(n, phi, float(chi), method="pathwise", replicas=replicas, seed=seed + 1000 * (it + 1),
+                                  **pathwise_kwargs)
+        resid = est.pressure - target
+        history.append(dict(chi=float(chi), pressure=est.pressure, pressure_error=est.pressure_error,
+                            slope=est.value, slope_error=est.error))
+        calm = calm + 1 if abs(resid) <= noise_sigmas * est.pressure_error else 0
+        if calm >= patience:
+            err = est.pressure_error / abs(est.value) if est.value else math.inf
+            return Confinement(float(chi), err, True, history)
+        grad = jnp.asarray(2.0 * resid * est.value)
+        updates, opt_state = opt.update(grad, opt_state, chi)
+        chi = jnp.clip(optax.apply_updates(chi, updates), lo, hi)
+    last = history[-1]
+    return Confinement(float(chi), last["pressure_error"] / abs(last["slope"]) if last["slope"] else math.inf,
+                       False, history)

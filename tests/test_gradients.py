@@ -180,6 +180,10 @@ def test_pathwise_window_gradient_matches_finite_differences():
     minus = gradients.pathwise_gradients(scene, starts, box_fn, chi - h, 15)[1]
     np.testing.assert_allclose(np.asarray(grads), np.asarray((plus - minus) / (2 * h)), rtol=1e-6)
     assert float(jnp.min(jnp.abs(grads))) > 1e-6
+    # forward mode gives every window in one pass; its 15-step mean is the same derivative
+    dpi, pi, _ = gradients.pathwise_curve(scene, starts, box_fn, chi, 15)
+    np.testing.assert_allclose(np.asarray(dpi.mean(axis=1)), np.asarray(grads), rtol=1e-10)  # round-off only
+    np.testing.assert_allclose(np.asarray(pi.mean(axis=1)), np.asarray(values), rtol=1e-12)
 
 
 @pytest.mark.parametrize("kwargs, fragment", [
@@ -197,3 +201,15 @@ def test_pressure_derivative_bad_input(kwargs, fragment):
 def test_unpackable_volume_fraction_is_one_line():
     with pytest.raises(ValueError, match="cannot be packed"):
         gradients.pressure_derivative(200, 0.6, 0.9)
+
+
+def test_solve_confinement_bad_start():
+    with pytest.raises(ValueError, match="chi0=0.9 is not allowed"):
+        gradients.solve_confinement(20, 0.05, chi0=0.9, bracket=(0.1, 0.3))
+
+
+def test_solve_confinement_without_sign_change_is_one_line():
+    # |<Pi>| ~ 1e-3 here: a target of 10 cannot be crossed in any bracket
+    with pytest.raises(ValueError, match="no sign change of <Pi> - target in chi in"):
+        gradients.solve_confinement(20, 0.05, 10.0, chi0=0.15, bracket=(0.12, 0.18), replicas=2, bracket_steps=20,
+                                    burn_in=10, tol=1e-2)
