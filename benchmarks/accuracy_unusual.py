@@ -48,8 +48,8 @@ def evaluate(name, tol):
 
 def main():
     rows = [r for name in CASES for tol in (1e-4, 1e-6) for r in evaluate(name, tol)]
-    out = dict(device=str(jax.devices()[0]), dtype="float64", jax_version=jax.__version__,
-               note="2-core CPU shared by six engineers (accuracy only, no timings)", rows=rows)
+    from environment import describe
+    out = dict(environment=describe("float64"), rows=rows)
     path = ROOT / "benchmarks" / "results" / "accuracy_unusual.json"
     path.write_text(json.dumps(out, indent=1))
     print("wrote", path)

@@ -5,7 +5,6 @@ writes benchmarks/results/cost_constants.json. Run: python benchmarks/calibrate_
 import json
 import math
 import os
-import time
 
 import jax
 
@@ -39,7 +38,8 @@ def main():
     b = np.array([r["seconds"] for r in mesh])
     coef, *_ = np.linalg.lstsq(A, b, rcond=None)
     pair_ns = float(np.median([r["seconds"] / r["pairs"] for r in rows]) * 1e9)
-    result = dict(pair_ns=pair_ns, stencil_ns=float(coef[0] * 1e9), grid_ns=float(coef[1] * 1e9),
+    from environment import describe
+    result = dict(environment=describe("float64"), pair_ns=pair_ns, stencil_ns=float(coef[0] * 1e9), grid_ns=float(coef[1] * 1e9),
                   overhead_us=float(coef[2] * 1e6), real=rows, mesh=mesh)
     print(json.dumps({k: v for k, v in result.items() if k.endswith(("ns", "us"))}, indent=1))
     os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)

@@ -105,7 +105,6 @@ def part_a(quick):
 def one_size(n):
     """Subprocess body for (b): prints a JSON line."""
     from dipjax import Scene, packing
-    import jax.numpy as jnp
     phi = 0.3
     scene = Scene.from_phi(n, phi, tol=1e-4)
     L = float(scene.box[0])
@@ -172,9 +171,17 @@ def plot(result, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    env = result.get("environment") or {}
+    load = env.get("load_average")
+    run = f" (this run, load {load[0]:.0f} on {env.get('cpus')} cores)" if load else ""
     for dtype, mk in (("float64", "o-"), ("float32", "s--")):
         rows = [r for r in result["a"]["spme"] if r["dtype"] == dtype]
-        ax1.loglog([r["error"] for r in rows], [r["seconds"] * 1e3 for r in rows], mk, label=f"SPME {dtype}")
+        ax1.loglog([r["error"] for r in rows], [r["seconds"] * 1e3 for r in rows], mk, label=f"SPME {dtype}{run}")
+    first = result.get("first_wave")
+    if first:
+        rows = [r for r in first["spme"] if r["dtype"] == "float64"]
+        ax1.loglog([r["error"] for r in rows], [r["seconds"] * 1e3 for r in rows], "x:", color="grey",
+                   label="first wave, float64 (idle machine)")
     d = result["a"]["direct"]
     ax1.loglog([r["error"] for r in d], [r["seconds"] * 1e3 for r in d], "^:", label="direct structure factor (NumPy)")
     ax1.set_xlabel("relative RMS velocity error")
@@ -203,7 +210,11 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--size", type=int)
     ap.add_argument("--crossover-only", action="store_true")
+    ap.add_argument("--quick-a", action="store_true", help="part (a) only, at 3 tolerances; (b) and the "
+                    "crossover are kept from the existing ewald.json")
     args = ap.parse_args()
+    if args.quick_a:
+        args.quick = True
     if args.size:
         one_size(args.size)
         return
@@ -216,8 +227,19 @@ def main():
             json.dump(result, f, indent=1)
         plot(result, os.path.join(HERE, "results", "ewald.png"))
         return
-    result = dict(a=part_a(args.quick), b=part_b(args.quick), crossover=part_crossover(args.quick),
-                  machine=dict(cpus=os.cpu_count()))
+    previous = {}
+    if os.path.exists(out_path):
+        with open(out_path) as f:
+            previous = json.load(f)
+    from environment import describe, fft_round_trip_seconds
+    result = dict(environment=describe("float64 and float32 (rows say)"),
+                  fft_round_trip_64_seconds=fft_round_trip_seconds(),
+                  a=part_a(args.quick), b=None if args.quick_a else part_b(args.quick),
+                  crossover=None if args.quick_a else part_crossover(args.quick), machine=dict(cpus=os.cpu_count()))
+    # the first wave's curve (time vs error, committed 9d550d3) stays in the file for comparison
+    result["first_wave"] = previous.get("first_wave", previous.get("a"))
+    if result["b"] is None:
+        result["b"], result["crossover"] = previous.get("b"), previous.get("crossover")
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     with open(os.path.join(HERE, "results", "ewald.json"), "w") as f:
         json.dump(result, f, indent=1)

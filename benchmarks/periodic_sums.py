@@ -41,7 +41,7 @@ def main():
                      for c, k in zip(choices, ((1.0, 0.0), (0.0, 1.0))))
 
     mesh = jnp.asarray(np.random.default_rng(0).random((64, 64, 64)))
-    round_trip = jax.jit(lambda m: jnp.fft.irfftn(jnp.fft.rfftn(m), s=m.shape))
+    round_trip = jax.jit(lambda m: jnp.fft.irfftn(jnp.fft.rfftn(m), s=m.shape))  # environment.fft_round_trip_seconds
     flip = [0]
 
     def new_positions():
@@ -61,8 +61,9 @@ def main():
             jax.block_until_ready(call())
             best[name] = min(best[name], time.perf_counter() - t0)
     ms = {k: v * 1e3 for k, v in best.items()}
-    out = dict(device=str(jax.devices()[0]), dtype="float64", jax_version=jax.__version__, n=N, box=L, tol=TOL,
-               repeats=REPEATS, note="2-core CPU shared by six engineers (load ~15): minimum of interleaved repeats",
+    from environment import describe
+    out = dict(environment=describe("float64"), n=N, box=L, tol=TOL, repeats=REPEATS,
+               timing="minimum of interleaved repeats",
                ms=ms, fn_over_core=ms["fn"] / ms["core"], periodic_sums_over_core=ms["periodic_sums"] / ms["core"],
                fn_new_positions_over_core=ms["fn_new_positions"] / ms["core"],
                core_over_fft_round_trip=ms["core"] / ms["fft_round_trip"])

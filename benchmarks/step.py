@@ -15,7 +15,6 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
-import numpy as np
 
 import dipjax
 from dipjax import Scene, integrate, packing
@@ -83,7 +82,8 @@ def main():
     ov = overhead(Scene.create(n, (L, L, L), tol=1e-4), packing.random_packing(n, (L, L, L), seed=0),
                   500 if not args.quick else 100, 50)
     print(f"simulate overhead at save_every=50 (N=1000): {100 * ov['overhead']:.1f}%")
-    out = dict(rows=rows, overhead=ov)
+    from environment import describe
+    out = dict(environment=describe("float64 and float32 (rows say)"), rows=rows, overhead=ov)
     os.makedirs(os.path.join(here, "results"), exist_ok=True)
     with open(os.path.join(here, "results", "step.json"), "w") as f:
         json.dump(out, f, indent=1)

@@ -10,7 +10,12 @@ the coefficients set by the Scene's switches (tensors.kernel_coefficients). Hasi
   factor), three irfftn, and interpolation back with the same splines.
 
 The k = 0 mode is removed (zero mean velocity). Parameters come from tuning.choose_ewald through
-the Scene. Everything is differentiable in positions, box lengths, field direction and xi.
+the Scene; `retune_for` checks them a posteriori on a configuration (velocity scale, mesh error).
+`ewald_sum(..., mesh_dtype=jnp.float32)` runs the mesh in float32 inside a float64 sum (opt-in).
+Everything is differentiable in positions, box lengths, field direction and xi.
+
+Fast path for the two bare sums: `periodic_sums_fn(box, n, tol)` returns a cached function of
+positions (tuned once, its neighbour list kept); `periodic_sums(positions, box, tol)` calls it.
 """
 from __future__ import annotations
 
@@ -165,15 +170,23 @@ def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
     return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=1) for c in u], axis=-1)
 
 
-def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t):
+def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t, mesh_dtype=None):
     """sum_b sum_p (c_S S + c_T T)(x_b - x_a + p):ee for every sphere a; positions (N, 3) -> (N, 3).
 
     idx: jax-md Dense neighbour indices (N, M) covering every pair closer than r_cut; box (3,);
-    xi splitting parameter; field (3,) unit; grid (3 ints) and order static mesh parameters.
+    xi splitting parameter; field (3,) unit; grid (3 ints) and order static mesh parameters;
+    mesh_dtype: run the mesh part in this dtype, None: the positions'. A float32 mesh in a float64
+    sum adds a relative round-off of ~4e-6 (benchmarks/spme_levers.py), so it suits tol >= 1e-4;
+    it is opt-in, because it breaks round-off identities (zero mean velocity to 1e-13, bitwise equal
+    vmapped and single runs) that float64 scenes otherwise keep.
     """
     wrapped = jnp.mod(positions, box)
     real = real_space_velocity(wrapped, idx, box, xi, field, r_cut, c_s, c_t)
-    recip = reciprocal_velocity(wrapped, box, xi, field, grid, order, c_s, c_t)
+    if mesh_dtype is None or jnp.dtype(mesh_dtype) == positions.dtype:
+        recip = reciprocal_velocity(wrapped, box, xi, field, grid, order, c_s, c_t)
+    else:
+        cast = [jnp.asarray(a).astype(mesh_dtype) for a in (wrapped, box, xi, field)]
+        recip = reciprocal_velocity(*cast, grid, order, c_s, c_t).astype(positions.dtype)
     return real + recip
 
 

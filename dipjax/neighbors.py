@@ -23,7 +23,6 @@ import contextlib
 import dataclasses
 import functools
 import warnings
-
 from typing import TYPE_CHECKING
 
 import jax.numpy as jnp

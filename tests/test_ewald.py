@@ -140,6 +140,18 @@ def test_float32_reaches_1e5():
     assert rel_rms(u, reference(0.3)) <= 1e-5
 
 
+def test_float32_mesh_in_a_float64_sum_reaches_1e4():
+    """The opt-in float32 mesh: its round-off (~4e-6 relative) fits a 1e-4 budget; output stays float64."""
+    x = configuration(0.3)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
+    xj = jnp.asarray(x)
+    idx = neighbors.neighbor_fn(scene).allocate(xj).idx
+    u = jax.jit(lambda p: ewald.ewald_sum(p, idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid,
+                                          scene.order, *scene.kernel_coefficients, jnp.float32))(xj)
+    assert u.dtype == jnp.float64
+    assert rel_rms(u, reference(0.3)) <= 1e-4
+
+
 def test_switches_change_kernel():
     x = configuration(0.05)
     dep_only = Scene.create(x.shape[0], (L, L, L), tol=1e-6, icep=False)
