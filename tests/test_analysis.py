@@ -1,5 +1,6 @@
 """analyze(): observables of a run, error bars, H5 output, skipping unrequested work; replicas;
 input checks; the CLI (bad input from a subprocess, as the user meets it)."""
+import os
 import shutil
 import subprocess
 import sys
@@ -209,3 +210,21 @@ def test_cli_input_checks(run, tmp_path, capsys):
 @pytest.mark.slow
 def test_cli_input_checks_in_a_subprocess(run, tmp_path):
     _input_checks(_subprocess(tmp_path), run, tmp_path)
+
+
+@pytest.mark.slow
+def test_error_bars_cover_the_replica_mean(tmp_path):
+    """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 and 0.4, pressures and normal
+    stresses pooled (~440 intervals per phi, binomial noise ~2.2%): the single-run 1-sigma intervals
+    cover the replica mean in 60-76% of cases, the 2-sigma ones in 90-98%. Runs benchmarks/coverage.py."""
+    import importlib.util
+    import json
+    spec = importlib.util.spec_from_file_location(
+        "coverage_benchmark", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "coverage.py"))
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "coverage.json"
+    bench.main(["--replicas", "40", "--phis", "0.1", "0.4", "--out", str(out)])
+    for phi, r in json.loads(out.read_text())["phis"].items():
+        assert 0.60 <= r["all"]["fraction_1sigma"] <= 0.76, (phi, r["all"])
+        assert 0.90 <= r["all"]["fraction_2sigma"] <= 0.98, (phi, r["all"])
