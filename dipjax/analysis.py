@@ -367,7 +367,8 @@ def combine(paths, observables=OBSERVABLES, *, out=None, **kwargs):
     paths: >= 2 run files whose Scenes are identical (else a ValueError naming the field). Time
     series get observables.combine_replicas: "value" and "error" (from the replica spread with >= 4
     replicas), "spread_error", "single_error", "chi2" (~1 when the single-run errors are honest),
-    "error_source", "converged" (every replica converged); arrays (g, MSD, C_uu, relaxation times)
+    "error_source", "runs_converged" (every replica converged), "converged" (the error is supported:
+    from the replica spread, or every replica converged); arrays (g, MSD, C_uu, relaxation times)
     are averaged, with the spread error where there are >= 2 finite values. Written to `out` if
     given. kwargs: as for analyze.
     """
@@ -392,7 +393,9 @@ def combine(paths, observables=OBSERVABLES, *, out=None, **kwargs):
             est = obs.combine_replicas([r["value"] for r in rs], [r["error"] for r in rs])
             results[name] = dict(base, value=est.mean, error=est.error, spread_error=est.spread_error,
                                  single_error=est.single_error, chi2=est.chi2, error_source=est.source,
-                                 replicas=est.replicas, converged=all(r["converged"] for r in rs),
+                                 replicas=est.replicas, runs_converged=all(r["converged"] for r in rs),
+                                 # the spread of >= MIN_REPLICAS_SPREAD independent means needs no tau
+                                 converged=est.source == "replica spread" or all(r["converged"] for r in rs),
                                  tau=np.max([r["tau"] for r in rs], axis=0),
                                  steps_needed=max(r["steps_needed"] for r in rs))
             if "xx_minus_yy" in rs[0]:
@@ -433,7 +436,7 @@ def write_results(path, scene: Scene, results: dict) -> None:
             g = f["observables"][name]
             _describe(g, r["units"], r["description"], TIME_UNITS)
             for key in ("tau", "tau_time", "converged", "frames_needed", "steps_needed", "frames", "bad_frames",
-                        "spread_error", "single_error", "chi2", "error_source", "replicas"):
+                        "spread_error", "single_error", "chi2", "error_source", "replicas", "runs_converged"):
                 if r.get(key) is not None:
                     g.attrs[key] = np.asarray(r[key]) if not isinstance(r[key], str) else r[key]
             if "tau" in r:

@@ -129,6 +129,8 @@ def test_replicas_combine_and_refuse_other_scenes(run, tmp_path):
     assert p["error_source"].startswith("max") and p["replicas"] == 2
     assert p["error"] >= p["single_error"] and p["error"] >= p["spread_error"]
     assert "chi2" in p and "xx_minus_yy" in both["stress_h"]
+    # with fewer than 4 replicas the error leans on the single runs: supported only if each converged
+    assert p["runs_converged"] == p["converged"] == (one[0]["pressure"]["converged"] and one[1]["pressure"]["converged"])
     with h5py.File(tmp_path / "combined.h5", "r") as f:
         assert f["observables/pressure"].attrs["error_source"] == p["error_source"]
     other = tmp_path / "other.h5"
