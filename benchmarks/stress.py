@@ -1,0 +1,234 @@
+"""Stress tests of issue 9: a dense run in float64 and float32, and fault injection.
+
+1. Dense run: phi = 0.64 with the near field on; after every chunk of CHUNK steps the driver's
+   health (integrate.advance_frames) gives the deepest overlap left after any of its steps, the most
+   contact sweeps a step used and whether a projection stopped at its cap; the saved frames are
+   checked for non-finite values. Pass: no non-finite value, deepest overlap <= 1e-6 (float64) or
+   1e-4 (float32), no capped projection.
+2. Fault injection: `dipjax run` in a subprocess receives SIGINT, SIGTERM or SIGKILL at a random
+   moment after its file appears. Each time the file must open, hold every frame before its
+   checkpoint's step, and `dipjax run --resume` must reproduce the uninterrupted run bit for bit.
+
+The issue asks for N = 1000 and 1e4 steps; on the shared 2-core machine of this project the
+defaults below are what fits (the JSON records the sizes used). The package is copied to a
+temporary folder first and both this process and its subprocesses import that copy, so that edits to
+the checkout during the run cannot make the runs differ. Each part writes
+benchmarks/results/stress_<part>.json; when both exist they are merged into stress.json (+ stress.png).
+Run: python benchmarks/stress.py [--part dense|faults|all] [--n 1000 --steps 10000 --faults 20]
+"""
+import atexit
+import os
+import shutil
+import sys
+import tempfile
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SNAPSHOT = tempfile.mkdtemp(prefix="dipjax_stress_code_")
+atexit.register(shutil.rmtree, SNAPSHOT, True)
+shutil.copytree(os.path.join(_ROOT, "dipjax"), os.path.join(SNAPSHOT, "dipjax"),
+                ignore=shutil.ignore_patterns("__pycache__"))
+sys.path.insert(0, SNAPSHOT)
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
+
+import argparse
+import json
+import platform
+import random
+import signal
+import subprocess
+import time
+
+import h5py
+import numpy as np
+
+import dipjax
+from dipjax import Scene, cli, driver, io, packing
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CHUNK = 50
+OVERLAP_LIMIT = {"float64": 1e-6, "float32": 1e-4}
+FAULT_RUN = ["run", "--n", "60", "--phi", "0.3", "--steps", "300", "--save-every", "10", "--checkpoint-every", "50",
+             "--tol", "1e-2", "--no-near-field", "--seed", "3", "--quiet"]
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
+
+
+def dense_run(n, steps, dtype, phi=0.64):
+    scene = Scene.from_phi(n, phi, dtype=dtype)
+    x = packing.pack(scene, seed=0)
+    chunks = []
+
+    def record(step, health, positions):
+        chunks.append(dict(step=step, max_overlap=health["max_overlap"], max_sweeps=int(health["max_sweeps"]),
+                           contact_capped=bool(health["contact_capped"]),
+                           max_displacement=health["max_displacement"],
+                           nonfinite=int(np.count_nonzero(~np.isfinite(positions)))))
+
+    t0 = time.perf_counter()
+    traj = driver.simulate(scene, x, steps, save_every=10, chunk_steps=CHUNK, on_chunk=record)
+    seconds = time.perf_counter() - t0
+    nonfinite = sum(c["nonfinite"] for c in chunks) + int(np.count_nonzero(~np.isfinite(traj.velocities)))
+    deepest = max(c["max_overlap"] for c in chunks)
+    capped = sum(c["contact_capped"] for c in chunks)
+    sweeps = [c["max_sweeps"] for c in chunks]
+    return dict(n=n, phi=float(scene.phi), steps=steps, dtype=dtype, dt=float(scene.dt), tol=scene.tol,
+                near_field=scene.near_field, seconds=seconds, nonfinite_values=nonfinite,
+                deepest_overlap=deepest, overlap_limit=OVERLAP_LIMIT[dtype], chunks_with_capped_contact=capped,
+                max_sweeps=max(sweeps), median_chunk_max_sweeps=float(np.median(sweeps)),
+                passed=bool(nonfinite == 0 and deepest <= OVERLAP_LIMIT[dtype] and capped == 0),
+                per_chunk=chunks)
+
+
+def score(row, steps=300, save_every=10):
+    """Judge one fault. The file must hold every frame before its checkpoint's step (or, for a run
+    that completed before the signal, every frame); resume must be bit-identical; no traceback; the
+    exit status 128 + signal (SIGKILL: -9), or, when the run had completed, 0 or -signal (a signal
+    landing in interpreter teardown, after the file was closed, meets the default handler)."""
+    c, last = row["checkpoint_step"], row["last_frame_step"]
+    complete = c == steps and last == steps
+    row["run_complete_before_signal"] = bool(complete)
+    row["holds_frames_up_to_checkpoint"] = bool(complete or (c is not None and last == (c - save_every if c else None)))
+    signum = signal.Signals[row["signal"]]
+    allowed = {128 + signum} if signum != signal.SIGKILL else {-9}
+    if complete:
+        allowed |= {0, -signum}
+    row["passed"] = bool(row["file_opens"] and row["holds_frames_up_to_checkpoint"] and row["resume_bit_identical"]
+                         and not row["traceback"] and row["returncode"] in allowed)
+    return row
+
+
+def _wait_for(path, proc, timeout=600):
+    t0 = time.monotonic()
+    while not os.path.exists(path):
+        if proc.poll() is not None or time.monotonic() - t0 > timeout:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def fault_injection(count, seed, folder, on_row=None):
+    env = dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=SNAPSHOT, JAX_COMPILATION_CACHE_DIR=os.path.join(folder, "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    reference = os.path.join(folder, "reference.h5")
+    assert cli.main(FAULT_RUN + ["--out", reference]) == 0
+    ref = io.read_trajectory(reference)
+    rng = random.Random(seed)
+    rows = []
+    for i in range(count):
+        signum, delay = rng.choice(SIGNALS), rng.uniform(0.0, 10.0)
+        path = os.path.join(folder, f"fault_{i}.h5")
+        # cwd=folder: `python -m` puts the working directory first on sys.path, which must not be the
+        # checkout (its code may have changed since this process imported the snapshot)
+        proc = subprocess.Popen([sys.executable, "-m", "dipjax.cli", *FAULT_RUN, "--out", path],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=folder)
+        started = _wait_for(path, proc)
+        time.sleep(delay)
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=600)
+        row = dict(signal=signal.Signals(signum).name, delay_after_file_s=round(delay, 3), returncode=proc.returncode,
+                   file_appeared=started, traceback="Traceback" in err)
+        try:
+            with h5py.File(path, "r"):
+                row["file_opens"] = True
+        except OSError:
+            row["file_opens"] = False
+        ckpt = path + ".ckpt"
+        row["checkpoint_step"] = int(io.load_checkpoint(ckpt)[0]["step"]) if os.path.exists(ckpt) else None
+        last = io.last_step(path) if row["file_opens"] else None
+        row["last_frame_step"] = last
+        rc = cli.main(FAULT_RUN + ["--out", path, "--resume"])
+        got = io.read_trajectory(path) if rc == 0 else None
+        row["resume_returncode"] = rc
+        row["resume_bit_identical"] = bool(got is not None and np.array_equal(got["steps"], ref["steps"])
+                                           and np.array_equal(got["positions"], ref["positions"])
+                                           and np.array_equal(got["velocities"], ref["velocities"]))
+        score(row)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        if on_row is not None:
+            on_row(rows)
+    return rows
+
+
+def plot(dense, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for d in dense:
+        steps = [c["step"] for c in d["per_chunk"]]
+        ax.semilogy(steps, [max(c["max_overlap"], 1e-17) for c in d["per_chunk"]], label=f"{d['dtype']}")
+        ax.axhline(d["overlap_limit"], ls=":", color="grey")
+    ax.set_xlabel("step")
+    ax.set_ylabel(f"deepest overlap per {CHUNK} steps (radii)")
+    ax.set_title(f"phi={dense[0]['phi']:.2f}, N={dense[0]['n']}, near field on")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--part", choices=("dense", "faults", "all", "merge"), default="all")
+    p.add_argument("--n", type=int, default=120)
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--faults", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    results = os.path.join(HERE, "results")
+    os.makedirs(results, exist_ok=True)
+    common = dict(device=str(jax.devices()[0]), jax_version=jax.__version__, dipjax_version=dipjax.__version__,
+                  platform=platform.platform(), machine_shared_and_loaded=True)
+    if args.part in ("dense", "all"):
+        dense = [dense_run(args.n, args.steps, dtype) for dtype in ("float64", "float32")]
+        for d in dense:
+            print({k: v for k, v in d.items() if k != "per_chunk"}, flush=True)
+        _dump(os.path.join(results, "stress_dense.json"), dict(
+            requested=dict(phi=0.64, n=1000, steps=10000),
+            used=dict(n=args.n, steps=args.steps, note="reduced: a shared, heavily loaded 2-core CPU (six engineers); "
+                      "n=120 is near the smallest N whose box (>= 9) fits the near-field list at phi=0.64"),
+            dense=dense, **common))
+    if args.part in ("faults", "all"):
+        def save(faults):  # after every fault, so that a cut-short run still records what it did
+            _dump(os.path.join(results, "stress_faults.json"), dict(
+                requested=dict(faults=20), used=dict(faults=args.faults, done=len(faults), run=" ".join(FAULT_RUN)),
+                faults=faults, faults_passed=sum(r["passed"] for r in faults), faults_total=len(faults),
+                fault_scheme="frames appended and flushed before the checkpoint is atomically replaced (os.replace); "
+                             "resume truncates the file to the checkpoint; SIGINT/SIGTERM stop at a chunk boundary",
+                **common))
+        with tempfile.TemporaryDirectory() as folder:
+            faults = fault_injection(args.faults, args.seed, folder, save)
+        print(f"faults passed {sum(r['passed'] for r in faults)}/{len(faults)}", flush=True)
+    parts = [os.path.join(results, f"stress_{k}.json") for k in ("dense", "faults")]
+    if args.part == "merge" and os.path.exists(parts[1]):  # re-judge the recorded faults with `score`
+        with open(parts[1]) as fh:
+            recorded = json.load(fh)
+        recorded["faults"] = [score(r) for r in recorded["faults"]]
+        recorded["faults_passed"] = sum(r["passed"] for r in recorded["faults"])
+        _dump(parts[1], recorded)
+    if all(os.path.exists(f) for f in parts):
+        merged = dict(description="issue 9 stress tests: dense runs (health after every chunk of steps) and fault "
+                                  "injection; merged from " + ", ".join(os.path.basename(f) for f in parts))
+        for f in parts:
+            with open(f) as fh:
+                merged.update(json.load(fh), used=None, requested=None)
+        for f in parts:
+            with open(f) as fh:
+                part = json.load(fh)
+            merged[os.path.basename(f)[:-5] + "_sizes"] = dict(used=part["used"], requested=part["requested"])
+        merged = {k: v for k, v in merged.items() if v is not None}
+        _dump(os.path.join(results, "stress.json"), merged)
+        plot(merged["dense"], os.path.join(results, "stress.png"))
+
+
+def _dump(path, obj):
+    with open(path, "w") as fh:
+        json.dump(obj, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
