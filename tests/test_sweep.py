@@ -113,21 +113,37 @@ def batch_run(tmp_path_factory):
 
 
 def test_batch_equals_single_runs(batch_run):
-    from dipjax import driver, io, packing, sweep
+    import dataclasses
+
+    from dipjax import driver, integrate, io, mobility, packing, sweep
 
     out, members, res = batch_run
     batch = sweep.batch_scene(N, [m.box for m in members], tol=TOL, near_field=False)
-    for m, s, path in zip(members, batch.members, res.paths):
-        # the same static parameters as the batch (predicted_error is static: one compilation)
+    positions = [driver.check_positions(s, packing.pack(s, seed=m.seed)) for m, s in zip(members, batch.members)]
+    _, nf, capacity = sweep.init_batch(batch, positions)
+    for m, s, x, path in zip(members, batch.members, positions, res.paths):
+        # A single run with the same static parameters: the member's Scene (predicted_error, static,
+        # set to the batch's), the batch's list layout and capacity, the same chunks of 20 steps
+        # with a list rebuild between them, run by the unbatched integrate.advance_frames.
         scene = s.replace(predicted_error=batch.scene.predicted_error)
-        single = driver.simulate(scene, packing.pack(scene, seed=m.seed), 40, save_every=10, chunk_steps=20,
-                                 handle_signals=False)
+        state = integrate.init_state(scene, x, None, nf, capacity)
+        frames = []
+        for _ in range(2):
+            state, (pos, vel, _), _, _, _ = integrate.advance_frames(state, scene, 2, 10)
+            state = dataclasses.replace(state, nbrs=integrate.rebuild(state.nbrs, integrate.wrap(state.positions, scene),
+                                                                      scene.box))
+            frames += list(zip(np.asarray(pos), np.asarray(vel)))
+        frames.append((np.asarray(state.positions), np.asarray(mobility.velocity(state.positions, state.nbrs.idx,
+                                                                                 scene))))
         data = io.read_trajectory(path)
-        assert np.array_equal(data["steps"], single.steps)
-        # Same arithmetic per member, in another order (vmap, a list layout for the smallest box):
-        # round-off 1e-16 per step over 40 contact-resolved steps stays far below 1e-12.
-        assert np.max(np.abs(data["positions"] - single.positions)) < 1e-12
-        assert np.max(np.abs(data["velocities"] - single.velocities)) < 1e-12
+        assert list(data["steps"]) == [0, 10, 20, 30, 40]
+        # vmap evaluates the same per-member arithmetic (its conds become selects, whose taken
+        # branch is the unbatched one): agreement to round-off, 1e-12 being far above it. (With a
+        # list laid out for the member's own box, i.e. driver.simulate, the slot order differs and
+        # the runs were measured to agree to ~1e-8 after 40 steps: a contact projection stopping at
+        # its 1e-10 tolerance one sweep apart turns round-off into ~1e-10 steps, then amplified.)
+        assert np.max(np.abs(data["positions"] - np.stack([f[0] for f in frames]))) < 1e-12
+        assert np.max(np.abs(data["velocities"] - np.stack([f[1] for f in frames]))) < 1e-12
 
 
 def test_member_files_are_single_run_files(batch_run):
@@ -214,9 +230,10 @@ def test_sharded_batch_equals_unsharded(tmp_path):
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["devices"] == 4 and result["used"] == 4 and result["plain"] == 1
     # Each device runs the same per-member arithmetic; members never communicate, so the split
-    # can only change round-off (it does not here: the comparison allows 1e-12 for XLA's freedom to
-    # re-fuse the per-device program).
-    assert result["diff"] < 1e-12
+    # can only change round-off: XLA compiles a batch of 1 per device differently from a batch of 4,
+    # and a contact projection stopping at its 1e-10 tolerance one sweep apart turns that into
+    # ~1e-10 jumps (measured: 2e-9 after 20 steps). A member mixed up or mis-sharded differs by O(1).
+    assert result["diff"] < 1e-7
 
 
 # ------------------------------------------------------------------------------------ summary
@@ -277,25 +294,27 @@ def test_summary_rows_and_replica_errors_on_synthetic_data(tmp_path):
 def test_box_derivative_is_an_affine_deformation():
     # x0 = box * s0 with a traced box, through integrate.rollout with scene.replace(box=...): the
     # list built once (layout = the concrete box) serves every nearby box, so jax.grad in Lz equals
-    # a central difference of the same function (h = 1e-4: truncation ~h^2 = 1e-8 relative; the
-    # dynamics over 4 steps are smooth, no contact is created in that range).
+    # a central difference of the same function. phi = 0.05: no contact acts in these 4 steps
+    # (asserted), so the function is smooth; the difference's truncation (~h^2 times the third
+    # derivative) and round-off (~1e-16 / h) are both below 1e-10 relative at h = 1e-3.
     import jax.numpy as jnp
 
     from dipjax import Scene, integrate, packing
 
-    scene = Scene.from_phi(N, 0.1, tol=TOL, near_field=False)
+    scene = Scene.from_phi(N, 0.05, tol=TOL, near_field=False)
     s0 = jnp.asarray(packing.pack(scene, seed=0)) / scene.box
     state = integrate.init_state(scene, scene.box * s0)
 
     def mean_z2(lz):
         box = scene.box.at[2].set(lz)
         start = integrate.State(box * s0, state.velocity, state.nbrs, state.step, state.key)
-        end, _ = integrate.rollout(start, scene.replace(box=box), 4)
-        return jnp.mean((end.positions[:, 2] - box[2] / 2) ** 2)
+        end, flags = integrate.rollout(start, scene.replace(box=box), 4)
+        return jnp.mean((end.positions[:, 2] - box[2] / 2) ** 2), flags.max_sweeps
 
-    lz, h = float(scene.box[2]), 1e-4
-    fd = (mean_z2(lz + h) - mean_z2(lz - h)) / (2 * h)
-    assert float(jax.grad(mean_z2)(lz)) == pytest.approx(float(fd), rel=1e-6)
+    lz, h = float(scene.box[2]), 1e-3
+    assert int(mean_z2(lz)[1]) <= 1  # one contact sweep that finds nothing to resolve
+    fd = (mean_z2(lz + h)[0] - mean_z2(lz - h)[0]) / (2 * h)
+    assert float(jax.grad(lambda x: mean_z2(x)[0])(lz)) == pytest.approx(float(fd), rel=1e-8)
 
 
 # ------------------------------------------------------------------------------------ command line
