@@ -108,7 +108,7 @@ def _wait_for(path, proc, timeout=600):
     return True
 
 
-def fault_injection(count, seed, folder, on_row=None):
+def fault_injection(count, seed, folder, on_row=None, max_delay=10.0):
     env = dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=SNAPSHOT, JAX_COMPILATION_CACHE_DIR=os.path.join(folder, "jax_cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     reference = os.path.join(folder, "reference.h5")
@@ -117,7 +117,7 @@ def fault_injection(count, seed, folder, on_row=None):
     rng = random.Random(seed)
     rows = []
     for i in range(count):
-        signum, delay = rng.choice(SIGNALS), rng.uniform(0.0, 10.0)
+        signum, delay = rng.choice(SIGNALS), rng.uniform(0.0, max_delay)
         path = os.path.join(folder, f"fault_{i}.h5")
         # cwd=folder: `python -m` puts the working directory first on sys.path, which must not be the
         # checkout (its code may have changed since this process imported the snapshot)
@@ -178,6 +178,8 @@ def main():
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--faults", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-delay", type=float, default=10.0, help="faults land 0..this many s after the file appears")
+    p.add_argument("--tag", default="", help="suffix of the faults part's file name")
     args = p.parse_args()
     results = os.path.join(HERE, "results")
     os.makedirs(results, exist_ok=True)
@@ -194,14 +196,15 @@ def main():
             dense=dense, **common))
     if args.part in ("faults", "all"):
         def save(faults):  # after every fault, so that a cut-short run still records what it did
-            _dump(os.path.join(results, "stress_faults.json"), dict(
-                requested=dict(faults=20), used=dict(faults=args.faults, done=len(faults), run=" ".join(FAULT_RUN)),
+            _dump(os.path.join(results, f"stress_faults{args.tag}.json"), dict(
+                requested=dict(faults=20), used=dict(faults=args.faults, done=len(faults), run=" ".join(FAULT_RUN),
+                                                     max_delay_s=args.max_delay, seed=args.seed),
                 faults=faults, faults_passed=sum(r["passed"] for r in faults), faults_total=len(faults),
                 fault_scheme="frames appended and flushed before the checkpoint is atomically replaced (os.replace); "
                              "resume truncates the file to the checkpoint; SIGINT/SIGTERM stop at a chunk boundary",
                 **common))
         with tempfile.TemporaryDirectory() as folder:
-            faults = fault_injection(args.faults, args.seed, folder, save)
+            faults = fault_injection(args.faults, args.seed, folder, save, args.max_delay)
         print(f"faults passed {sum(r['passed'] for r in faults)}/{len(faults)}", flush=True)
     parts = [os.path.join(results, f"stress_{k}.json") for k in ("dense", "faults")]
     if args.part == "merge" and os.path.exists(parts[1]):  # re-judge the recorded faults with `score`

@@ -168,7 +168,7 @@ def run(args) -> int:
         except driver.RunInterrupted as exc:
             print(f"dipjax run: {exc}; continue with the same command and --resume", file=sys.stderr)
             return 128 + exc.signum
-    print(_summary(traj, scene, time.perf_counter() - t0, args.out))
+        print(_summary(traj, scene, time.perf_counter() - t0, args.out))  # a signal here only sets the flag
     return 0
 
 
@@ -228,6 +228,16 @@ def _exit_interrupted(command: str, what: str, code: int = 130) -> None:
 
 
 def main(argv=None) -> int:
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = _main(argv)
+    for s, handler in previous.items():
+        # the program itself (argv None): its work is done, so a late signal must not raise during
+        # teardown; called from Python: the caller's handlers come back
+        signal.signal(s, signal.SIG_IGN if argv is None else handler)
+    return code
+
+
+def _main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
     signal.signal(signal.SIGTERM, lambda *_: _exit_interrupted(args.command, "by SIGTERM", 143))
