@@ -40,7 +40,20 @@ def main(argv=None):
     p.add_argument("--no-near-field", action="store_true")
     p.add_argument("--note", default="")
     p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
+    p.add_argument("--vmap-tax", action="store_true", help="add the per-step cost of vmap (B = 1) to results/sweep.json")
     args = p.parse_args(argv)
+    if args.vmap_tax:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        path = os.path.join(HERE, "results", "sweep.json")
+        with open(path) as fh:
+            result = json.load(fh)
+        result["vmap_tax"] = dict(vmap_tax(), device=str(jax.devices()[0]),
+                                  note="measured separately, same shared loaded CPU")
+        with open(path, "w") as fh:
+            json.dump(result, fh, indent=1)
+        return print(json.dumps(result["vmap_tax"]))
     if args.plot_only:
         with open(os.path.join(HERE, "results", "sweep.json")) as fh:
             return plot(json.load(fh))
@@ -75,6 +88,33 @@ def main(argv=None):
         json.dump(result, fh, indent=1)
     plot(result)
     print(json.dumps(result, indent=1))
+
+
+def vmap_tax(n=200, phi=0.3, reps=3):
+    """Seconds per step of one member run by the batch program (vmap, B = 1) and by the unbatched
+    integrate.advance_frames, same scene, list layout and capacity, in this process. Under vmap,
+    lax.cond with a per-member predicate (neighbour-list rebuild, the compact-list fallbacks of the
+    near field and contact) evaluates both branches, which the ratio measures."""
+    import jax
+
+    from dipjax import driver, integrate, packing, sweep
+
+    members = sweep.plan(n, [phi])
+    batch = sweep.batch_scene(n, [m.box for m in members], tol=1e-4)
+    scene = batch.members[0].replace(predicted_error=batch.scene.predicted_error)
+    x = driver.check_positions(scene, packing.pack(scene, seed=0))
+    state, nf, capacity = sweep.init_batch(batch, [x])
+    single = integrate.init_state(scene, x, None, nf, capacity)
+    advance = sweep._programs()[0]
+    runs = dict(single=lambda: integrate.advance_frames(single, scene, 2, 10)[0].positions,
+                vmapped_batch_of_1=lambda: advance(state, batch.scene, 2, 10)[0].positions)
+    best = {}
+    for _ in range(reps + 1):  # the first round compiles
+        for name, f in runs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t0) / 20)
+    return dict(n=n, phi=phi, near_field=True, s_per_step=best, ratio=best["vmapped_batch_of_1"] / best["single"])
 
 
 def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
