@@ -86,7 +86,7 @@ def cost(quick):
     scene = Scene.create(n, box, walls=True, tol=1e-3)
     state = integrate.init_state(scene, packing.random_packing(n, box, walls=True, seed=0))
     state, _ = jax.jit(lambda s: integrate.rollout(s, scene, 300))(state)
-    windows = (25, 50, 100) if quick else (25, 50, 100, 200, 400)
+    windows = (25, 100) if quick else (25, 50, 100, 200, 400)
     rows = []
     for w in windows:
         for remat in ("nested", "step", "none"):
