@@ -42,28 +42,14 @@ _POSITIVE = _number(float, 0.0, True, "a finite positive number")
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dipjax", description="Dipolophoresis of ideally conductive spheres (JAX).")
     sub = p.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="simulate a suspension and write an H5MD trajectory")
+    common = _common_options()
+    run = sub.add_parser("run", parents=[common], help="simulate a suspension and write an H5MD trajectory")
     run.add_argument("--phi", type=_POSITIVE, default=0.3, help="volume fraction (0, 0.64]")
-    run.add_argument("--n", type=_POSITIVE_INT, default=400, help="number of spheres")
-    run.add_argument("--steps", type=_COUNT, default=2000, help="number of time steps")
-    run.add_argument("--save-every", type=_POSITIVE_INT, default=50, help="steps between saved frames")
-    run.add_argument("--checkpoint-every", type=_POSITIVE_INT, default=None,
-                     help="steps between checkpoints (a multiple of --save-every; default about 30 s of work)")
-    run.add_argument("--dt", type=_POSITIVE, default=0.005, help="time step, units eta/(eps E0^2)")
-    run.add_argument("--tol", type=_POSITIVE, default=1e-4, help="relative RMS tolerance of the Ewald sums")
     run.add_argument("--seed", type=_COUNT, default=0, help="seed of the initial hard-sphere packing")
-    run.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
     run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
-    run.add_argument("--near-field", action=argparse.BooleanOptionalAction, default=True,
-                     help="exact two-sphere near field for R < 4 (the paper's method; on by default)")
-    run.add_argument("--no-dep", action="store_true", help="switch dielectrophoresis off")
-    run.add_argument("--no-icep", action="store_true", help="switch induced-charge electrophoresis off")
-    run.add_argument("--float32", action="store_true", help="single precision")
     run.add_argument("--out", default="run.h5", help="output H5MD file")
-    run.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     run.add_argument("--force", action="store_true", help="replace an existing --out file")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_sweep_parser(sub, run)
+    _add_sweep_parser(sub, common)
     ana = sub.add_parser("analyze", help="observables of a run (or of replicas of one scene), written into its file",
                          description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     ana.add_argument("paths", nargs="+", metavar="RUN.h5",
@@ -77,9 +63,30 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _add_sweep_parser(sub, run):
-    """`dipjax sweep`: every `run` option (inherited), with lists for --phi and --chi."""
-    sw = sub.add_parser("sweep", parents=[run], conflict_handler="resolve",
+def _common_options() -> argparse.ArgumentParser:
+    """The options `run` and `sweep` share (a parent parser)."""
+    c = argparse.ArgumentParser(add_help=False)
+    c.add_argument("--n", type=_POSITIVE_INT, default=400, help="number of spheres")
+    c.add_argument("--steps", type=_COUNT, default=2000, help="number of time steps")
+    c.add_argument("--save-every", type=_POSITIVE_INT, default=50, help="steps between saved frames")
+    c.add_argument("--checkpoint-every", type=_POSITIVE_INT, default=None,
+                   help="steps between checkpoints (a multiple of --save-every; default about 30 s of work)")
+    c.add_argument("--dt", type=_POSITIVE, default=0.005, help="time step, units eta/(eps E0^2)")
+    c.add_argument("--tol", type=_POSITIVE, default=1e-4, help="relative RMS tolerance of the Ewald sums")
+    c.add_argument("--walls", action="store_true", help="walls normal to z at z = 0 and z = Lz")
+    c.add_argument("--near-field", action=argparse.BooleanOptionalAction, default=True,
+                   help="exact two-sphere near field for R < 4 (the paper's method; on by default)")
+    c.add_argument("--no-dep", action="store_true", help="switch dielectrophoresis off")
+    c.add_argument("--no-icep", action="store_true", help="switch induced-charge electrophoresis off")
+    c.add_argument("--float32", action="store_true", help="single precision")
+    c.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    return c
+
+
+def _add_sweep_parser(sub, common):
+    """`dipjax sweep`: the options it shares with `run`, with lists for --phi and --chi."""
+    sw = sub.add_parser("sweep", parents=[common],
                         help="a phi (or chi) sweep as one batched program: DIR/<member>.h5 and DIR/sweep.json")
     sw.add_argument("--phi", type=_POSITIVE, nargs="*", default=[0.3], help="volume fractions of the members")
     sw.add_argument("--chi", type=_POSITIVE, nargs="*", default=None, help="confinements 2a/Lz (with --walls)")

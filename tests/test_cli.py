@@ -175,3 +175,19 @@ def test_ctrl_c_while_starting_is_one_line(tmp_path):
     # one line (two if the signal lands after JAX loaded: the stop notice, then the exit message)
     lines = err.strip().splitlines()
     assert 1 <= len(lines) <= 2 and all(line.startswith("dipjax") for line in lines) and "interrupted" in lines[-1]
+
+
+def test_run_and_sweep_help_list_every_option_as_an_option():
+    """`sweep` shares `run`'s options through a parent parser: neither help may show an option as a
+    positional argument (argparse's conflict resolution on shared actions once did)."""
+    import subprocess
+    import sys
+
+    for command, expected in (("run", ("--phi PHI", "--seed SEED", "--out OUT", "--force")),
+                              ("sweep", ("--phi [PHI ...]", "--seeds SEEDS", "--out OUT"))):
+        out = subprocess.run([sys.executable, "-m", "dipjax.cli", command, "--help"], capture_output=True,
+                             text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert "positional arguments" not in out.stdout, out.stdout
+        for option in expected:
+            assert option in out.stdout, (command, option)
