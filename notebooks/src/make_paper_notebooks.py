@@ -4,13 +4,15 @@ Each runs small by default (CI) and larger with DIPJAX_SIZE=medium or DIPJAX_SIZ
 cached in notebooks/.cache by notebooks/paper_runs.py and shared between the notebooks."""
 import nbformat as nbf
 
-SETUP = """import jax
+SETUP = """%matplotlib inline
+import jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 import matplotlib.pyplot as plt
 import dipjax
 from dipjax import plot as dplot
 import paper_runs as pr
+from IPython.display import display
 
 S = pr.settings()
 print("size:", S["size"], {k: S[k] for k in ("n", "steps", "dt", "phis")}, "transient dropped:", pr.skip_steps(), "steps")"""
@@ -34,7 +36,8 @@ DYNAMICS = notebook(
     "Periodic suspensions at several volume fractions, DEP + ICEP with the near field (the paper's method).",
     [("code", """res = {phi: pr.analyze(phi, observables=("msd", "vacf", "relaxation_time", "mean_gap")) for phi in S["phis"]}
 fig = dplot.msd({f"phi={phi:g}": (r["msd"]["time"], r["msd"]["value"]) for phi, r in res.items()})
-fig2 = dplot.velocity_autocorrelation({f"phi={phi:g}": (r["vacf"]["time"], r["vacf"]["value"]) for phi, r in res.items()})"""),
+fig2 = dplot.velocity_autocorrelation({f"phi={phi:g}": (r["vacf"]["time"], r["vacf"]["value"]) for phi, r in res.items()})
+display(fig, fig2)"""),
      ("md", "Relaxation time (first global minimum of C_uu) and mean interparticle gap against phi (paper Figs. 3, 4)."),
      ("code", """phis = np.array(S["phis"])
 tau = np.array([res[p]["relaxation_time"]["value"] for p in phis])
@@ -62,7 +65,9 @@ dists = []
 for phi, r in res.items():
     g = np.asarray(r["pair_distribution"]["value"])
     dists.append(Distribution(g=g, valid=np.isfinite(g), edges=tuple(r["pair_distribution"]["edges"])))
-fig = dplot.pair_distribution_map(dists, labels=[f"phi={p:g}" for p in res], vmax=3.0)"""),
+fig = dplot.pair_distribution_map(dists, labels=[f"phi={p:g}" for p in res], vmax=3.0)
+display(fig)
+pr.save("pair_distribution", dict(phi=np.array(S["phis"])), fig)"""),
      ("code", """phis = np.array(S["phis"])
 ent = np.array([float(res[p]["entropy"]["value"]) for p in phis])
 fig2, ax = plt.subplots(figsize=(4, 3.2))
@@ -85,10 +90,16 @@ def stack(name):
     v = np.array([pr.value(res[p], name)[0] for p in phis]); e = np.array([pr.value(res[p], name)[1] for p in phis])
     return v, e
 (si, sie), (sh, she) = stack("stress_icep"), stack("stress_h")
-fig = dplot.normal_stresses(phis, {"ICEP": si, "H": sh}, {"ICEP": sie, "H": she})"""),
+fig = dplot.normal_stresses(phis, {"ICEP": si, "H": sh}, {"ICEP": sie, "H": she})
+display(fig)
+pr.save("normal_stresses", dict(phi=phis), fig)"""),
      ("code", """(pi, pie), (pc, pce), (px, pxe) = stack("pressure"), stack("pressure_contact"), stack("pressure_exact")
-fig2 = dplot.pressure(phis, {"Pi (paper, eqs. 11-12)": pi, "Pi exact stresslets": px, "contact -tr Sigma^P/3": pc},
-                      {"Pi (paper, eqs. 11-12)": pie, "Pi exact stresslets": pxe, "contact -tr Sigma^P/3": pce})
+fig2 = dplot.pressure(phis, {"Pi (paper, eqs. 11-12)": pi}, {"Pi (paper, eqs. 11-12)": pie})
+fig2b = dplot.pressure(phis, {"Pi (paper, eqs. 11-12)": pi, "Pi exact stresslets": px, "contact -tr Sigma^P/3": pc},
+                       {"Pi (paper, eqs. 11-12)": pie, "Pi exact stresslets": pxe, "contact -tr Sigma^P/3": pce})
+fig2b.axes[0].set_yscale("symlog", linthresh=1e-4)
+display(fig2, fig2b)
+pr.save("pressure_comparison", dict(phi=phis), fig2b)
 for k, p in enumerate(phis):
     conv = res[p]["pressure"]["converged"]
     print(f"phi={p:5.3f}  Pi = {pi[k]:+.3e} +- {pie[k]:.1e}{'' if conv else ' (unconverged: lower bound)'}  "
@@ -118,6 +129,8 @@ tot = lambda res, keys: tuple(a + b for a, b in zip(stack(res, keys, "stress_ice
 fig = dplot.normal_stresses(phis, {"periodic": tp, "chi=0.1": tc}, {"periodic": tpe, "chi=0.1": tce})
 pp, ppe = stack(per, phis, "pressure"); pc, pce = stack(con, phis, "pressure")
 fig2 = dplot.pressure(phis, {"periodic": pp, "chi = 0.1": pc}, {"periodic": ppe, "chi = 0.1": pce})
+display(fig, fig2)
+pr.save("confined_vs_periodic", dict(phi=phis), fig2)
 for k, p in enumerate(phis):
     print(f"phi={p:5.3f}  Pi periodic = {pp[k]:+.3e} +- {ppe[k]:.1e}   Pi chi=0.1 = {pc[k]:+.3e} +- {pce[k]:.1e}")"""),
      ("code", """chis = np.array(S["chis"])
