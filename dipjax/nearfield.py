@@ -235,19 +235,27 @@ FAR_STRESSLET_COEFFICIENTS = {
 }
 
 
-def stresslet_tensor(components, rhat, e):
-    """The stresslet tensors (..., 3, 3) from the six components (..., 6) at R_hat (..., 3), e (3,).
-
-    S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (e n + n e) + f6 e e (n = R_hat, c = e.n), with
-    the f_i solved from the components (field along n, field normal to n, cross term).
-    """
-    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross = (components[..., k] for k in range(6))
+def stresslet_invariants(components):
+    """(f1, ..., f6) of S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (en + ne) + f6 ee from the six
+    components (zz and xx with the field along R; zz, xx, yy with it normal to R; the xz cross term);
+    NumPy or JAX arrays alike."""
+    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross = components
     f4 = yy_perp
     f6 = xx_perp - yy_perp
     f3 = zz_perp - f4
     f5 = xz_cross - f6
     f2 = xx_par - f4
     f1 = zz_par - f2 - f3 - f4 - 2.0 * f5 - f6
+    return f1, f2, f3, f4, f5, f6
+
+
+def stresslet_tensor(components, rhat, e):
+    """The stresslet tensors (..., 3, 3) from the six components (..., 6) at R_hat (..., 3), e (3,).
+
+    S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (e n + n e) + f6 e e (n = R_hat, c = e.n), with
+    the f_i solved from the components (field along n, field normal to n, cross term).
+    """
+    f1, f2, f3, f4, f5, f6 = stresslet_invariants([components[..., k] for k in range(6)])
     c = jnp.sum(rhat * e, axis=-1)
     nn = rhat[..., :, None] * rhat[..., None, :]
     en = e[..., :, None] * rhat[..., None, :]

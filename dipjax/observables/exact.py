@@ -59,17 +59,6 @@ class ExactStress(NamedTuple):
     overflow: jax.Array
 
 
-def _invariants(components):
-    """(f1..f6) of S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (en + ne) + f6 ee from the six
-    components (as nearfield.stresslet_tensor), for numpy constants."""
-    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz_cross = components
-    f4 = yy_perp
-    f6 = xx_perp - yy_perp
-    f3 = zz_perp - f4
-    f5 = xz_cross - f6
-    f2 = xx_par - f4
-    f1 = zz_par - f2 - f3 - f4 - 2.0 * f5 - f6
-    return f1, f2, f3, f4, f5, f6
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "budget", "mechanisms"))
@@ -80,7 +69,7 @@ def _exact_core(positions, box, e, cutoff, chunk, budget, mechanisms):
     ee = jnp.outer(e, e)
     near_cut2 = float(nearfield.CUTOFF) ** 2
     far = sum(np.asarray(nearfield.FAR_STRESSLET_COEFFICIENTS[m]) for m in mechanisms) * math.pi
-    f1, f2, f3, f4, f5, f6 = (float(f) for f in _invariants(far))
+    f1, f2, f3, f4, f5, f6 = (float(f) for f in nearfield.stresslet_invariants(far))
 
     def body(overflow, R, valid, _):
         x, y, z = R
@@ -218,7 +207,7 @@ def pressure_by_gap(positions, box, field, edges=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0
     def trace(mechanisms):
         comp = np.array(nearfield.far_field_stresslet_components(jnp.asarray(r), mechanisms))
         comp[near] = sum(np.asarray(nearfield.pair_stresslet_components(jnp.asarray(r[near]), m)) for m in mechanisms)
-        f1, f2, f3, f4, f5, f6 = _invariants(comp.T)
+        f1, f2, f3, f4, f5, f6 = nearfield.stresslet_invariants(comp.T)
         return f1 * c * c + 3 * (f2 * c * c + f4) + f3 + 2 * f5 * c * c + f6   # tr S of one sphere
 
     # the paper's eq. 11 trace (eq. 12 is traceless): (9/16) R^-3 (2 - 6 c^2) per sphere
