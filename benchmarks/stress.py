@@ -89,7 +89,9 @@ def score(row, steps=300, save_every=10):
     c, last = row["checkpoint_step"], row["last_frame_step"]
     complete = c == steps and last == steps
     row["run_complete_before_signal"] = bool(complete)
-    row["holds_frames_up_to_checkpoint"] = bool(complete or (c is not None and last == (c - save_every if c else None)))
+    needed = c - save_every if c else None  # frames past it (a kill between flush and checkpoint) are truncated
+    row["holds_frames_up_to_checkpoint"] = bool(complete or (c is not None and (
+        needed is None or (last is not None and last >= needed))))
     signum = signal.Signals[row["signal"]]
     allowed = {128 + signum} if signum != signal.SIGKILL else {-9}
     if complete:
@@ -207,12 +209,14 @@ def main():
             faults = fault_injection(args.faults, args.seed, folder, save, args.max_delay)
         print(f"faults passed {sum(r['passed'] for r in faults)}/{len(faults)}", flush=True)
     parts = [os.path.join(results, f"stress_{k}.json") for k in ("dense", "faults")]
-    if args.part == "merge" and os.path.exists(parts[1]):  # re-judge the recorded faults with `score`
-        with open(parts[1]) as fh:
-            recorded = json.load(fh)
-        recorded["faults"] = [score(r) for r in recorded["faults"]]
-        recorded["faults_passed"] = sum(r["passed"] for r in recorded["faults"])
-        _dump(parts[1], recorded)
+    early = os.path.join(results, "stress_faults_early.json")
+    for f in (parts[1], early):  # re-judge the recorded faults with `score`
+        if args.part == "merge" and os.path.exists(f):
+            with open(f) as fh:
+                recorded = json.load(fh)
+            recorded["faults"] = [score(r) for r in recorded["faults"]]
+            recorded["faults_passed"] = sum(r["passed"] for r in recorded["faults"])
+            _dump(f, recorded)
     if all(os.path.exists(f) for f in parts):
         merged = dict(description="issue 9 stress tests: dense runs (health after every chunk of steps) and fault "
                                   "injection; merged from " + ", ".join(os.path.basename(f) for f in parts))
@@ -223,6 +227,11 @@ def main():
             with open(f) as fh:
                 part = json.load(fh)
             merged[os.path.basename(f)[:-5] + "_sizes"] = dict(used=part["used"], requested=part["requested"])
+        if os.path.exists(early):
+            with open(early) as fh:
+                e = json.load(fh)
+            merged["faults_early"] = dict(used=e["used"], faults=e["faults"], passed=e["faults_passed"],
+                                          total=e["faults_total"])
         merged = {k: v for k, v in merged.items() if v is not None}
         _dump(os.path.join(results, "stress.json"), merged)
         plot(merged["dense"], os.path.join(results, "stress.png"))
