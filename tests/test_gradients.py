@@ -161,6 +161,7 @@ def test_lyapunov_tangent_matches_twin_trajectory():
     assert np.max(np.abs(still.rates)) < 1e-6
 
 
+@pytest.mark.slow  # ~110 s on 2 cores; the rollout gradients above check the same machinery against FD
 def test_pathwise_window_gradient_matches_finite_differences():
     """The pathwise estimator's core (value_and_grad of the window-averaged Pi w.r.t. chi, starts
     carried to the box box_of(chi) in box-scaled coordinates, vmapped) against central differences

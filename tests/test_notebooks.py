@@ -9,6 +9,8 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+#: Executed only under -m slow: the gradient study compiles a rollout per box and takes minutes even small.
+SLOW = {"03_gradients.ipynb"}
 
 
 @pytest.fixture(scope="session")
@@ -16,7 +18,8 @@ def run_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("notebook_runs")
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],
+                         ids=[p.name for p in NOTEBOOKS])
 def test_notebook_executes(path, monkeypatch, run_cache):
     monkeypatch.setenv("DIPJAX_NOTEBOOK_N", "60")
     monkeypatch.setenv("DIPJAX_NOTEBOOK_STEPS", "300")
@@ -36,7 +39,8 @@ def test_committed_notebooks_carry_their_outputs():
     for path in NOTEBOOKS:
         nb = nbformat.read(path, as_version=4)
         code = [c for c in nb.cells if c.cell_type == "code"]
-        assert code and all(c.get("outputs") for c in code[:1]), f"{path.name} is committed without outputs"
+        assert code and all(c.get("execution_count") is not None for c in code), \
+            f"{path.name} is committed unexecuted"
         assert any(o.get("data", {}).get("image/png") for c in code for o in c.get("outputs", [])), \
             f"{path.name} holds no figure"
 
