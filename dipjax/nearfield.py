@@ -143,6 +143,12 @@ def _segments(R, key):
     return near, far
 
 
+def _floating(R):
+    """R as a JAX array of a floating dtype (integers become the default float)."""
+    R = jnp.asarray(R)
+    return R if jnp.issubdtype(R.dtype, jnp.floating) else R.astype(jnp.result_type(float))
+
+
 def pair_functions(R, mechanism):
     """(A, B, C) at separations R (array, radii) for mechanism "dep" or "icep"; jnp arrays like R.
 
@@ -150,10 +156,7 @@ def pair_functions(R, mechanism):
     up to R_FAR = 50, far-field series beyond. Differentiable in R.
     """
     _check_mechanism(mechanism)
-    R = jnp.asarray(R)
-    if not jnp.issubdtype(R.dtype, jnp.floating):
-        R = R.astype(jnp.result_type(float))
-    return _pair_functions(R, mechanism)
+    return _pair_functions(_floating(R), mechanism)
 
 
 @functools.partial(jax.jit, static_argnames="mechanism")
@@ -270,10 +273,7 @@ def pair_stresslet_components(R, mechanism):
     """The six pair-stresslet components of sphere a (..., 6) at separations R (...), from the
     tables (held below R_MIN, scaled as R^-3 beyond R_FAR)."""
     _check_mechanism(mechanism, STRESSLET_MECHANISMS)
-    R = jnp.asarray(R)
-    if not jnp.issubdtype(R.dtype, jnp.floating):
-        R = R.astype(jnp.result_type(float))
-    return _pair_stresslet_components(R, mechanism)
+    return _pair_stresslet_components(_floating(R), mechanism)
 
 
 @functools.partial(jax.jit, static_argnames="mechanism")
