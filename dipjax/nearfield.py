@@ -346,20 +346,24 @@ def _near_series(max_degree=48, rel_tol=1e-10):
     return (r_min, s0, s1), series
 
 
-def _near_functions(r, dep, icep):
-    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
-    that XLA fuses into one elementwise kernel."""
-    (r_min, s0, s1), all_series = _near_series()
-    c = all_series[(dep, icep)]
-    t = (2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0)
-    t = jnp.clip(t, -1.0, 1.0)
+def _unrolled_clenshaw(c, r, r_min, s0, s1):
+    """[sum_k c[k, j] T_k(t(r))] for every column j of the NumPy coefficients c (K, J), t the map of
+    log(max(r, r_min) - 2) onto [-1, 1]; unrolled with constant coefficients so XLA fuses it."""
+    t = jnp.clip((2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0), -1.0, 1.0)
     out = []
-    for j in range(3):
+    for j in range(c.shape[1]):
         b1 = b2 = jnp.zeros_like(t)
         for ck in c[:0:-1, j]:
             b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
         out.append(t * b1 - b2 + float(c[0, j]))
     return out
+
+
+def _near_functions(r, dep, icep):
+    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
+    that XLA fuses into one elementwise kernel."""
+    (r_min, s0, s1), all_series = _near_series()
+    return _unrolled_clenshaw(all_series[(dep, icep)], r, r_min, s0, s1)
 
 
 @functools.cache
@@ -395,15 +399,7 @@ def near_stresslet_components(r, mechanisms):
     R_MIN <= r < CUTOFF (held at R_MIN below; r must be below CUTOFF): an unrolled Clenshaw sum
     that XLA fuses into elementwise kernels."""
     (r_min, s0, s1), c = _near_stresslet_series(_check_mechanisms(mechanisms))
-    t = (2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0)
-    t = jnp.clip(t, -1.0, 1.0)
-    out = []
-    for j in range(6):
-        b1 = b2 = jnp.zeros_like(t)
-        for ck in c[:0:-1, j]:
-            b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
-        out.append(t * b1 - b2 + float(c[0, j]))
-    return jnp.stack(out, axis=-1)
+    return jnp.stack(_unrolled_clenshaw(c, r, r_min, s0, s1), axis=-1)
 
 
 def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool):
