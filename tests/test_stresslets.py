@@ -13,6 +13,13 @@ Independent references, derived here by hand (not by the solver):
     with a residual O(R^-5) (the next couplings: field gradient squared, Faxen's Laplacian term).
   - near field (m = 0 parts): S^H = (20 pi/3)(E' + Lap E'/10) - (4 pi/3) p' I from the partner's
     Lamb series differentiated on the axis, versus the solver's own degree-2 coefficient.
+  - method of reflections to O(R^-5), every azimuthal order m = 0, 1, 2 apart (`_reflection`):
+    sphere a in the partner's isolated-sphere fields, each exact in closed form (its dipole
+    potential; its squirmer flow, stresslet plus potential quadrupole), with the exact single-sphere
+    responses: the insulating sphere's surface potential 2 phi(x) - int_0^1 phi(t x) dt, the slip's
+    own stresslet (reciprocal theorem), the Maxwell moment, and Faxen's law with the pressure moment.
+    No twin expansion, no Galerkin projection, no azimuthal split: 3-D quadrature on the sphere.
+    What it leaves out (the partner's response to a's fields) enters at O(R^-6).
 """
 import math
 
@@ -145,6 +152,148 @@ def test_paper_eqs_11_12_differ_from_the_exact_leading_terms(far_solves):
         if abs(3 * c2 - 1) > 0.1:
             ratio = np.trace(icep + h) / np.trace(p_icep + p_h)
             assert abs(ratio + 8 * math.pi) < 0.05 * 8 * math.pi, (th, ratio)
+
+
+def _ambient_potential(x, R, e):
+    """The unit field plus the partner's (centre R z) insulating-sphere dipole -(1/2) e.y/|y|^3,
+    y = x - R z, at points x (..., 3): (phi (...), grad phi (..., 3))."""
+    y = x - np.array([0.0, 0.0, R])
+    r = np.linalg.norm(y, axis=-1, keepdims=True)
+    ey = y @ e
+    return -(x @ e) - 0.5 * ey / r[..., 0] ** 3, -e - 0.5 * (e / r**3 - 3 * ey[..., None] * y / r**5)
+
+
+def _sphere_quadrature(n_theta=24, n_phi=48):
+    """Gauss-Legendre in cos(theta) x uniform phi on the unit sphere: exact for degree < 2 n_theta,
+    azimuthal order < n_phi (the integrands here are degree <= 2 K + 2 with K ~ 8 significant)."""
+    x, w = np.polynomial.legendre.leggauss(n_theta)
+    ph = 2 * math.pi * np.arange(n_phi) / n_phi
+    X, P = np.meshgrid(x, ph, indexing="ij")
+    s = np.sqrt(1 - X**2)
+    n = np.stack([s * np.cos(P), s * np.sin(P), X], -1).reshape(-1, 3)
+    return n, np.repeat(w, n_phi) * (2 * math.pi / n_phi)
+
+
+def _hessian_of_quadrupole(M, y):
+    """d_i d_j (y.M.y / |y|^5) for a traceless symmetric M (3, 3), at y (3,)."""
+    r2, My = y @ y, M @ y
+    q = y @ My
+    return (2 * M * r2**-2.5 - 10 * (np.outer(My, y) + np.outer(y, My)) * r2**-3.5
+            - 5 * q * np.eye(3) * r2**-3.5 + 35 * q * np.outer(y, y) * r2**-4.5)
+
+
+#: The partner's isolated squirmer flow (slip (9/4)(e.n)(e.n n - e), B2 = 9/4): stresslet flow
+#: u = -(3/8 pi) y (y.S.y)/|y|^5, S = 9 pi D, pressure p = -(3/4 pi) y.S.y/|y|^5, plus the potential
+#: quadrupole grad Phi, Phi = -(B2/2) y.D.y/|y|^5; D = ee - I/3. Checked in the test below.
+_PRESSURE_FACTOR = -3 / (4 * math.pi)
+_QUADRUPOLE_FACTOR = -9 / 8
+
+
+def _partner_flow(x, R, e):
+    """The partner's isolated ICEO flow and pressure at points x (..., 3)."""
+    y = x - np.array([0.0, 0.0, R])
+    D = np.outer(e, e) - np.eye(3) / 3
+    r2 = np.sum(y * y, -1)[..., None]
+    q = np.einsum("...i,ij,...j->...", y, D, y)[..., None]
+    u = (-(27 / 8) * q * r2**-2.5 * y
+         + _QUADRUPOLE_FACTOR * (2 * (y @ D) * r2**-2.5 - 5 * q * y * r2**-3.5))
+    return u, 9 * math.pi * _PRESSURE_FACTOR * q[..., 0] * r2[..., 0] ** -2.5
+
+
+def _reflection(R, e):
+    """First-reflection pair stresslets (3, 3) of sphere a (at 0) in field e, partner at R z:
+    {"icep", "h", "dep"} as in twosphere.solve (isolated parts subtracted); error O(R^-6)."""
+    n, w = _sphere_quadrature()
+    # insulating sphere in an ambient potential sum_k phi_k (degree k): surface value
+    # sum_k (2k+1)/(k+1) phi_k = 2 phi(x) - int_0^1 phi(t x) dt (since phi_k(t x) = t^k phi_k(x))
+    t, wt = np.polynomial.legendre.leggauss(24)
+    t, wt = 0.5 * (t + 1), 0.5 * wt
+    phi, grad = _ambient_potential(n, R, e)
+    phi_t, grad_t = _ambient_potential(t[:, None, None] * n[None], R, e)
+    psi = 2 * phi - wt @ phi_t
+    psi = psi - w @ psi / (4 * math.pi)                      # conductor: zeta = phi0 - phi
+    g = 2 * grad - np.einsum("t,tpi->pi", wt * t, grad_t)    # gradient of the same solid extension
+    gs = g - np.sum(g * n, -1, keepdims=True) * n
+    slip = -psi[:, None] * gs
+    un = n[:, :, None] * slip[:, None, :]
+    icep = -2.5 * np.einsum("p,pij->ij", w, un + np.swapaxes(un, 1, 2))
+    maxwell = -0.5 * np.einsum("p,pi,pj->ij", w * np.sum(gs * gs, -1), n, n)
+    # Faxen's law in the partner's flow at a's centre (grad^2 u' = grad p': Lap E' = grad grad p')
+    y = -np.array([0.0, 0.0, R])
+    D = np.outer(e, e) - np.eye(3) / 3
+    S = 9 * math.pi * D
+    r2, Sy = y @ y, S @ y
+    A = y @ Sy
+    grad_u = (-(3 / (8 * math.pi)) * (2 * np.outer(y, Sy) + A * np.eye(3) - 5 * A * np.outer(y, y) / r2) * r2**-2.5
+              + _QUADRUPOLE_FACTOR * _hessian_of_quadrupole(D, y))
+    E = 0.5 * (grad_u + grad_u.T)
+    h = (20 * math.pi / 3 * (E + _PRESSURE_FACTOR * _hessian_of_quadrupole(S, y) / 10)
+         - 4 * math.pi / 3 * _PRESSURE_FACTOR * A * r2**-2.5 * np.eye(3))
+    iso = lambda m: _tensor_from_components(ts.isolated_stresslet_components(m), math.acos(e[2]))
+    return {"icep": icep - iso("icep"), "h": h, "dep": maxwell - iso("dep")}
+
+
+def _azimuthal_parts(comp):
+    """The six components by azimuthal order: m = 0 (zz_par, xx_par, zz_perp, (xx+yy)_perp/2),
+    m = 1 (xz_cross), m = 2 (xx_perp - yy_perp)."""
+    zz_par, xx_par, zz_perp, xx_perp, yy_perp, xz = comp
+    return {"m=0": np.array([zz_par, xx_par, zz_perp, 0.5 * (xx_perp + yy_perp)]),
+            "m=1": np.array([xz]), "m=2": np.array([xx_perp - yy_perp])}
+
+
+def _reflection_components(R):
+    fields = {th: _reflection(R, _field(th)) for th in (0.0, math.pi / 4, math.pi / 2)}
+    return {m: np.array([fields[0.0][m][2, 2], fields[0.0][m][0, 0], fields[math.pi / 2][m][2, 2],
+                         fields[math.pi / 2][m][0, 0], fields[math.pi / 2][m][1, 1],
+                         2 * fields[math.pi / 4][m][0, 2]]) for m in ts.STRESSLET_MECHANISMS}
+
+
+def test_reflection_partner_flow_is_the_isolated_squirmer():
+    """The closed forms in `_partner_flow`: the slip on the partner's surface, incompressibility and
+    Stokes' equations (central differences, h = 1e-3: error ~ h^2 ~ 1e-6 of O(1) fields)."""
+    e = np.array([0.36, 0.48, 0.8])
+    R = 5.0
+    n, _ = _sphere_quadrature(6, 12)
+    u, _ = _partner_flow(np.array([0.0, 0.0, R]) + n, R, e)
+    np.testing.assert_allclose(u, -(9 / 4) * (n @ e)[:, None] * (e - (n @ e)[:, None] * n), atol=1e-14)
+    x, h = np.array([0.3, -0.2, 0.4]), 1e-3
+    steps = h * np.eye(3)
+    dudx = [(_partner_flow(x + d, R, e)[0] - _partner_flow(x - d, R, e)[0]) / (2 * h) for d in steps]
+    lap = sum(_partner_flow(x + d, R, e)[0] + _partner_flow(x - d, R, e)[0] - 2 * _partner_flow(x, R, e)[0]
+              for d in steps) / h**2
+    grad_p = np.array([(_partner_flow(x + d, R, e)[1] - _partner_flow(x - d, R, e)[1]) / (2 * h) for d in steps])
+    assert abs(sum(dudx[k][k] for k in range(3))) < 1e-6
+    np.testing.assert_allclose(lap, grad_p, atol=1e-5)
+    # the quadrupole Hessian against differences of y.M.y/|y|^5
+    M = np.outer(e, e) - np.eye(3) / 3
+    f = lambda y: (y @ M @ y) / (y @ y) ** 2.5
+    y = x - np.array([0.0, 0.0, R])
+    fd = np.array([[(f(y + a + b) - f(y + a - b) - f(y - a + b) + f(y - a - b)) / (4 * h * h) for b in steps]
+                   for a in steps])
+    np.testing.assert_allclose(_hessian_of_quadrupole(M, y), fd, atol=1e-7)
+
+
+@pytest.mark.parametrize("mech", ts.STRESSLET_MECHANISMS)
+def test_method_of_reflections_to_order_R_minus_5_for_every_m(far_solves, mech):
+    """The solver's m = 0, 1 and 2 parts against the first reflection, which is exact through
+    O(R^-5): the residual falls as R^-6 (the partner's response to a's fields), for each azimuthal
+    order apart, and it is far below the solver's own R^-5 part (so that part is checked too)."""
+    res, beyond = {}, {}
+    for R, sol in far_solves.items():
+        exact = sol["stresslet"][mech][0]
+        ref = _azimuthal_parts(_reflection_components(R)[mech])
+        lead = _azimuthal_parts(np.asarray(nf.far_field_stresslet_components(jnp.asarray(R), mech)))
+        ex = _azimuthal_parts(exact)
+        res[R] = {m: np.abs(ex[m] - ref[m]) for m in ex}
+        beyond[R] = {m: np.abs(ex[m] - lead[m]) for m in ex}   # the solver's O(R^-5) and higher
+    for m in res[20.0]:
+        # observed order between R = 20 and 40: expected 6 (8 for h's m = 2, whose R^-6 term
+        # vanishes); an error d in an R^-5 coefficient drops it below 5.5 once d > ~0.03 |c6|
+        order = np.log(res[20.0][m] / res[40.0][m]) / math.log(2.0)
+        assert np.all(order > 5.5), (mech, m, order)
+        # the R^-5 part is resolved: the residual is < 10% of it at R = 40 (measured 0.002-7.4%,
+        # shrinking as 1/R), i.e. each R^-5 coefficient is checked to better than 10%
+        assert np.all(res[40.0][m] < 0.1 * beyond[40.0][m]), (mech, m, res[40.0][m], beyond[40.0][m])
 
 
 @pytest.mark.parametrize("R", [2.01, 2.05, 3.0])
