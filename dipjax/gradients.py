@@ -26,6 +26,7 @@ Units: Pi in eps E0^2, chi dimensionless, times eta / (eps E0^2).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any, NamedTuple
@@ -238,11 +239,23 @@ def _check_args(n, phi, chi, wrt, method, observable, replicas):
         _fail("phi", phi, f"the volume fraction must lie in (0, {packing.PHI_RCP})")
 
 
+@dataclasses.dataclass(frozen=True)
+class BoxOf:
+    """p -> box (3,) at fixed n: p = chi at volume fraction phi (walls), or p = phi (a cube) when phi
+    is None. Equal by value, so jitted functions taking it as a static argument compile once."""
+
+    n: int
+    phi: float | None = None
+
+    def __call__(self, p):
+        return box_of(self.n, p) if self.phi is None else box_of(self.n, self.phi, p)
+
+
 def _geometry(n, phi, chi, wrt):
     """(parameter value, box function p -> box, walls)."""
     if wrt == "chi":
-        return float(chi), (lambda c: box_of(n, phi, c)), True
-    return float(phi), (lambda p: box_of(n, p)), False
+        return float(chi), BoxOf(int(n), float(phi)), True
+    return float(phi), BoxOf(int(n)), False
 
 
 def _packable(n, box_np, walls):
@@ -323,15 +336,10 @@ def pressure_derivative(n: int, phi: float, chi: float | None = None, *, wrt: st
                      lyapunov_steps, scene_kwargs, t0, wrt, seed)
 
 
-def _ensemble_pressure(n, ps, box_fn, walls, xs, box0, observable, steps, burn_in, sample_every, scene_kwargs):
-    """<Pi> per replica (R, len(ps)): each packing in xs (at box0) carried to every box_fn(p)
-    (common random numbers), burn_in steps, then Pi averaged over `steps` steps."""
-    boxes = [np.asarray(box_fn(p)) for p in ps]
-    batch = _batch(n, [b for _ in xs for b in boxes], walls, scene_kwargs)
-    positions = [np.asarray(rescale(jnp.asarray(x), jnp.asarray(box0), jnp.asarray(b), walls)) for x in xs
-                 for b in boxes]
-    samples = max(1, steps // sample_every)
-
+@functools.cache
+def _ensemble_program(burn_in, samples, sample_every, observable):
+    """jit(vmap(state, scene -> (Pi per block of sample_every steps (samples,), flags))) after burn_in
+    steps; cached per configuration so repeated estimates compile once per shape."""
     def run(state, scene):
         state, burn_flags = integrate.rollout(state, scene, burn_in)
 
@@ -343,7 +351,18 @@ def _ensemble_pressure(n, ps, box_fn, walls, xs, box0, observable, steps, burn_i
         (state, flags), pis = jax.lax.scan(block, (state, burn_flags), None, length=samples)
         return pis, flags
 
-    pis, flags = _run_batch(batch, positions, jax.jit(jax.vmap(run)))
+    return jax.jit(jax.vmap(run))
+
+
+def _ensemble_pressure(n, ps, box_fn, walls, xs, box0, observable, steps, burn_in, sample_every, scene_kwargs):
+    """<Pi> per replica (R, len(ps)): each packing in xs (at box0) carried to every box_fn(p)
+    (common random numbers), burn_in steps, then Pi averaged over `steps` steps."""
+    boxes = [np.asarray(box_fn(p)) for p in ps]
+    batch = _batch(n, [b for _ in xs for b in boxes], walls, scene_kwargs)
+    positions = [np.asarray(rescale(jnp.asarray(x), jnp.asarray(box0), jnp.asarray(b), walls)) for x in xs
+                 for b in boxes]
+    samples = max(1, steps // sample_every)
+    pis, flags = _run_batch(batch, positions, _ensemble_program(burn_in, samples, sample_every, observable))
     _check_flags(flags)
     return np.asarray(pis).reshape(len(xs), len(ps), samples).mean(axis=-1)
 
@@ -373,7 +392,7 @@ def mean_pressure(n: int, phi: float, chis, *, observable: str = "pressure", rep
     chis = [float(c) for c in np.atleast_1d(chis)]
     for c in chis:
         _check_args(n, phi, c, "chi", "fd", observable, replicas)
-    box_fn = lambda c: box_of(n, phi, c)  # noqa: E731
+    box_fn = BoxOf(int(n), float(phi))
     box0 = np.asarray(box_fn(chis[0]))
     xs = _packings(n, box0, True, replicas, seed)
     for c in chis:
@@ -446,9 +465,10 @@ def pathwise_curve(scene: Scene, starts: integrate.State, box_fn, p0: float, ste
 _curve_jit = jax.jit(pathwise_curve, static_argnames=("box_fn", "steps", "observable"))
 
 
-def _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs):
-    batch = _batch(n, [box0] * len(xs), walls, scene_kwargs)
-
+@functools.cache
+def _starts_program(burn_in, starts, spacing):
+    """jit(vmap(state, scene -> (`starts` states every `spacing` steps after burn_in, the burned-in
+    state, flags))), cached per configuration."""
     def run(state, scene_b):
         state, flags = integrate.rollout(state, scene_b, burn_in)
 
@@ -459,7 +479,12 @@ def _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs):
         _, (states, fl) = jax.lax.scan(seg, state, None, length=starts)
         return states, state, _merge(flags, _fold(fl))
 
-    states, burned, flags = _run_batch(batch, xs, jax.jit(jax.vmap(run)))
+    return jax.jit(jax.vmap(run))
+
+
+def _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs):
+    batch = _batch(n, [box0] * len(xs), walls, scene_kwargs)
+    states, burned, flags = _run_batch(batch, xs, _starts_program(burn_in, starts, spacing))
     _check_flags(flags)
     flat = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), states)
     return batch.members[0], flat, burned

@@ -214,3 +214,21 @@ def test_solve_confinement_without_sign_change_is_one_line():
     with pytest.raises(ValueError, match="no sign change of <Pi> - target in chi in"):
         gradients.solve_confinement(20, 0.05, 10.0, chi0=0.15, bracket=(0.12, 0.18), replicas=2, bracket_steps=20,
                                     burn_in=10, tol=1e-2)
+
+
+@pytest.mark.parametrize("phi, bracket, fragment", [
+    (0.6, (0.4, 0.6), "cannot be packed"),  # at chi = 0.4 (Lz = 5) 20 spheres at phi = 0.6 do not fit
+    (0.1, (0.1, 0.2), "too small for the neighbour list"),  # Lx = Ly = 6.5 < 9 at chi = 0.1, N = 20
+])
+def test_solve_confinement_impossible_bracket_is_one_line(phi, bracket, fragment):
+    with pytest.raises(ValueError, match=fragment) as info:
+        gradients.solve_confinement(20, phi, chi0=sum(bracket) / 2, bracket=bracket)
+    assert "\n" not in str(info.value)
+
+
+def test_box_of_is_a_value_for_jit():
+    # equal by value: jitted functions taking it as a static argument compile once per (n, phi)
+    assert gradients.BoxOf(200, 0.1) == gradients.BoxOf(200, 0.1)
+    assert hash(gradients.BoxOf(200, 0.1)) == hash(gradients.BoxOf(200, 0.1))
+    np.testing.assert_allclose(np.asarray(gradients.BoxOf(200, 0.1)(0.2)), sweep.member_box(200, 0.1, 0.2), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(gradients.BoxOf(200)(0.2)), sweep.member_box(200, 0.2), rtol=1e-12)
