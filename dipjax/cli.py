@@ -175,7 +175,7 @@ def run(args) -> int:
         except driver.RunInterrupted as exc:
             print(f"dipjax run: {exc}; continue with the same command and --resume", file=sys.stderr)
             return 128 + exc.signum
-        print(_summary(traj, scene, time.perf_counter() - t0, args.out))  # a signal here only sets the flag
+        print(_summary(traj, traj.scene, time.perf_counter() - t0, args.out))  # a signal here only sets the flag
     return 0
 
 

@@ -35,7 +35,7 @@ from dipjax import contact, mobility, neighbors, tuning
 from dipjax.integrate import MAX_STEP_DISPLACEMENT, State, advance_frames, allocate, init_state, rebuild, wrap
 from dipjax.scene import Scene
 
-_velocity = jax.jit(mobility.velocity)
+_velocity = mobility.evaluate  # far and near field as two programs: the far one is the run-start check's
 _max_overlap = jax.jit(contact.max_overlap)
 
 #: The default checkpoint interval aims at about this much wall time between checkpoints (s).
@@ -334,7 +334,7 @@ class _Progress:
 def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=None, out=None,
              resume: bool = False, chunk_steps: int | None = None, progress: bool = False,
              parameters: dict | None = None, overwrite: bool = False, handle_signals: bool = True,
-             on_chunk=None) -> Trajectory:
+             on_chunk=None, check_ewald: bool = True) -> Trajectory:
     """Run `steps` AB2 steps from `positions`, saving a frame every `save_every` steps.
 
     Frames are taken at steps 0, save_every, ..., steps. With `out` (a path), frames go to an H5MD
@@ -368,6 +368,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     checkpoint = None if out is None else os.fspath(out) + ".ckpt"
     params = dict(parameters or {}, steps=steps, save_every=save_every)
     if resume:
+        if check_ewald:
+            scene, nf = _ewald_of_checkpoint(checkpoint, scene, nf)
         state, run_id, chunk_steps = _resume(out, checkpoint, scene, nf, save_every, chunk_steps, params)
         check_memory(scene, max(1, chunk_steps // save_every))
         writer = io.TrajectoryWriter(out, scene, parameters=params, mode="a", run_id=run_id)
@@ -380,6 +382,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
         check_dt(scene)
         fresh = init_state(scene, x, key, nf)
         state = _restore(_state_arrays(fresh), scene, nf, int(fresh.nbrs.max_occupancy))
+        if check_ewald:
+            scene, nf, state = _checked_ewald(scene, x, key, nf, state)
         _check_overlap(scene, x, state.nbrs)
         writer, run_id = None, None
         if out is not None:
@@ -518,6 +522,36 @@ def _save_state(path, state: State, scene: Scene, capacity: int, meta: dict):
     attrs = dict(capacity=capacity, scene=io.scene_to_dict(scene),
                  **{k: v for k, v in meta.items() if v is not None})
     io.save_checkpoint(path, _state_arrays(state), attrs)
+
+
+def _checked_ewald(scene: Scene, x, key, nf, state: State):
+    """The a posteriori Ewald check at the start of a fresh run (ewald.checked_for_run): where the tuned
+    parameters would miss tol on these positions, warn in one line and return the retuned scene with
+    its builder and state. Its velocity program is the one the run's last frame uses (no extra compile)."""
+    from dipjax import ewald
+
+    checked, note = ewald.checked_for_run(x, scene, state.nbrs.idx)
+    if note is None:
+        return scene, nf, state
+    warnings.warn(note, stacklevel=3)
+    nf = neighbors.neighbor_fn(checked)
+    fresh = init_state(checked, x, key, nf)
+    return checked, nf, _restore(_state_arrays(fresh), checked, nf, int(fresh.nbrs.max_occupancy))
+
+
+def _ewald_of_checkpoint(checkpoint, scene: Scene, nf):
+    """On resume, the Ewald parameters the run's start-of-run check chose (if it retuned): the
+    checkpoint's scene where it differs from `scene` only in them."""
+    from dipjax import io
+
+    if not os.path.exists(checkpoint):
+        return scene, nf
+    stored = io.scene_from_dict(io.load_checkpoint(checkpoint)[1].get("scene", io.scene_to_dict(scene)))
+    ewald = dict(xi=stored.xi, r_cut=stored.r_cut, grid=stored.grid, order=stored.order,
+                 predicted_error=stored.predicted_error)
+    if io.scene_differences(stored, scene) and not io.scene_differences(stored, scene.replace(**ewald)):
+        return stored, neighbors.neighbor_fn(stored)
+    return scene, nf
 
 
 def _resume(out, checkpoint, scene: Scene, nf, save_every, chunk_steps, params):

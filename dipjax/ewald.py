@@ -288,10 +288,10 @@ def retune_for(positions, scene: Scene) -> Scene:
     `scene.tol` into an absolute error budget, and the mesh error is an estimate. Ordered or confined
     configurations (a slightly perturbed lattice, spheres between walls) move far slower, because the
     sums nearly cancel, and coarse meshes can err more than estimated. This evaluates the velocities
-    once at positions (N, 3) and once more with a finer mesh; where the measured RMS velocity is below
-    the assumed one or the measured mesh error above its estimate, it returns the scene retuned with
-    the measured values (predicted_error refers to them), else the scene unchanged. A retuned scene
-    may have a larger list cutoff: rebuild the neighbour list.
+    once at positions (N, 3) and once more with a finer mesh; where the error predicted at the measured
+    RMS velocity, with the measured mesh error, exceeds tol, it returns the scene retuned with the
+    measured values (predicted_error refers to them), else the scene unchanged. A retuned scene may
+    have a larger list cutoff: rebuild the neighbour list.
     """
     if not scene.far_field:
         return scene
@@ -299,18 +299,18 @@ def retune_for(positions, scene: Scene) -> Scene:
     box = tuple(float(b) for b in np.asarray(scene.box))
     x = jnp.asarray(positions, scene.real_dtype)
     idx = neighbors.neighbor_fn(scene).allocate(x).idx
-    u = np.asarray(_jit_velocity(x, idx, scene))
+    u = np.asarray(jit_velocity(x, idx, scene))
     measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
     assumed = tuning.assumed_velocity_rms(scene.n, box, c_s, c_t)
     fine_grid = tuple(tuning.fft_size(math.ceil(CHECK_REFINEMENT * k)) for k in scene.grid)
-    fine = np.asarray(_jit_velocity(x, idx, scene.replace(grid=fine_grid, order=8)))
+    fine = np.asarray(jit_velocity(x, idx, scene.replace(grid=fine_grid, order=8)))
     mesh_measured = float(np.sqrt(np.mean(np.sum((u - fine) ** 2, axis=1)))) / measured
     scale = min(measured, assumed)
     estimate = tuning.evaluate_choice(scene.n, box, float(scene.xi), scene.r_cut, scene.grid, scene.order,
                                       c_s, c_t, velocity_rms=scale)
     # estimates carry tuning.SAFETY; compare the measured mesh error with the bare estimate
     mesh_factor = max(1.0, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
-    if measured >= assumed and mesh_factor == 1.0:
+    if _error_at(scene, measured, mesh_factor) <= scene.tol:
         return scene
     choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin, None,
                                  scene.walls, scale, mesh_factor)
@@ -318,4 +318,42 @@ def retune_for(positions, scene: Scene) -> Scene:
                          order=choice.order, predicted_error=choice.predicted_error)
 
 
-_jit_velocity = jax.jit(velocity)
+def _error_at(scene: Scene, velocity_rms: float, mesh_factor: float = 1.0) -> float:
+    """The scene's predicted relative error when the far-field velocities have this RMS."""
+    box = tuple(float(b) for b in np.asarray(scene.box))
+    return tuning.evaluate_choice(scene.n, box, float(scene.xi), scene.r_cut, scene.grid, scene.order,
+                                  *scene.kernel_coefficients, velocity_rms=velocity_rms,
+                                  mesh_factor=mesh_factor).predicted_error
+
+
+def checked_for_run(positions, scene: Scene, idx) -> tuple[Scene, str | None]:
+    """The start-of-run check (dipjax.simulate): (scene, None) when the tuned parameters meet tol on
+    these positions (N, 3), else (the `retune_for` scene, a one-line note saying why and what changed).
+
+    One far-field evaluation over the run's own list idx (N, M) measures the RMS velocity; only when
+    the error predicted at it exceeds tol by more than the estimates' safety factor does `retune_for`
+    (its own list and two evaluations) run.
+    """
+    if not scene.far_field:
+        return scene, None
+    x = jnp.asarray(positions, scene.real_dtype)
+    u = np.asarray(jit_velocity(x, idx, scene))
+    measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
+    at_measured = _error_at(scene, measured)
+    # The estimates carry tuning.SAFETY (measured errors stay below them by about that): act only when
+    # even the bare estimate at the measured RMS exceeds tol, not on a small random sample's spread.
+    if at_measured <= tuning.SAFETY * scene.tol:
+        return scene, None
+    new = retune_for(x, scene)
+    if new is scene:
+        return scene, None
+    assumed = tuning.assumed_velocity_rms(scene.n, tuple(float(b) for b in np.asarray(scene.box)),
+                                          *scene.kernel_coefficients)
+    return new, (f"Ewald parameters retuned for this configuration: its far-field velocities (RMS {measured:.3g}, "
+                 f"{measured / assumed:.2f} of a random suspension's) would give an error of {at_measured:.1e} "
+                 f"> tol {scene.tol:g}; now xi {float(new.xi):.4f}, r_cut {new.r_cut:.3f}, grid {new.grid}, "
+                 f"order {new.order} (predicted {new.predicted_error:.1e})")
+
+
+#: `velocity`, compiled (host calls: the run-start check, retune_for, the driver's last frame).
+jit_velocity = jax.jit(velocity)

@@ -36,7 +36,7 @@ def near_field_velocity(positions, idx, scene: Scene):
 
     (Rx, Ry, Rz), valid = components(idx)
     close = valid & (Rx * Rx + Ry * Ry + Rz * Rz < NEAR_FIELD_CUTOFF**2)
-    width = min(idx.shape[1], int(math.ceil(1.3 * idx.shape[1] * (NEAR_FIELD_CUTOFF / scene.list_cutoff) ** 3)) + 4)
+    width = min(idx.shape[1], math.ceil(1.3 * idx.shape[1] * (NEAR_FIELD_CUTOFF / scene.list_cutoff) ** 3) + 4)
 
     def summed(near_idx, mask):
         (X, Y, Z), ok = components(near_idx)
@@ -62,3 +62,15 @@ def velocity(positions, idx, scene: Scene):
         if scene.near_field:
             u = u + near_field_velocity(positions, idx, scene)
     return u
+
+
+_near_field_jit = jax.jit(near_field_velocity)
+
+
+def evaluate(positions, idx, scene: Scene):
+    """`velocity` on the host as two compiled programs, the far field (ewald's, which the driver's
+    start-of-run check compiles anyway) and the near field; (N, 3)."""
+    if not scene.far_field:
+        return jnp.zeros_like(positions)
+    u = ewald.jit_velocity(positions, idx, scene)
+    return u + _near_field_jit(positions, idx, scene) if scene.near_field else u

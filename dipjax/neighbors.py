@@ -1,9 +1,10 @@
 """The one neighbour list of a Scene, in box-scaled coordinates, and minimum-image pair displacements.
 
-A single jax-md Dense neighbour list with cutoff `scene.list_cutoff` (the Ewald real-space cutoff
-or the short-range cutoff, whichever is larger, plus the skin) serves the Ewald real-space sum,
-the near field and contact. jax-md supplies the candidate pairs only; displacements are recomputed
-here from the *traced* box, so they are differentiable in the box lengths and correct under vmap.
+A single Dense neighbour list (idx (N, M), N marking an empty slot, every pair listed from both
+sides) with cutoff `scene.list_cutoff` (the Ewald real-space cutoff or the short-range cutoff,
+whichever is larger, plus the skin) serves the Ewald real-space sum, the near field and contact.
+The list supplies candidate pairs only; displacements are recomputed from the *traced* box, so they
+are differentiable in the box lengths and correct under vmap.
 
 Box-scaled lists. The list is built in *layout coordinates* u = s * B, where s = x / box in
 [0, 1)^3 are the fractional coordinates of a member and B is a fixed (concrete) layout box; pair
@@ -12,53 +13,89 @@ One layout (cell grid, capacity, static shapes) therefore serves every member of
 boxes differ, and a list stays valid under an affine deformation x = box * s (the gradient issue's
 d/d box). The cell grid has cells >= the cutoff in u; a pair closer than the cutoff in x is then in
 neighbouring cells whenever B <= box along every axis (|du| = |dx| B / box <= |dx|), so the layout
-box is the per-axis minimum of the boxes it serves (`layout_box`). For a single scene B = box, u = x:
-the same list and cost as a Cartesian build. jax-md's own fractional mode (`periodic_general`,
-`fractional_coordinates=True`) would do the same with one isotropic cell size cutoff / min(box),
-wasting candidates in slab boxes (walls: Lz << Lx); the custom displacement keeps cells per axis.
+box is the per-axis minimum of the boxes it serves (`layout_box`). For a single scene B = box, u = x.
+
+The build is memory-lean (linear in N): spheres are sorted by cell, each sphere's candidates are
+the spheres of its 27 neighbouring cells (cells per axis >= 3, else one cell along that axis), read
+from the sorted order with a fixed per-cell capacity, and rows are built in blocks of
+BUILD_BLOCK_ENTRIES candidates, so no (N, 27 x capacity) array is ever held. (jax-md's Dense cell
+list, used before, held several such arrays: 5.3 GB at N = 1e5.) A full cell or row sets the
+overflow flag; nothing is dropped silently.
 """
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
-import warnings
-from typing import TYPE_CHECKING
+import itertools
+import math
+from collections.abc import Callable
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dipjax.scene import Scene
 
-if TYPE_CHECKING:
-    from jax_md import partition
+#: Overflow bits of NeighborList.error (the values jax-md uses).
+NEIGHBOR_OVERFLOW = 1
+CELL_OVERFLOW = 2
+
+#: Candidate entries (rows x candidates per row) built at once: bounds the build's working memory
+#: (a few arrays of this many 8-byte entries) independently of N.
+BUILD_BLOCK_ENTRIES = 1 << 21
 
 
-@contextlib.contextmanager
-def _exact_index_cast():
-    """jax-md's Dense pruning scatters int64 into an int32 buffer under x64; JAX warns about the
-    cast, which is exact here (indices < N). Silence only that message, only around jax-md's calls
-    (no process-wide filter)."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
-        yield
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["idx", "reference_position", "error"],
+                   meta_fields=["max_occupancy", "cell_list_capacity", "update_fn"])
+@dataclasses.dataclass(frozen=True)
+class NeighborList:
+    """A Dense neighbour list (a pytree).
+
+    idx (N, max_occupancy) int32, N marking an empty slot; reference_position (N, 3) the layout
+    coordinates of its last build; error () uint8 overflow bits (NEIGHBOR_OVERFLOW | CELL_OVERFLOW),
+    sticky until the list is reallocated. Static: max_occupancy, cell_list_capacity (spheres per
+    cell; None: all-pairs build), update_fn.
+    """
+    idx: jax.Array
+    reference_position: jax.Array
+    error: jax.Array
+    max_occupancy: int
+    cell_list_capacity: int | None
+    update_fn: Callable
+
+    def update(self, positions, **kwargs) -> NeighborList:
+        """See neighbor_fn: `update(positions, box=None, rebuild=False)`."""
+        return self.update_fn(positions, self, **kwargs)
+
+    @property
+    def did_buffer_overflow(self):
+        """() bool: a row or a cell was full at some build since allocation."""
+        return self.error != 0
+
+
+class NeighborListFns(NamedTuple):
+    allocate: Callable
+    update: Callable
 
 
 #: Boxes narrower than this many list cutoffs build the list without cells.
 CELLS_PER_SIDE = 5
 
 
-def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) -> partition.NeighborListFns:
-    """jax-md neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
+def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) -> NeighborListFns:
+    """Neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
 
     layout: the layout box B (3,), by default the scene's own (concrete) box; give the per-axis
     minimum of a batch's boxes (`layout_box`) to serve them all. The functions are cached per
-    (layout, cutoff, skin, multiplier), so repeated runs reuse jax-md's compiled builders.
+    (layout, cutoff, skin, multiplier), so repeated runs reuse the compiled builders.
 
-    `allocate(positions, extra_capacity=0, box=None)` and `list.update(positions, box=None,
-    rebuild=False)` take Cartesian positions: with `box` (a member's, possibly traced, box (3,))
-    any positions, mapped to u = mod(x / box, 1) B; without it, positions already wrapped into the
-    layout box (u = x). `rebuild=True` rebuilds now, whatever the skin says.
+    `allocate(positions, extra_capacity=0, box=None)` (host side: sizes the list) and
+    `list.update(positions, box=None, rebuild=False)` (jit-able) take Cartesian positions: with `box`
+    (a member's, possibly traced, box (3,)) any positions, mapped to u = mod(x / box, 1) B; without
+    it, positions already wrapped into the layout box (u = x). The list lists every pair closer than
+    the list cutoff at its build; update rebuilds it once a sphere has moved skin / 2 (or now, with
+    `rebuild=True`), so no pair closer than list_cutoff - skin is ever missing.
     """
     layout = scene.box if layout is None else layout
     layout = tuple(float(b) for b in np.asarray(layout, dtype=float))
@@ -75,47 +112,138 @@ def to_layout(positions, box, layout):
     return jnp.mod(positions / box, 1.0) * jnp.asarray(layout, positions.dtype)
 
 
+def cells_per_axis(layout, list_cutoff: float) -> tuple:
+    """Cell grid of a layout box: floor(B / cutoff) cells per axis, or one where that is below 3 (the
+    27-cell stencil would then visit a cell twice). One cell on every axis (all pairs) when every axis
+    has fewer than CELLS_PER_SIDE: there the stencil covers most of the box (N = 1000, L = 20: 44 ms
+    against 130 ms per rebuild with jax-md's cells)."""
+    counts = [math.floor(b / list_cutoff) for b in layout]
+    if all(c < CELLS_PER_SIDE for c in counts):
+        return (1, 1, 1)
+    return tuple(c if c >= 3 else 1 for c in counts)
+
+
+def _displacement(ua, ub, layout, member_box):
+    """Minimum-image x_a - x_b from layout coordinates, in the member's box (or the layout's)."""
+    ds = (ua - ub) / jnp.asarray(layout, ua.dtype)
+    ds = ds - jnp.round(ds)
+    return ds * (jnp.asarray(layout, ua.dtype) if member_box is None else member_box)
+
+
+def _cell_ids(u, layout, cells):
+    grid = jnp.asarray(cells, jnp.int32)
+    c = jnp.floor(u / jnp.asarray(layout, u.dtype) * grid.astype(u.dtype)).astype(jnp.int32)
+    c = jnp.clip(c, 0, grid - 1)
+    return c, (c[:, 0] * cells[1] + c[:, 1]) * cells[2] + c[:, 2]
+
+
+def _stencil(cells):
+    """Cell offsets (S, 3) of the neighbouring cells (each distinct cell once)."""
+    per_axis = [(-1, 0, 1) if c >= 3 else (0,) for c in cells]
+    return np.asarray(list(itertools.product(*per_axis)), np.int32)
+
+
+def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy):
+    """Rows of the list from layout coordinates u (N, 3); returns (idx (N, M) int32, occupancy (),
+    cell overflow ()). max_occupancy None: count only (idx is None). Blocked over rows."""
+    n = u.shape[0]
+    all_pairs = cell_capacity is None
+    if all_pairs:
+        width = n
+        order = jnp.arange(n, dtype=jnp.int32)
+        cell_full = jnp.asarray(False)
+    else:
+        coords, ids = _cell_ids(u, layout, cells)
+        order = jnp.argsort(ids, stable=True).astype(jnp.int32)
+        sorted_ids = ids[order]
+        every = jnp.arange(cells[0] * cells[1] * cells[2], dtype=jnp.int32)
+        start = jnp.searchsorted(sorted_ids, every, side="left").astype(jnp.int32)
+        count = jnp.searchsorted(sorted_ids, every, side="right").astype(jnp.int32) - start
+        cell_full = jnp.max(count) > cell_capacity
+        offsets = jnp.asarray(_stencil(cells))
+        width = offsets.shape[0] * cell_capacity
+    rows = max(1, min(n, BUILD_BLOCK_ENTRIES // max(width, 1)))
+    blocks = -(-n // rows)
+    cut2 = cutoff * cutoff
+
+    def block(b):
+        a = jnp.minimum(b * rows + jnp.arange(rows, dtype=jnp.int32), n - 1)  # padded rows repeat n - 1
+        if all_pairs:
+            cand = jnp.broadcast_to(order, (rows, n))
+            ok = jnp.ones((rows, n), bool)
+        else:
+            grid = jnp.asarray(cells, jnp.int32)
+            c = (coords[a][:, None, :] + offsets[None]) % grid  # (rows, S, 3)
+            flat = (c[..., 0] * cells[1] + c[..., 1]) * cells[2] + c[..., 2]
+            slot = jnp.arange(cell_capacity, dtype=jnp.int32)
+            ok = (slot < count[flat][..., None]).reshape(rows, width)
+            cand = order[jnp.minimum(start[flat][..., None] + slot, n - 1)].reshape(rows, width)
+        d = _displacement(u[a][:, None, :], u[cand], layout, member_box)
+        ok = ok & (cand != a[:, None]) & (jnp.sum(d * d, axis=-1) < cut2)
+        occupancy = jnp.max(jnp.sum(ok, axis=1))
+        if max_occupancy is None:
+            return None, occupancy
+        position = jnp.cumsum(ok, axis=1) - 1
+        target = jnp.where(ok, jnp.minimum(position, max_occupancy), max_occupancy)
+        out = jnp.full((rows, max_occupancy + 1), n, jnp.int32)
+        out = out.at[jnp.arange(rows)[:, None], target].set(jnp.where(ok, cand, n), mode="drop")
+        return out[:, :max_occupancy], occupancy
+
+    if blocks == 1:
+        idx, occupancy = block(0)
+    else:
+        idx, occupancy = jax.lax.map(block, jnp.arange(blocks))
+        occupancy = jnp.max(occupancy)
+        idx = None if idx is None else idx.reshape(blocks * rows, -1)[:n]
+    return idx, occupancy, cell_full
+
+
 @functools.lru_cache(maxsize=32)
 def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
-    from jax_md import partition  # on first use: importing jax-md imports (and compiles) all of it
-
-    layout = np.asarray(layout)
-    inverse = 1.0 / layout
-
-    def displacement(ua, ub, member_box=None, **unused):
-        ds = (ua - ub) * jnp.asarray(inverse, ua.dtype)
-        ds = ds - jnp.round(ds)
-        return ds * (jnp.asarray(layout, ua.dtype) if member_box is None else member_box)
-
-    # With fewer than CELLS_PER_SIDE cells a side, the 27-cell stencil covers most of the box and an
-    # all-pairs build is faster (N = 1000, L = 20: 44 ms against 130 ms per rebuild).
-    few_cells = bool(np.min(layout) / list_cutoff < CELLS_PER_SIDE)
-    # jax-md lists pairs closer than r_cutoff + dr_threshold and rebuilds once a sphere has moved
-    # dr_threshold / 2: the list radius is list_cutoff (which already holds the skin), and no pair
-    # closer than list_cutoff - skin at use time can be missing.
-    inner = partition.neighbor_list(displacement, layout, r_cutoff=list_cutoff - skin, dr_threshold=skin,
-                                    capacity_multiplier=capacity_multiplier, format=partition.Dense,
-                                    disable_cell_list=few_cells)
+    cells = cells_per_axis(layout, list_cutoff)
+    threshold2 = (0.5 * skin) ** 2
 
     def scaled(positions, box):
-        if box is None:
-            return positions, {}
-        return to_layout(positions, box, layout), dict(member_box=box)
+        return (positions, None) if box is None else (to_layout(positions, box, layout), box)
+
+    def build(u, member_box, nbrs):
+        idx, occupancy, cell_full = _build(u, member_box, layout, cells, list_cutoff, nbrs.cell_list_capacity,
+                                           nbrs.max_occupancy)
+        bits = (jnp.where(occupancy > nbrs.max_occupancy, NEIGHBOR_OVERFLOW, 0)
+                | jnp.where(cell_full, CELL_OVERFLOW, 0)).astype(jnp.uint8)
+        return dataclasses.replace(nbrs, idx=idx, reference_position=u, error=nbrs.error | bits)
 
     def update(positions, nbrs, box=None, rebuild=False):
-        u, kwargs = scaled(positions, box)
-        if rebuild:  # a reference half a box away, beyond any skin: jax-md takes its rebuild branch
-            b = jnp.asarray(layout, u.dtype)
-            nbrs = dataclasses.replace(nbrs, reference_position=jnp.mod(u + 0.5 * b, b))
-        with _exact_index_cast():
-            return inner.update(u, nbrs, **kwargs)
+        u, member_box = scaled(positions, box)
+        if rebuild:
+            return build(u, member_box, nbrs)
+        moved = _displacement(u, nbrs.reference_position, layout, member_box)
+        stale = jnp.any(jnp.sum(moved * moved, axis=-1) > threshold2)
+        return jax.lax.cond(stale, lambda: build(u, member_box, nbrs), lambda: nbrs)
+
+    @functools.partial(jax.jit, static_argnums=(2,))
+    def occupancy_of(u, member_box, cell_capacity):
+        return _build(u, member_box, layout, cells, list_cutoff, cell_capacity, None)[1]
+
+    jit_build = jax.jit(build)
 
     def allocate(positions, extra_capacity: int = 0, box=None):
-        u, kwargs = scaled(positions, box)
-        with _exact_index_cast():
-            return dataclasses.replace(inner.allocate(u, extra_capacity, **kwargs), update_fn=update)
+        u, member_box = scaled(jnp.asarray(positions), box)
+        n = u.shape[0]
+        cell_capacity = None
+        if cells != (1, 1, 1):
+            ids = np.asarray(_cell_ids(u, layout, cells)[1])
+            fullest = int(np.bincount(ids, minlength=1).max())
+            cell_capacity = int(fullest * capacity_multiplier) + 1 + int(extra_capacity)
+            if len(_stencil(cells)) * cell_capacity >= n:  # the stencil covers (nearly) everything
+                cell_capacity = None
+        occupancy = int(occupancy_of(u, member_box, cell_capacity))
+        max_occupancy = min(int(occupancy * capacity_multiplier + extra_capacity), max(n - 1, 0))
+        empty = NeighborList(jnp.zeros((n, max_occupancy), jnp.int32), u, jnp.zeros((), jnp.uint8), max_occupancy,
+                             cell_capacity, update)
+        return jit_build(u, member_box, empty)
 
-    return partition.NeighborListFns(allocate, update)
+    return NeighborListFns(allocate, update)
 
 
 def minimum_image(dR, box):

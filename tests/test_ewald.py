@@ -250,3 +250,29 @@ def test_retune_leaves_a_random_suspension_alone():
     x = configuration(0.3)
     scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
     assert ewald.retune_for(x, scene) is scene
+
+
+# ---------- the check at the start of a run (dipjax.simulate) ----------
+@pytest.mark.slow  # ~45 s here (three compiled step programs); every fast simulate test runs the no-retune path
+def test_simulate_retunes_a_perturbed_lattice_in_one_line_and_resumes_with_it(tmp_path):
+    """A perturbed fcc lattice (108 spheres, L = 10) moves at 0.27 of a random suspension's RMS: the
+    tuned parameters would miss tol by 3.4x, so the run says so in one warning and runs retuned; a
+    resumed run adopts the checkpoint's retuned parameters (the user's scene is the tuned one)."""
+    from ewald_reference import perturbed_fcc
+
+    x, box, _ = perturbed_fcc(cells=3, length=10.0)
+    scene = Scene.create(x.shape[0], box, tol=1e-4, near_field=False)
+    out = tmp_path / "fcc.h5"
+    with pytest.warns(UserWarning, match=r"Ewald parameters retuned .* > tol 0.0001") as caught:
+        traj = dipjax.simulate(scene, x, 2, save_every=1, out=out)
+    assert len([w for w in caught if "retuned" in str(w.message)]) == 1
+    assert "\n" not in str(caught[0].message)
+    retuned = traj.scene
+    assert (retuned.grid, retuned.r_cut) != (scene.grid, scene.r_cut) and retuned.predicted_error <= 1e-4
+    # the retuned parameters meet tol on this configuration (the reference: plain Ewald, no mesh)
+    ref = ewald_reference(x, np.asarray(box), c_s=ICEP_DEP[0], c_t=ICEP_DEP[1], s=6.5)
+    assert rel_rms(spme(x, retuned), ref) <= 1e-4
+    more = dipjax.simulate(scene, None, 3, save_every=1, out=out, resume=True)
+    assert more.scene.grid == retuned.grid and len(more.steps) == 4
+    # without the check the tuned scene runs as given
+    assert dipjax.simulate(scene, x, 1, save_every=1, check_ewald=False).scene is scene

@@ -1,0 +1,82 @@
+"""The memory-lean neighbour-list build (dipjax.neighbors): exact pair sets, blocking, overflow flags."""
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dipjax import neighbors
+
+
+def _brute_force_pairs(x, box, cutoff):
+    d = x[None, :, :] - x[:, None, :]
+    d -= box * np.round(d / box)
+    r = np.linalg.norm(d, axis=-1)
+    np.fill_diagonal(r, np.inf)
+    return set(zip(*(a.tolist() for a in np.nonzero(r < cutoff))))
+
+
+def _listed_pairs(idx):
+    n = idx.shape[0]
+    return {(a, int(b)) for a in range(n) for b in idx[a] if b < n}
+
+
+def _builder(box, cutoff, multiplier=1.25):
+    return neighbors.neighbor_fn(SimpleNamespace(box=np.asarray(box, float), list_cutoff=cutoff, skin=0.5),
+                                 capacity_multiplier=multiplier)
+
+
+@pytest.mark.parametrize("box, n, cells", [
+    ((20.0, 20.0, 20.0), 400, (5, 5, 5)),  # 27-cell stencil
+    ((30.0, 25.0, 8.0), 300, (9, 8, 1)),   # slab: one cell across z
+    ((10.0, 10.0, 10.0), 100, (1, 1, 1)),  # small box: all pairs
+])
+def test_pairs_equal_brute_force_at_allocation_and_rebuild(box, n, cells):
+    # Integer pair sets, compared exactly: every pair closer than the cutoff, each from both sides,
+    # nothing else; after moving every sphere past the skin the update must rebuild to the new set.
+    box = np.asarray(box)
+    cutoff = 3.6 if cells == (5, 5, 5) else 3.1
+    assert neighbors.cells_per_axis(tuple(box), cutoff) == cells
+    nf = _builder(box, cutoff)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(n, 3)) * box
+    nbrs = nf.allocate(jnp.asarray(x))
+    assert not nbrs.did_buffer_overflow
+    assert _listed_pairs(np.asarray(nbrs.idx)) == _brute_force_pairs(x, box, cutoff)
+    moved = np.mod(x + rng.normal(scale=0.4, size=x.shape), box)
+    nbrs = jax.jit(lambda p, nb: nb.update(p))(jnp.asarray(moved), nbrs)
+    assert not nbrs.did_buffer_overflow
+    assert _listed_pairs(np.asarray(nbrs.idx)) == _brute_force_pairs(moved, box, cutoff)
+
+
+def test_blocked_build_equals_one_block(monkeypatch):
+    # The row blocks bound memory only: the same idx, slot for slot, whatever the block size
+    # (here 4 blocks, the last padded).
+    box, cutoff = (20.0, 20.0, 20.0), 3.6
+    u = jnp.asarray(np.random.default_rng(2).uniform(size=(400, 3)) * np.asarray(box))
+    args = (u, None, box, (5, 5, 5), cutoff, 12, 40)
+    whole, occupancy, _ = neighbors._build(*args)
+    monkeypatch.setattr(neighbors, "BUILD_BLOCK_ENTRIES", 27 * 12 * 110)  # 110 rows a block
+    blocked, occupancy_blocked, _ = neighbors._build(*args)
+    assert int(occupancy_blocked) == int(occupancy)
+    np.testing.assert_array_equal(np.asarray(blocked), np.asarray(whole))
+
+
+def test_full_rows_and_full_cells_are_flagged():
+    box = np.asarray((20.0, 20.0, 20.0))
+    nf = _builder(box, 3.6, multiplier=1.0)
+    x = np.random.default_rng(3).uniform(size=(400, 3)) * box
+    nbrs = nf.allocate(jnp.asarray(x))
+    rebuild = jax.jit(lambda p, nb: nb.update(p, rebuild=True))
+    # A cluster of 30 spheres in a 3^3 cube: those spheres have more neighbours than the rows hold.
+    squeezed = x.copy()
+    squeezed[:30] = 10.0 + 3.0 * np.random.default_rng(4).uniform(size=(30, 3))
+    dense = rebuild(jnp.asarray(squeezed), nbrs)
+    assert int(dense.error) & neighbors.NEIGHBOR_OVERFLOW and dense.did_buffer_overflow
+    # Every sphere into one cell: the cell capacity is exceeded.
+    crowded = rebuild(jnp.asarray(np.mod(x, 3.0)), nbrs)
+    assert int(crowded.error) & neighbors.CELL_OVERFLOW
+    # The flag is sticky: a later build of a harmless configuration keeps it until reallocation.
+    assert rebuild(jnp.asarray(x), crowded).did_buffer_overflow
+    assert not rebuild(jnp.asarray(x), nbrs).did_buffer_overflow
