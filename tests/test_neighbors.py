@@ -5,21 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pair_sets import brute_force_pairs, listed_pairs
 
 from dipjax import neighbors
-
-
-def _brute_force_pairs(x, box, cutoff):
-    d = x[None, :, :] - x[:, None, :]
-    d -= box * np.round(d / box)
-    r = np.linalg.norm(d, axis=-1)
-    np.fill_diagonal(r, np.inf)
-    return set(zip(*(a.tolist() for a in np.nonzero(r < cutoff))))
-
-
-def _listed_pairs(idx):
-    n = idx.shape[0]
-    return {(a, int(b)) for a in range(n) for b in idx[a] if b < n}
 
 
 def _builder(box, cutoff, multiplier=1.25):
@@ -43,11 +31,11 @@ def test_pairs_equal_brute_force_at_allocation_and_rebuild(box, n, cells):
     x = rng.uniform(size=(n, 3)) * box
     nbrs = nf.allocate(jnp.asarray(x))
     assert not nbrs.did_buffer_overflow
-    assert _listed_pairs(np.asarray(nbrs.idx)) == _brute_force_pairs(x, box, cutoff)
+    assert listed_pairs(np.asarray(nbrs.idx)) == brute_force_pairs(x, box, cutoff)
     moved = np.mod(x + rng.normal(scale=0.4, size=x.shape), box)
     nbrs = jax.jit(lambda p, nb: nb.update(p))(jnp.asarray(moved), nbrs)
     assert not nbrs.did_buffer_overflow
-    assert _listed_pairs(np.asarray(nbrs.idx)) == _brute_force_pairs(moved, box, cutoff)
+    assert listed_pairs(np.asarray(nbrs.idx)) == brute_force_pairs(moved, box, cutoff)
 
 
 def test_blocked_build_equals_one_block(monkeypatch):

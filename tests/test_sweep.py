@@ -5,25 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pair_sets import brute_force_pairs as _brute_force_pairs
+from pair_sets import listed_pairs as _listed_pairs
 
 from dipjax import neighbors
 
 
-def _brute_force_pairs(x, box, cutoff):
-    d = x[None, :, :] - x[:, None, :]
-    d -= box * np.round(d / box)
-    r = np.linalg.norm(d, axis=-1)
-    np.fill_diagonal(r, np.inf)
-    return set(zip(*(a.tolist() for a in np.nonzero(r < cutoff))))
-
-
-def _listed_pairs(idx):
-    n = idx.shape[0]
-    return {(a, int(b)) for a in range(n) for b in idx[a] if b < n}
-
-
 @pytest.mark.parametrize("boxes", [
-    [[16, 16, 16], [18, 17, 21], [16.5, 24, 19]],  # >= 5 list cutoffs a side: jax-md cell list
+    [[16, 16, 16], [18, 17, 21], [16.5, 24, 19]],  # >= 5 list cutoffs a side: cell list
     [[9, 9, 9], [10, 11, 9.5], [12, 9, 13]],       # small boxes: all-pairs build
 ])
 def test_one_layout_lists_exactly_the_pairs_of_every_box(boxes):
