@@ -1,35 +1,73 @@
 """Coverage of dipjax analyze's single-run error bars, measured on independent replicas.
 
-For each volume fraction, R independent runs of one small scene (seeds 0..R-1) are analyzed one by
-one. For the pressure and the normal stresses (diagonals of Sigma^ICEP, Sigma^H, Sigma^P, pooled),
-each run's 1-sigma (2-sigma) interval is counted as covering when |m_i - mean over replicas| <
-e_i (2 e_i). Honest Gaussian errors cover 68% (95%); the issue asks for 60-76% and 90-98%. The
-counts are reported whichever way they fall, split by whether the run called its error converged.
+For each volume fraction, R independent runs of one small scene (seeds 0..R-1, each from its own
+random packing) sample the stresses inside the time-step scan (`sample_every`) and are analyzed
+one by one by `analysis.analyze`, from the in-scan series and, for comparison, from the saved
+frames alone. For the pressure and the normal stresses (diagonals of Sigma^ICEP, Sigma^H,
+Sigma^P, pooled), each run's 1-sigma (2-sigma) interval is counted as covering when
+|m_i - mean over replicas| < e_i (2 e_i). Honest Gaussian errors cover 68% (95%); the issue asks
+for 60-76% and 90-98%. The counts are reported whichever way they fall. (The replica mean has its
+own error, sigma / sqrt(R), which lowers the expected coverage slightly: 67% at R = 40.)
 
-    python benchmarks/coverage.py [--n 100] [--phis 0.1 0.4] [--replicas 40] [--steps 2000]
-                                  [--save-every 10] [--skip 500] [--dt 0.01] [--tol 1e-3]
+Transient. The packing is not a state of the suspension. The discarded part is chosen from the
+data, not guessed: the replica-averaged in-scan pressure, in blocks of --transient-block steps, is
+compared with its mean over the second half of the run; the transient ends at the first block
+after which every block lies within 3 standard errors (replica spread) of it. The benchmark stores
+that profile, so the choice can be checked.
 
-Writes benchmarks/results/coverage.json (sizes, counts, device, dtype, jax version, wall time).
+Phases (each small enough for a 15-minute turn of the shared CPU lock):
+
+    python benchmarks/coverage.py simulate --phi 0.1 --seeds 0 20 [--n 100 --steps 6000 --save-every 50
+                                           --sample-every 10 --dir /tmp/coverage_runs]
+    python benchmarks/coverage.py report [--phis 0.1 0.4] [--replicas 40] [--dir ...]
+
+Writes benchmarks/results/coverage.json (sizes, transient profile and choice, run length in
+correlation times, counts from the in-scan series and from frames, device, dtype, jax version).
 """
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
-import platform
-import tempfile
+import sys
 import time
+import warnings
 
 import jax
 
 jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 import numpy as np
 
-import dipjax
-from dipjax import analysis, driver, packing
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import environment  # noqa: E402
+
+import dipjax  # noqa: E402
+from dipjax import analysis, driver, io, packing  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OBSERVABLES = ("pressure", "pressure_contact", "stress_icep", "stress_h", "stress_p")
+#: Every replica runs the scene as tuned (one compilation for all): the start-of-run Ewald check, where
+#: the driver has it, would retune each packing by a hair and compile each replica anew.
+SAME_SCENE = {"check_ewald": False} if "check_ewald" in inspect.signature(driver.simulate).parameters else {}
+DEFAULTS = dict(n=100, steps=6000, save_every=50, sample_every=10, dt=0.01, tol=1e-3)
+
+
+def run_path(directory, phi, seed):
+    return os.path.join(directory, f"phi{phi}_seed{seed}.h5")
+
+
+def simulate(args):
+    scene = dipjax.Scene.from_phi(args.n, args.phi, tol=args.tol, dt=args.dt)
+    os.makedirs(args.dir, exist_ok=True)
+    t0 = time.perf_counter()
+    for seed in range(*args.seeds):
+        path = run_path(args.dir, args.phi, seed)
+        if os.path.exists(path) and io.last_step(path) == args.steps:
+            continue                                        # finished in an earlier turn
+        driver.simulate(scene, packing.pack(scene, seed=seed), args.steps, save_every=args.save_every,
+                        sample_every=args.sample_every, out=path, progress=False, overwrite=True, **SAME_SCENE)
+        print(f"phi {args.phi} seed {seed} done ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 def samples(res):
@@ -63,10 +101,10 @@ def coverage(runs):
         dev = np.abs(m - m.mean())
         c1, c2 = dev < e, dev < 2 * e
         per[q] = dict(mean=float(m.mean()), spread_error=float(m.std(ddof=1) / np.sqrt(len(m))),
-                      median_single_error=float(np.median(e)), median_tau_time=float(np.median(tau)),
+                      spread_per_run=float(m.std(ddof=1)), median_single_error=float(np.median(e)),
+                      median_tau_time=float(np.median(tau)),
                       relative_spread=float(m.std(ddof=1) / abs(m.mean())) if m.mean() != 0 else None,
-                      cover_1sigma=int(c1.sum()), cover_2sigma=int(c2.sum()),
-                      converged_runs=int(ok.sum()))
+                      cover_1sigma=int(c1.sum()), cover_2sigma=int(c2.sum()), converged_runs=int(ok.sum()))
         for d, mask in ((total, np.ones_like(ok)), (conv, ok)):
             d["intervals"] += int(mask.sum())
             d["cover_1sigma"] += int(c1[mask].sum())
@@ -79,47 +117,100 @@ def coverage(runs):
     return total, conv, per
 
 
+def transient(paths, scene, block_steps):
+    """The transient from the replica-averaged in-scan pressure: (skip in steps, profile)."""
+    series = []
+    for p in paths:
+        s = analysis.read_in_scan(p)
+        pi = -np.trace(s["values"]["icep"] + s["values"]["h"], axis1=-2, axis2=-1) / 3.0
+        series.append(pi)
+    series = np.asarray(series)                                     # (R, T) per save interval
+    steps = analysis.read_in_scan(paths[0])["step"]
+    per_block = max(1, block_steps // int(steps[1] - steps[0]))
+    nb = series.shape[1] // per_block
+    blocks = series[:, :nb * per_block].reshape(len(paths), nb, per_block).mean(axis=2)     # (R, nb)
+    mean, err = blocks.mean(0), blocks.std(0, ddof=1) / np.sqrt(len(paths))
+    late = blocks[:, nb // 2:].mean(1)
+    late_mean, late_err = late.mean(), late.std(ddof=1) / np.sqrt(len(paths))
+    z = (mean - late_mean) / np.hypot(err, late_err)
+    first = next((b for b in range(nb) if np.all(np.abs(z[b:]) < 3.0)), None)
+    resolved = first is not None
+    first = nb // 2 if first is None else first     # no flat stretch: keep the second half, and say so
+    profile = dict(block_steps=per_block * int(steps[1] - steps[0]), block_start_steps=[int(steps[b * per_block])
+                                                                                          for b in range(nb)],
+                   replica_mean_pressure=mean.tolist(), replica_error=err.tolist(), late_mean=float(late_mean),
+                   late_error=float(late_err), z_against_late_mean=z.tolist(),
+                   rule="first block after which every block is within 3 sigma of the second-half mean",
+                   resolved=resolved)
+    return int(steps[first * per_block]), profile
+
+
+def report(args):
+    env = environment.describe("float64")
+    result = dict(description="coverage of single-run 1/2-sigma errors of dipjax analyze against the replica mean",
+                  size=dict(n=args.n, replicas=args.replicas, near_field=True, **{k: getattr(args, k) for k in
+                                                                                    ("steps", "save_every",
+                                                                                     "sample_every", "dt", "tol")}),
+                  environment=env, dipjax_version=dipjax.__version__, phis={})
+    t0 = time.perf_counter()
+    for phi in args.phis:
+        scene = dipjax.Scene.from_phi(args.n, phi, tol=args.tol, dt=args.dt)
+        paths = [run_path(args.dir, phi, s) for s in range(args.replicas) if os.path.exists(run_path(args.dir, phi, s))]
+        if len(paths) < 2:
+            continue
+        skip, profile = transient(paths, scene, args.transient_block)
+        if args.skip is not None:
+            skip = args.skip
+        rows = {}
+        for source, in_scan in (("in_scan", True), ("frames", False)):
+            runs, kept = [], []
+            for p in paths:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")     # x-y symmetry warnings: counted below instead
+                    res = analysis.analyze(p, scene, OBSERVABLES, skip=skip, in_scan=in_scan, out=p + ".analysis.h5")
+                runs.append(samples(res))
+                kept.append(res)
+                os.remove(p + ".analysis.h5")
+            total, conv, per = coverage(runs)
+            pressure = [r["pressure"] for r in kept]
+            tau_steps = np.array([float(r["tau"]) * args.save_every for r in pressure])
+            length = io.last_step(paths[0]) - skip
+            rows[source] = dict(all=total, converged_only=conv, per_quantity=per,
+                                samples=pressure[0]["samples"],
+                                pressure_tau_steps_median=float(np.median(tau_steps)),
+                                run_length_in_pressure_taus_median=float(length / np.median(tau_steps)),
+                                pressure_converged_runs=int(sum(r["converged"] for r in pressure)),
+                                symmetry_warnings=int(sum(r[o]["xx_minus_yy"]["significance"] > analysis.SYMMETRY_SIGMAS
+                                                          for r in kept for o in ("stress_h", "stress_p"))))
+        result["phis"][str(phi)] = dict(replicas_done=len(paths), steps=io.last_step(paths[0]), skip_steps=skip,
+                                        transient=profile, **rows)
+        print(phi, json.dumps({k: rows[k]["all"] for k in rows}), flush=True)
+    result["wall_s"] = time.perf_counter() - t0
+    result["load_average_after"] = environment.describe("float64")["load_average"]
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    return result
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=100)
-    ap.add_argument("--phis", type=float, nargs="+", default=[0.1, 0.4])
-    ap.add_argument("--replicas", type=int, default=40)
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--save-every", type=int, default=10)
-    ap.add_argument("--skip", type=int, default=500)
-    ap.add_argument("--dt", type=float, default=0.01)
-    ap.add_argument("--tol", type=float, default=1e-3)
-    ap.add_argument("--out", default=os.path.join(HERE, "results", "coverage.json"))
+    sub = ap.add_subparsers(dest="phase", required=True)
+    for name in ("simulate", "report"):
+        p = sub.add_parser(name)
+        for key, value in DEFAULTS.items():
+            p.add_argument(f"--{key.replace('_', '-')}", type=type(value), default=value)
+        p.add_argument("--dir", default=os.path.join("/tmp", "dipjax_coverage_runs"))
+    sub.choices["simulate"].add_argument("--phi", type=float, required=True)
+    sub.choices["simulate"].add_argument("--seeds", type=int, nargs=2, default=[0, 40], metavar=("FIRST", "END"))
+    rep = sub.choices["report"]
+    rep.add_argument("--phis", type=float, nargs="+", default=[0.1, 0.4])
+    rep.add_argument("--replicas", type=int, default=40)
+    rep.add_argument("--transient-block", type=int, default=500, help="steps per block of the transient profile")
+    rep.add_argument("--skip", type=int, default=None, help="override the transient found from the data")
+    rep.add_argument("--out", default=os.path.join(HERE, "results", "coverage.json"))
     args = ap.parse_args(argv)
-    t0 = time.perf_counter()
-    result = dict(
-        description="coverage of single-run 1/2-sigma errors of dipjax analyze against the replica mean",
-        size=dict(n=args.n, replicas=args.replicas, steps=args.steps, save_every=args.save_every, skip=args.skip,
-                  dt=args.dt, tol=args.tol, near_field=True),
-        device=jax.devices()[0].device_kind, dtype="float64", jax_version=jax.__version__,
-        dipjax_version=dipjax.__version__, platform=platform.platform(),
-        note="CPU shared with five other engineers' jobs (loaded machine)", phis={})
-    with tempfile.TemporaryDirectory() as tmp:
-        for phi in args.phis:
-            scene = dipjax.Scene.from_phi(args.n, phi, tol=args.tol, dt=args.dt)
-            runs = []
-            for seed in range(args.replicas):
-                path = os.path.join(tmp, f"phi{phi}_seed{seed}.h5")
-                driver.simulate(scene, packing.pack(scene, seed=seed), args.steps, save_every=args.save_every,
-                                out=path, progress=False)
-                res = analysis.analyze(path, scene, OBSERVABLES, skip=args.skip)
-                runs.append(samples(res))
-                os.remove(path)
-                print(f"phi {phi} replica {seed + 1}/{args.replicas} ({time.perf_counter() - t0:.0f} s)", flush=True)
-                if len(runs) >= 2:    # written after every replica: an interrupted benchmark keeps its counts
-                    total, conv, per = coverage(runs)
-                    result["phis"][str(phi)] = dict(replicas_done=len(runs), all=total, converged_only=conv,
-                                                    per_quantity=per)
-                    result["wall_s"] = time.perf_counter() - t0
-                    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-                    with open(args.out, "w") as f:
-                        json.dump(result, f, indent=1)
-    print(json.dumps({k: v["all"] for k, v in result["phis"].items()}, indent=1))
+    return simulate(args) if args.phase == "simulate" else report(args)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ replicas), checked against the single-run errors (chi2 ~ 1 if they are honest).
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import warnings
@@ -42,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import contact, neighbors, observables as obs
+from dipjax import contact, integrate, neighbors, observables as obs
 from dipjax.scene import Scene
 
 STRESS_UNITS = "eps E0^2"
@@ -175,43 +176,183 @@ def _steps(source):
 
 
 # ------------------------------------------------------------------------------- frame quantities
-def _stress_quantities(scene, volume):
-    def compute(x, u, idx):
-        s = obs.stresslets(x, scene.box, scene.field)
-        return {"icep": obs.particle_stress(s.icep, volume), "h": obs.particle_stress(s.h, volume)}
-    return compute
+def _stress_quantities(scene, volume, x, u, idx):
+    s = obs.stresslet_sums(x, scene.box, scene.field)
+    return {"icep": s.icep / volume, "h": s.h / volume}
 
 
-def _contact_quantities(scene, volume):
-    def sigma_p(x, u, idx):
-        disp = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)[1]
-        return obs.particle_stress(obs.contact_stresslet(x, idx, disp, scene), volume)
-    fn = jax.jit(sigma_p)
-    return lambda x, u, idx: {"p": fn(x, u, idx)}
+def _contact_quantities(scene, volume, x, u, idx):
+    disp = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)[1]
+    return {"p": obs.particle_stress(obs.contact_stresslet(x, idx, disp, scene), volume)}
 
 
-def _gap_quantities(scene, volume):
-    return lambda x, u, idx: {"gap": obs.mean_gap(jnp.mod(x, scene.box), scene.box)}
+def _gap_quantities(scene, volume, x, u, idx):
+    return {"gap": obs.mean_gap(jnp.mod(x, scene.box), scene.box)}
 
 
-def _exact_stress_quantities(scene, volume):
+def _exact_stress_quantities(scene, volume, x, u, idx):
     from dipjax.observables import exact
 
-    def compute(x, u, idx):
-        st = exact.stress_exact(x, scene.box, scene.field)
-        return {"exact": st.sigma, "exact_overflow": st.overflow}
-    return compute
+    st = exact.stress_exact(x, scene.box, scene.field)
+    return {"exact": st.sigma, "exact_overflow": st.overflow}
 
 
-#: per-frame quantity -> builder(scene, volume) of a function (x, u, neighbour idx) -> {key: array}
+#: per-frame quantity -> f(scene, volume, x (N, 3), u (N, 3), neighbour idx or None) -> {key: array},
+#: pure and traceable (analyze scans it over chunks of frames)
 FRAME_QUANTITIES = {"stress": _stress_quantities, "contact": _contact_quantities, "gap": _gap_quantities,
                     "stress_exact": _exact_stress_quantities}
+
+
+def frame_quantities(scene: Scene, needs, x, u, idx=None) -> dict:
+    """The per-frame quantities `needs` (FRAME_QUANTITIES keys) of one frame: positions x and
+    velocities u (N, 3); idx the scene's Dense neighbour list (needed for "contact"). Traceable."""
+    volume = scene.volume
+    q = {}
+    for k in FRAME_QUANTITIES:
+        if k in needs:
+            q.update(FRAME_QUANTITIES[k](scene, volume, x, u, idx))
+    return q
+
+
+#: per-frame quantity -> the keys of it that the in-scan sampler stores
+IN_SCAN_KEYS = {"stress": ("icep", "h"), "contact": ("p",)}
+
+
+def read_in_scan(path, skip: int = 0):
+    """The in-scan samples of a run file (integrate.advance_frames' `sample`, stored by the driver),
+    from the save intervals starting at steps >= skip: {"values": {key: (T, ...)}, "count": (T,)
+    samples per interval, "step": (T,), "sample_every": int}, or None if the file has none."""
+    import h5py
+
+    from dipjax import io
+    with h5py.File(os.fspath(path), "r") as f:
+        if io.IN_SCAN_GROUP not in f or "count" not in f[io.IN_SCAN_GROUP]:
+            return None
+        g = f[io.IN_SCAN_GROUP]
+        step = g["count/step"][()]
+        keep = step >= skip
+        if not keep.any():
+            return None
+        values = {k: g[k]["value"][()][keep] for k in g if k != "count"}
+        return dict(values=values, count=g["count/value"][()][keep], step=step[keep],
+                    sample_every=int(g.attrs["sample_every"]))
+
+
+class InScanSampler(NamedTuple):
+    """The stresslet sums sampled inside the time-step scan (integrate.advance_frames' `sample`):
+    Sigma^ICEP, Sigma^H ("stress") and the contact stress Sigma^P ("contact"), the same per-frame
+    quantities analyze computes from saved frames. Hashable, so one compilation serves every run."""
+    needs: frozenset = frozenset({"stress", "contact"})
+
+    def __call__(self, scene, x, u, idx):
+        return frame_quantities(scene, self.needs, x, u, idx)
+
+
+class _Streams(NamedTuple):
+    """Static settings of the streaming observables of one analysis (hashable: a jit key)."""
+    g: tuple | None            # (bins, r_max) of the cylindrical pair histogram
+    correlators: tuple         # ((kind, window), ...) of MSD / C_uu
+    n: int
+    dt_frame: float
+
+    def build(self):
+        acc = {}
+        if self.g is not None:
+            acc["g"] = obs.histogram_accumulator("cylindrical", self.g[0], self.g[1])
+        for kind, window in self.correlators:
+            acc[kind] = obs.correlator_accumulator(kind, window, self.n, self.dt_frame)
+        return acc
+
+
+@functools.partial(jax.jit, static_argnames=("needs", "streams"))
+def _analyze_chunk(carry, pos, vel, use, correlate, scene, needs, streams):
+    """One chunk of frames under lax.scan: per-frame quantities (stacked) and the streaming states.
+
+    carry = (neighbour list or None, {stream: state}); pos, vel (C, N, 3); use (C,): a real frame
+    (padding and dropped frames are False); correlate (C,): feed the time correlators. Returns
+    (carry, {key: (C, ...)}, overflow of the neighbour list in any used frame)."""
+    acc = streams.build()
+
+    def frame(c, xs):
+        nbrs, states = c
+        x, u, ok, corr = xs
+        overflow = jnp.asarray(False)
+        idx = None
+        if nbrs is not None:
+            nbrs = nbrs.update(jnp.mod(x, scene.box))
+            overflow = ok & nbrs.did_buffer_overflow
+            idx = nbrs.idx
+        q = frame_quantities(scene, needs, x, u, idx)
+        new = dict(states)
+        if "g" in acc:
+            g = acc["g"].update(states["g"], jnp.mod(x, scene.box), scene.box)
+            new["g"] = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), g, states["g"])
+        for kind in ("msd", "vacf"):
+            if kind in acc:
+                cs = acc[kind].update(states[kind], u if kind == "vacf" else x)
+                new[kind] = jax.tree_util.tree_map(lambda a, b: jnp.where(ok & corr, a, b), cs, states[kind])
+        return (nbrs, new), (q, overflow)
+
+    carry, (q, overflow) = jax.lax.scan(frame, carry, (pos, vel, use, correlate))
+    return carry, q, jnp.any(overflow)
+
+
+def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames):
+    """Run _analyze_chunk over the frames at steps >= skip, `chunk` frames per call (the last one
+    padded, so that one compilation serves the run). Returns (stacked quantities of the used
+    frames, final stream states, frames used, bad frames dropped)."""
+    acc = streams.build()
+    states = {k: a.init() for k, a in acc.items()}
+    nf = neighbors.neighbor_fn(scene) if "contact" in needs else None
+    nbrs = None
+    out, bad_frames, first_bad, seen = [], 0, None, 0
+    for pos, vel, stp in _frames(trajectory, chunk):
+        stp = np.asarray(stp)
+        keep = stp >= skip
+        pos, vel, stp = np.asarray(pos)[keep], np.asarray(vel)[keep], stp[keep]
+        if len(stp) == 0:
+            continue
+        finite = np.all(np.isfinite(pos), axis=(1, 2)) & np.all(np.isfinite(vel), axis=(1, 2))
+        if not finite.all():
+            i = int(np.argmin(finite))
+            if not skip_bad_frames:
+                raise ValueError(f"frame at step {int(stp[i])} (frame {seen + i + 1} after skip) holds non-finite "
+                                 "positions or velocities (the run went unstable there); pass "
+                                 "--skip-bad-frames (skip_bad_frames=True) to drop such frames")
+            bad_frames += int(np.sum(~finite))
+            first_bad = int(stp[i]) if first_bad is None else first_bad
+        seen += len(stp)
+        correlate = finite & (stp < first_bad) if first_bad is not None else finite
+        c = len(stp)
+        pad = chunk - c
+        x = np.where(finite[:, None, None], pos, 0.0)
+        u = np.where(finite[:, None, None], vel, 0.0)
+        if pad:
+            x = np.concatenate([x, np.repeat(x[-1:], pad, axis=0)])   # a real frame: no NaN in masked work
+            u = np.concatenate([u, np.repeat(u[-1:], pad, axis=0)])
+        use = np.concatenate([finite, np.zeros(pad, bool)])
+        correlate = np.concatenate([correlate, np.zeros(pad, bool)])
+        if nf is not None and nbrs is None:
+            wrapped = jnp.mod(jnp.asarray(x[int(np.argmax(use))]), scene.box)
+            nbrs = nf.allocate(wrapped)
+        while True:
+            new_carry, q, overflow = _analyze_chunk((nbrs, states), jnp.asarray(x), jnp.asarray(u), jnp.asarray(use),
+                                                    jnp.asarray(correlate), scene, needs, streams)
+            if not bool(overflow):
+                break
+            # a frame denser than the list was sized for: more room, and the chunk again
+            nbrs = integrate.allocate(nf, wrapped, int(nbrs.max_occupancy * 1.5) + 1, scene.box)
+        nbrs, states = new_carry
+        q = {k: np.asarray(v)[:c][finite] for k, v in q.items()}
+        out.append(q)
+    stacked = {k: np.concatenate([q[k] for q in out]) for k in out[0]} if out else {}
+    return stacked, states, seen - bad_frames, bad_frames
 
 
 # ---------------------------------------------------------------------------------------- analyze
 def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, skip: int = DEFAULT_SKIP,
             out=None, r_max: float | None = None, bins=(40, 40), max_lag: int | None = DEFAULT_MAX_LAG,
-            chunk: int = 64, skip_bad_frames: bool = False):
+            chunk: int = 64, skip_bad_frames: bool = False, in_scan: bool = True):
     """Observables of a run with error bars, written to `out` (default: the run's file, if a path).
 
     trajectory: a dipjax Trajectory, the path of a dipjax H5MD file, or a list of paths of
@@ -220,7 +361,8 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
     r_max (default min(box)/2) and bins: the g grid (at most observables.MAX_HISTOGRAM_BINS bins);
     max_lag: frames of MSD/C_uu (default DEFAULT_MAX_LAG; None: all); skip_bad_frames: drop frames
     with non-finite positions or velocities (time correlators then stop at the first one) instead
-    of refusing the run.
+    of refusing the run; in_scan: take the stresses and pressures from the file's in-scan samples
+    (`dipjax run --sample-every`, read_in_scan) where it has them, else from the saved frames.
 
     Returns {name: {"value", "error", "step", "time", "units", "description", ...}}; time series
     also carry "tau" (frames, per element), "tau_time", "converged" (all elements), "frames_needed"
@@ -251,62 +393,49 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
     save_every = int(used[1] - used[0])
     dt_frame = save_every * dt
     box = scene.box
-    volume = float(scene.volume)
     r_max = float(min(np.asarray(box)) / 2) if r_max is None else float(r_max)
     window = len(used) if max_lag is None else max(2, min(int(max_lag), len(used)))
-    quantities = [FRAME_QUANTITIES[k](scene, volume) for k in FRAME_QUANTITIES if k in needs]
-    streams = {}
+    streams = _Streams(g=(tuple(int(b) for b in bins), r_max) if "g" in needs else None,
+                       correlators=tuple((k, window) for k in ("msd", "vacf") if k in needs), n=scene.n,
+                       dt_frame=dt_frame)
     if "g" in needs:
-        streams["g"] = obs.histogram_accumulator("cylindrical", tuple(bins), r_max)
-    for kind in ("msd", "vacf"):
-        if kind in needs:
-            streams[kind] = obs.correlator_accumulator(kind, window, scene.n, dt_frame)
-    states = {k: a.init() for k, a in streams.items()}
-    nf = neighbors.neighbor_fn(scene) if "contact" in needs else None
-    series_names = [o for o in observables if REGISTRY[o].series is not None]
-    samples = {o: [] for o in series_names}
-    diffs = {o: [] for o in _STRESSES if o in series_names}
-    bad_frames, first_bad, frame_index = 0, None, 0
-    for pos, vel, stp in _frames(trajectory, chunk):
-        keep = np.asarray(stp) >= skip
-        for x, u, s in zip(np.asarray(pos)[keep], np.asarray(vel)[keep], np.asarray(stp)[keep]):
-            frame_index += 1
-            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-                if not skip_bad_frames:
-                    raise ValueError(f"frame at step {int(s)} (frame {frame_index} after skip) holds non-finite "
-                                     "positions or velocities (the run went unstable there); pass "
-                                     "--skip-bad-frames (skip_bad_frames=True) to drop such frames")
-                bad_frames += 1
-                first_bad = int(s) if first_bad is None else first_bad
-                continue
-            xj, uj = jnp.asarray(x), jnp.asarray(u)
-            idx = nf.allocate(jnp.mod(xj, box)).idx if nf is not None else None
-            q = {}
-            for fn in quantities:
-                q.update(fn(xj, uj, idx))
-            q = {k: np.asarray(v) for k, v in q.items()}
-            for o in series_names:
-                samples[o].append(np.asarray(REGISTRY[o].series(q)))
-            for o in diffs:
-                diffs[o].append(samples[o][-1][0, 0] - samples[o][-1][1, 1])
-            if "g" in states:
-                states["g"] = streams["g"].update(states["g"], jnp.mod(xj, box), box)
-            if first_bad is None:     # time correlators need consecutive frames
-                for kind in ("msd", "vacf"):
-                    if kind in states:
-                        states[kind] = streams[kind].update(states[kind], uj if kind == "vacf" else xj)
-    good = frame_index - bad_frames
+        obs.histogram_accumulator("cylindrical", tuple(bins), r_max)    # bad bins / r_max: one clear line
+    frame_needs = frozenset(needs) & frozenset(FRAME_QUANTITIES)
+    scanned = read_in_scan(trajectory, skip) if (in_scan and is_path) else None
+    from_scan = frozenset(k for k in frame_needs if scanned is not None and k in IN_SCAN_KEYS
+                          and all(key in scanned["values"] for key in IN_SCAN_KEYS[k]))
+    if (frame_needs - from_scan) or streams.g is not None or streams.correlators:
+        q, states, good, bad_frames = _scan_frames(trajectory, scene, frame_needs - from_scan, streams, skip,
+                                                   int(chunk), skip_bad_frames)
+    else:    # every requested series was sampled in the scan: the frames are not needed
+        q, states, good, bad_frames = {}, {}, len(used), 0
     if good < 2:
         raise ValueError(f"only {good} finite frame(s) after skip: at least 2 are needed")
+    acc = streams.build()
+    series_names = [o for o in observables if REGISTRY[o].series is not None]
+    samples, sources = {}, {}
+    for o in series_names:
+        if REGISTRY[o].needs <= from_scan:
+            values = scanned["values"]
+            sources[o] = (f"in-scan samples every {scanned['sample_every']} steps, as means over each save interval "
+                          f"({int(np.median(scanned['count']))} samples each)")
+        else:
+            values = q
+            sources[o] = "saved frames"
+        count = len(next(iter(values.values())))
+        samples[o] = np.stack([np.asarray(REGISTRY[o].series({k: v[i] for k, v in values.items()}))
+                               for i in range(count)])
+    diffs = {o: samples[o][:, 0, 0] - samples[o][:, 1, 1] for o in _STRESSES if o in series_names}
     last_step = int(used[-1])
     meta = dict(step=last_step, time=last_step * dt)
     results = {}
     symmetric = _xy_symmetric(scene)
     for o in series_names:
-        est = obs.mean_error(np.stack(samples[o]))
+        est = obs.mean_error(samples[o])
         results[o] = _series_result(est, save_every, dt_frame, meta)
+        results[o]["samples"], results[o]["series_length"] = sources[o], len(samples[o])
         if o in diffs and symmetric:
-            d = obs.mean_error(np.asarray(diffs[o]))
+            d = obs.mean_error(diffs[o])
             sig = float(abs(d.mean) / d.error) if float(d.error) > 0 else (0.0 if float(d.mean) == 0 else math.inf)
             results[o]["xx_minus_yy"] = dict(value=float(d.mean), error=float(d.error), significance=sig,
                                               converged=bool(d.converged))
@@ -315,7 +444,7 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
                               "although x and y are equivalent: the error bars are too small (run longer, or "
                               "combine replicas)", stacklevel=2)
     if "g" in states:
-        dist = streams["g"].finalize(states["g"])
+        dist = acc["g"].finalize(states["g"])
         g, mask = np.asarray(dist.g), np.asarray(dist.valid)
         if "pair_distribution" in observables:
             results["pair_distribution"] = dict(value=g, error=None, **meta, edges=[np.asarray(e) for e in dist.edges])
@@ -324,10 +453,10 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
                 value=np.asarray(obs.normalized_entropy_deviation(jnp.asarray(g), jnp.asarray(mask))), error=None,
                 **meta, shannon=np.asarray(obs.shannon_entropy(jnp.asarray(g), jnp.asarray(mask))))
     if "msd" in observables:
-        t, m = streams["msd"].finalize(states["msd"])
+        t, m = acc["msd"].finalize(states["msd"])
         results["msd"] = dict(value=np.asarray(m), error=None, step=None, time=np.asarray(t))
     if "vacf" in states:
-        t, c = (np.asarray(a) for a in streams["vacf"].finalize(states["vacf"]))
+        t, c = (np.asarray(a) for a in acc["vacf"].finalize(states["vacf"]))
         if "vacf" in observables:
             results["vacf"] = dict(value=c, error=None, step=None, time=t)
         if "relaxation_time" in observables:
@@ -436,6 +565,7 @@ def write_results(path, scene: Scene, results: dict) -> None:
             g = f["observables"][name]
             _describe(g, r["units"], r["description"], TIME_UNITS)
             for key in ("tau", "tau_time", "converged", "frames_needed", "steps_needed", "frames", "bad_frames",
+                    "samples", "series_length",
                         "spread_error", "single_error", "chi2", "error_source", "replicas", "runs_converged"):
                 if r.get(key) is not None:
                     g.attrs[key] = np.asarray(r[key]) if not isinstance(r[key], str) else r[key]

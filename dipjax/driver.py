@@ -334,7 +334,7 @@ class _Progress:
 def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=None, out=None,
              resume: bool = False, chunk_steps: int | None = None, progress: bool = False,
              parameters: dict | None = None, overwrite: bool = False, handle_signals: bool = True,
-             on_chunk=None, check_ewald: bool = True) -> Trajectory:
+             on_chunk=None, sample_every: int | None = None, check_ewald: bool = True) -> Trajectory:
     """Run `steps` AB2 steps from `positions`, saving a frame every `save_every` steps.
 
     Frames are taken at steps 0, save_every, ..., steps. With `out` (a path), frames go to an H5MD
@@ -347,6 +347,9 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     if given, is called after every chunk with the step reached, that chunk's health (see
     integrate.advance_frames; host scalars) and the frames' positions (F, N, 3). Returns a Trajectory of
     the frames of this call (all frames of the file when resuming).
+    `sample_every` (a divisor of save_every): also sample the stresses (analysis.InScanSampler)
+    every sample_every steps inside the scan; their means over each save interval go to the file's
+    /observables/in_scan (which analyze then prefers to the frames). Needs `out`.
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"scene must be a dipjax.Scene, not {type(scene).__name__}")
@@ -362,11 +365,22 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
         raise ValueError("resume=True needs out=<the run's file> to find its checkpoint")
     if parameters is not None and not isinstance(parameters, dict):
         raise ValueError(f"parameters must be a dict or None, not {type(parameters).__name__}")
+    sampler = None
+    if sample_every is not None:
+        sample_every = _check_int("sample_every", sample_every, 1)
+        if save_every % sample_every:
+            raise ValueError(f"sample_every={sample_every} is not allowed: it must divide save_every={save_every}")
+        if out is None:
+            raise ValueError("sample_every needs out=<a file>: the in-scan samples are stored there")
+        from dipjax.analysis import InScanSampler
+        sampler = InScanSampler()
     from dipjax import io
 
     nf = neighbors.neighbor_fn(scene)
     checkpoint = None if out is None else os.fspath(out) + ".ckpt"
     params = dict(parameters or {}, steps=steps, save_every=save_every)
+    if sample_every is not None:
+        params["sample_every"] = sample_every
     if resume:
         if check_ewald:
             scene, nf = _ewald_of_checkpoint(checkpoint, scene, nf)
@@ -409,13 +423,16 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                 _save_state(checkpoint, state, scene, capacity, meta)
             while int(state.step) < steps and not flag.stop_requested():
                 n_frames = min(chunk_frames, (steps - int(state.step)) // save_every)
-                new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every)
+                new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every,
+                                                                          sampler, sample_every or 1)
                 while bool(wait(overflow)):  # rebuild with more room and recompute the chunk
                     capacity = int(math.ceil(capacity * 1.5)) + 1
                     state = dataclasses.replace(state, nbrs=allocate(nf, wrap(state.positions, scene), capacity,
                                                                      scene.box))
-                    new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every)
-                pos, vel, stp = (np.asarray(f) for f in frames)
+                    new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every,
+                                                                              sampler, sample_every or 1)
+                pos, vel, stp = (np.asarray(f) for f in frames[:3])
+                samples = {k: np.asarray(v) for k, v in frames[3].items()} if sampler is not None else None
                 bad, unstable = int(bad), int(chunk_health["unstable_step"])
                 _accumulate(health, chunk_health)
                 if on_chunk is not None:
@@ -425,6 +442,10 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                     good = stp <= first  # the frame at the start of the bad step's block is still good
                     _store(writer, frames_pos, frames_vel, frames_step, pos[good], vel[good], stp[good], dt)
                     raise _failure(first, bad, chunk_health, scene, int(state.step), checkpoint)
+                if samples is not None:   # before the frames, whose flush then covers them
+                    for i, s in enumerate(stp):
+                        writer.append_samples(int(s), float(s) * dt, {k: v[i] for k, v in samples.items()},
+                                              sample_every)
                 _store(writer, frames_pos, frames_vel, frames_step, pos, vel, stp, dt)
                 # Rebuilding at every chunk boundary makes the list a pure function of the positions,
                 # so a resumed run is bit-identical to an uninterrupted one.
@@ -585,6 +606,9 @@ def _resume(out, checkpoint, scene: Scene, nf, save_every, chunk_steps, params):
         raise ValueError(f"checkpoint_every={chunk_steps} differs from the run's {attrs['chunk_steps']}: resume "
                          "with the same value (the chunk boundaries fix the trajectory's bits)")
     stored = attrs.get("parameters", {})
+    if "sample_every" in stored and "sample_every" not in params:
+        raise ValueError(f"the run samples in the scan every {stored['sample_every']} steps: resume with "
+                         "the same sample_every")
     for k, v in _resume_parameters(params).items():
         if k in stored and not np.array_equal(np.asarray(stored[k]), np.asarray(v)):
             raise ValueError(f"{k}={v!r} differs from the run's {k}={stored[k]!r}: resume with the same value")

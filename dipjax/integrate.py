@@ -161,8 +161,8 @@ def rollout(state: State, scene: Scene, n_steps: int, *, autodiff: str = "revers
     return jax.lax.scan(body, (state, no_flags()), None, length=n_steps)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("n_frames", "save_every"))
-def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int):
+@functools.partial(jax.jit, static_argnames=("n_frames", "save_every", "sample", "sample_every"))
+def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int, sample=None, sample_every: int = 1):
     """Run n_frames * save_every steps.
 
     Returns (final state, frames, overflow, first_bad_step, health). frames = (positions,
@@ -174,6 +174,12 @@ def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int):
     moving a sphere by more than MAX_STEP_DISPLACEMENT or leaving an overlap deeper than
     UNRESOLVED_OVERLAP, -1 if none), contact_capped (some step's contact projection stopped at its
     sweep cap with an overlap left), max_sweeps (the most contact sweeps a step used)).
+
+    In-scan sampling: with `sample` (a hashable, pure sample(scene, x, u, idx) -> {key: array},
+    e.g. analysis.InScanSampler), it is evaluated every `sample_every` steps (which must divide
+    save_every) at the step's positions, their velocity and neighbour list, and frames gains a
+    4th entry: {key: (n_frames, ...) means over each frame's save interval, "count": (n_frames,)}.
+    Memory: the samples of one save interval (small arrays), whatever the run length.
     """
     def one_step(carry, _):
         s, flags, health = carry
@@ -193,6 +199,28 @@ def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int):
         carry, u0 = one_step(carry, None)
         carry, _ = jax.lax.scan(one_step, carry, None, length=save_every - 1)
         return carry, (s0.positions, u0, s0.step)
+
+    def sampled_step(carry, _):
+        s = carry[0]
+        carry, u = one_step(carry, None)
+        return carry, (u, sample(scene, s.positions, u, carry[0].nbrs.idx))
+
+    def sampled_group(carry, _):   # a sampled step, then sample_every - 1 plain ones
+        s = carry[0]
+        carry, (u, q) = sampled_step(carry, None)
+        carry, _ = jax.lax.scan(one_step, carry, None, length=sample_every - 1)
+        return carry, (s.positions, u, s.step, q)
+
+    def sampled_frame(carry, _):
+        carry, (x, u, stp, q) = jax.lax.scan(sampled_group, carry, None, length=save_every // sample_every)
+        means = jax.tree_util.tree_map(lambda a: jnp.mean(a, axis=0), q)
+        return carry, (x[0], u[0], stp[0], dict(means, count=jnp.asarray(save_every // sample_every, jnp.int32)))
+
+    if sample is not None:
+        if sample_every < 1 or save_every % sample_every:
+            raise ValueError(f"sample_every={sample_every} is not allowed: it must be a positive divisor of "
+                             f"save_every={save_every}")
+        frame = sampled_frame
 
     zero = jnp.zeros((), state.positions.dtype)
     flags = no_flags()

@@ -8,6 +8,9 @@ Trajectory layout (H5MD 1.1, https://www.nongnu.org/h5md/h5md.html):
     /particles/all/position    {value (T, N, 3), step (T,) int64, time (T,) float64}
     /particles/all/velocity    {value (T, N, 3), step, time}
     /observables/<name>        {value, error, step, time}  (written whole, overwritten if present)
+    /observables/in_scan/<key> {value (T, ...), step, time}: means of quantities sampled inside the
+                               time-step scan over each save interval (count/ holds the samples per
+                               interval); attrs sample_every (written by `dipjax run --sample-every`)
     /parameters                attrs dipjax_version, length_unit, time_unit, velocity_unit;
                                scene/ (one attribute per Scene field); user/ (the `parameters` dict)
 
@@ -37,6 +40,7 @@ from dipjax.scene import Scene
 
 H5MD_VERSION = (1, 1)
 PARTICLE_GROUP = "particles/all"
+IN_SCAN_GROUP = "observables/in_scan"
 UNITS = dict(length_unit="sphere radius a", time_unit="eta / (eps E0^2)",
              velocity_unit="eps a E0^2 / eta")
 _TRACED = tuple(f.name for f in dataclasses.fields(Scene) if not f.metadata.get("static"))
@@ -252,6 +256,17 @@ class TrajectoryWriter:
         _push(part["velocity"], step, float(time), vel)
         self._file.flush()
 
+    def append_samples(self, step: int, time: float, means: dict, sample_every: int) -> None:
+        """Append one save interval's in-scan sample means to /observables/in_scan/<key> (means:
+        {key: array, "count": int}, the interval starting at `step`). Flushed with the frames."""
+        g = self._file.require_group(IN_SCAN_GROUP)
+        g.attrs["sample_every"] = int(sample_every)
+        for key, value in means.items():
+            value = np.asarray(value)
+            if key not in g:
+                _time_series(g, key, value.shape, value.dtype)
+            _push(g[key], int(step), float(time), value)
+
     def write_observable(self, name: str, value, error=None, step=None, time=None) -> None:
         """Write /observables/<name>/{value, error, step, time} (those given), replacing old ones."""
         if not isinstance(name, str) or not name or "/" in name:
@@ -386,13 +401,16 @@ def read_observables(path) -> dict[str, dict[str, Any]]:
 
 def truncate_to_step(path, step: int) -> int:
     """Drop every trajectory frame with step > `step` (all time-dependent elements under
-    /particles). Observables, written whole, are left alone. Returns the number of frames kept."""
+    /particles and the in-scan samples). Observables, written whole, are left alone. Returns the
+    number of frames kept."""
     step = int(step)
     kept = None
     with _open(path, "r+") as f:
         _require_run(f, path)
         groups: list[h5py.Group] = []
-        f["particles"].visititems(lambda _, obj: groups.append(obj)
+        for top in ("particles", IN_SCAN_GROUP):
+            if top in f:
+                f[top].visititems(lambda _, obj: groups.append(obj)
                                   if isinstance(obj, h5py.Group) and {"value", "step"} <= set(obj) else None)
         for g in groups:
             steps = g["step"][()]
@@ -402,7 +420,8 @@ def truncate_to_step(path, step: int) -> int:
             for name in ("value", "step", "time"):
                 if name in g:
                     g[name].resize(keep, axis=0)
-            kept = keep if kept is None else min(kept, keep)
+            if g.name.startswith("/particles"):   # the in-scan series have no interval after the last frame
+                kept = keep if kept is None else min(kept, keep)
         f.flush()
     return 0 if kept is None else kept
 

@@ -103,9 +103,89 @@ def test_only_requested_observables_cost(run, monkeypatch):
     scene, traj, _ = run
     def forbidden(*a, **k):
         raise AssertionError("stresslets computed although not requested")
-    monkeypatch.setattr(analysis.obs, "stresslets", forbidden)
+    monkeypatch.setattr(analysis.obs, "stresslet_sums", forbidden)
     res = dipjax.analyze(traj, scene, observables=("mean_gap",), skip=0)
     assert list(res) == ["mean_gap"]
+
+
+def test_scan_equals_the_per_frame_reference(run):
+    """analyze's chunked scan (unordered pairs, one neighbour list updated in the scan, a padded last
+    chunk) against a per-frame computation over ordered pairs with a fresh list per frame and a
+    NumPy pair histogram: the same numbers to round-off (sums in another order, ~1e-15 relative)."""
+    import jax.numpy as jnp
+
+    from dipjax import contact, neighbors
+    from dipjax import observables as obs
+
+    scene, traj, _ = run
+    names = ("stress_icep", "stress_h", "stress_p", "pair_distribution", "mean_gap")
+    res = dipjax.analyze(traj, scene, names, skip=100, bins=(8, 6), chunk=16)   # 31 frames: 2 chunks, padded
+    keep = traj.steps >= 100
+    box, volume = np.asarray(scene.box), float(scene.volume)
+    nf = neighbors.neighbor_fn(scene)
+    ref = {k: [] for k in ("icep", "h", "p", "gap")}
+    r_max = box.min() / 2
+    counts = np.zeros((8, 6))
+    for x, u in zip(traj.positions[keep], traj.velocities[keep]):
+        s = obs.stresslets(x, box, scene.field)
+        ref["icep"].append(np.sum(s.icep, 0) / volume)
+        ref["h"].append(np.sum(s.h, 0) / volume)
+        idx = nf.allocate(jnp.mod(jnp.asarray(x), box)).idx
+        disp = contact.project(jnp.asarray(x + scene.dt * u), idx, scene, with_displacements=True)[1]
+        ref["p"].append(np.sum(obs.contact_stresslet(jnp.asarray(x), idx, disp, scene), 0) / volume)
+        ref["gap"].append(float(obs.mean_gap(np.mod(x, box), box)))
+        R = x[None, :, :] - x[:, None, :]
+        R = (R - box * np.round(R / box))[~np.eye(len(x), dtype=bool)]
+        sgn = np.where(R[:, 0] < 0, -1.0, 1.0) * np.hypot(R[:, 0], R[:, 1])
+        counts += np.histogram2d(sgn, R[:, 2], bins=(8, 6), range=[[-r_max, r_max], [-r_max, r_max]])[0]
+    for name, key in (("stress_icep", "icep"), ("stress_h", "h"), ("stress_p", "p")):
+        np.testing.assert_allclose(res[name]["value"], np.mean(ref[key], 0), rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(res["mean_gap"]["value"], np.mean(ref["gap"]), rtol=1e-13)
+    assert res["stress_h"]["frames"] == keep.sum()
+    # integer pair counts: exact; g = counts / (frames N (N - 1) / V * bin volume)
+    from dipjax.observables.structure import _bin_volumes_and_valid, _edges
+    vol, valid = _bin_volumes_and_valid("cylindrical", _edges("cylindrical", r_max, (8, 6)), 2.0)
+    g = counts / (keep.sum() * scene.n * (scene.n - 1) / volume * vol)
+    np.testing.assert_allclose(res["pair_distribution"]["value"][valid], g[valid], rtol=1e-13)
+
+
+def test_in_scan_samples_are_the_frames_stresses_and_resume_bit_identically(run, tmp_path):
+    """sample_every = save_every: each save interval holds one sample, taken at the frame's own step,
+    so it must equal the frame's quantities (contact: another neighbour order, ~1e-13). A run
+    stopped half way and resumed writes the same samples bit for bit; analyze prefers them and says
+    so; resuming without sample_every is refused."""
+    import jax.numpy as jnp
+
+    from dipjax import neighbors
+
+    scene = run[0]
+    x0 = packing.pack(scene, seed=3)
+    whole, half = tmp_path / "whole.h5", tmp_path / "half.h5"
+    kw = dict(save_every=10, sample_every=10, chunk_steps=50)
+    traj = dipjax.simulate(scene, x0, 100, out=whole, **kw)
+    dipjax.simulate(scene, x0, 50, out=half, **kw)
+    dipjax.simulate(scene, x0, 100, out=half, resume=True, **kw)
+    a, b = analysis.read_in_scan(whole), analysis.read_in_scan(half)
+    assert a["sample_every"] == 10 and np.all(a["count"] == 1) and list(a["step"]) == list(range(0, 100, 10))
+    for key in ("icep", "h", "p"):
+        np.testing.assert_array_equal(a["values"][key], b["values"][key])
+    nf = neighbors.neighbor_fn(scene)
+    for i, (x, u) in enumerate(zip(traj.positions[:-1], traj.velocities[:-1])):
+        idx = nf.allocate(jnp.mod(jnp.asarray(x), scene.box)).idx
+        q = analysis.frame_quantities(scene, {"stress", "contact"}, jnp.asarray(x), jnp.asarray(u), idx)
+        for key in ("icep", "h", "p"):
+            np.testing.assert_allclose(a["values"][key][i], q[key], rtol=1e-11, atol=1e-15)
+    res = dipjax.analyze(whole, scene, ("pressure", "stress_h"), skip=0)
+    assert res["pressure"]["samples"].startswith("in-scan samples every 10 steps")
+    assert res["pressure"]["series_length"] == 10      # one interval per frame but the last
+    pi = -np.trace(a["values"]["icep"] + a["values"]["h"], axis1=-2, axis2=-1) / 3
+    np.testing.assert_allclose(res["pressure"]["value"], pi.mean(), rtol=1e-12)
+    frames = dipjax.analyze(whole, scene, ("pressure",), skip=0, in_scan=False)
+    assert frames["pressure"]["samples"] == "saved frames" and frames["pressure"]["series_length"] == 11
+    with pytest.raises(ValueError, match="resume with the same sample_every"):
+        dipjax.simulate(scene, x0, 150, out=half, resume=True, save_every=10, chunk_steps=50)
+    with pytest.raises(ValueError, match="sample_every=3 is not allowed"):
+        dipjax.simulate(scene, x0, 100, out=tmp_path / "x.h5", save_every=10, sample_every=3)
 
 
 def test_bad_requests(run):
@@ -216,17 +296,20 @@ def test_cli_input_checks_in_a_subprocess(run, tmp_path):
 
 @pytest.mark.slow
 def test_error_bars_cover_the_replica_mean(tmp_path):
-    """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 and 0.4, pressures and normal
-    stresses pooled (~440 intervals per phi, binomial noise ~2.2%): the single-run 1-sigma intervals
-    cover the replica mean in 60-76% of cases, the 2-sigma ones in 90-98%. Runs benchmarks/coverage.py."""
+    """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 and 0.4 with in-scan sampling,
+    the transient found from the data, pressures and normal stresses pooled (~440 intervals per phi,
+    binomial noise ~2.2%): the single-run 1-sigma intervals cover the replica mean in 60-76% of
+    cases, the 2-sigma ones in 90-98%. Runs benchmarks/coverage.py (about 25 min on 2 cores)."""
     import importlib.util
     import json
     spec = importlib.util.spec_from_file_location(
         "coverage_benchmark", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "coverage.py"))
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    out = tmp_path / "coverage.json"
-    bench.main(["--replicas", "40", "--phis", "0.1", "0.4", "--out", str(out)])
+    runs, out = str(tmp_path / "runs"), tmp_path / "coverage.json"
+    for phi, steps in (("0.1", "8000"), ("0.4", "6000")):
+        bench.main(["simulate", "--phi", phi, "--seeds", "0", "40", "--steps", steps, "--dir", runs])
+    bench.main(["report", "--phis", "0.1", "0.4", "--replicas", "40", "--dir", runs, "--out", str(out)])
     for phi, r in json.loads(out.read_text())["phis"].items():
-        assert 0.60 <= r["all"]["fraction_1sigma"] <= 0.76, (phi, r["all"])
-        assert 0.90 <= r["all"]["fraction_2sigma"] <= 0.98, (phi, r["all"])
+        assert 0.60 <= r["in_scan"]["all"]["fraction_1sigma"] <= 0.76, (phi, r["in_scan"]["all"])
+        assert 0.90 <= r["in_scan"]["all"]["fraction_2sigma"] <= 0.98, (phi, r["in_scan"]["all"])

@@ -1,6 +1,7 @@
 """Observables of a dipolophoretic suspension (paper section III), in four modules:
 
-    stress      stresslet_icep, stresslet_h, stresslets (both in one pass), interparticle_stresslet,
+    stress      stresslet_icep, stresslet_h, stresslets (both in one pass), stresslet_sums (their totals
+                over unordered pairs), interparticle_stresslet,
                 contact_stresslet, isolated_stresslet, particle_stress, particle_pressure, pressure_shares
     structure   pair_distribution (sgn(x) r, z), radial_distribution, angular_distribution,
                 shannon_entropy, normalized_entropy_deviation; histogram_accumulator
@@ -37,7 +38,7 @@ from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS,
 from dipjax.observables.stress import (H_PREFACTOR, ICEP_PREFACTOR, ISOLATED_PREFACTOR, Stresslets,
                                        contact_stresslet, interparticle_stresslet, isolated_stresslet,
                                        particle_pressure, particle_stress, pressure_shares, stresslet_h,
-                                       stresslet_icep, stresslets)
+                                       stresslet_icep, stresslet_sums, stresslets)
 from dipjax.observables.structure import (GEOMETRIES, HISTOGRAM_LEVELS, MAX_HISTOGRAM_BINS, Distribution, Histogram,
                                           angular_distribution, histogram_accumulator, normalized_entropy_deviation,
                                           pair_distribution, radial_distribution, shannon_entropy)

@@ -121,6 +121,17 @@ def _default_chunk(n, chunk):
     return min(chunk, n)
 
 
+def _pair_chunk(n, chunk):
+    """Pair offsets per block of `_scan_pairs` (default: chunk * N within the cache-sized budget)."""
+    if chunk is None:
+        budget = PAIR_CHUNK_ELEMENTS.get(jax.default_backend(), PAIR_CHUNK_ELEMENTS_ACCELERATOR)
+        return int(max(1, min(n // 2, budget // n)))
+    chunk = int(chunk)
+    if chunk < 1:
+        raise ValueError(f"chunk must be a positive int, got {chunk}")
+    return max(1, min(chunk, n // 2))
+
+
 def _scan_targets(body, init, positions, box, chunk):
     """Run body(carry, R, valid, target_index) over chunks of targets.
 
@@ -146,3 +157,30 @@ def _scan_targets(body, init, positions, box, chunk):
     ys = jax.tree_util.tree_map(lambda y: y.reshape((m * chunk,) + y.shape[2:])[:n], ys)
     return carry, ys
 
+
+
+def _scan_pairs(body, init, positions, box, chunk):
+    """Fold carry = body(carry, R, weight) over chunks of the N (N - 1) / 2 unordered pairs {a, b}.
+
+    The pairs are taken by cyclic offset: every a with b = a + k mod N for k = 1..N // 2, so each
+    chunk is a dense (chunk, N) block with no self pairs and no masked waste. For even N the
+    offset N / 2 lists every pair twice and carries weight 1/2. R = (Rx, Ry, Rz), each (chunk, N),
+    the minimum-image components of x_b - x_a; weight (chunk, N): 1, 1/2 or 0 (padded offsets).
+    chunk counts offsets (memory O(chunk N)). Returns the final carry.
+    """
+    n = positions.shape[0]
+    offsets = n // 2
+    m = -(-offsets // chunk)
+    k = jnp.arange(1, m * chunk + 1)
+    weight = jnp.where(k > offsets, 0.0, jnp.where(2 * k == n, 0.5, 1.0)).astype(positions.dtype)
+    cols = positions.T
+    src = jnp.arange(n)
+
+    def step(carry, xs):
+        ks, wk = xs
+        partner = (src[None, :] + ks[:, None]) % n
+        R = tuple(minimum_image(cols[d][partner] - cols[d][None, :], box[d]) for d in range(3))
+        return body(carry, R, jnp.broadcast_to(wk[:, None], partner.shape)), None
+
+    carry, _ = lax.scan(step, init, (k.reshape(m, chunk), weight.reshape(m, chunk)))
+    return carry

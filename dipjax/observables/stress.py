@@ -18,7 +18,7 @@ from jax import lax
 
 from dipjax import contact, neighbors
 from dipjax.observables._common import (_check_box, _check_cutoff, _check_field, _check_positions, _concrete,
-                                        _default_chunk, _scan_targets)
+                                        _default_chunk, _pair_chunk, _scan_pairs, _scan_targets)
 
 #: Prefactors of the paper's eqs. (11) and (12).
 ICEP_PREFACTOR = 9.0 / 16.0
@@ -104,6 +104,49 @@ def stresslets(positions, box, field, cutoff=None, *, chunk=None) -> Stresslets:
     args = _stresslet_args(positions, box, field, cutoff, chunk)
     out = _stresslets_core(*args[:4], chunk=args[4], want=("icep", "h"))
     return Stresslets(out["icep"], out["h"])
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _stresslet_sums_core(positions, box, e, cutoff, chunk):
+    dt = positions.dtype
+    ee = jnp.outer(e, e)
+
+    def body(acc, R, weight):
+        x, y, z = R
+        r2 = x * x + y * y + z * z
+        ok = (weight > 0) & (r2 < cutoff**2) & (r2 > 0)
+        inv = lax.rsqrt(jnp.where(ok, r2, 1.0))
+        w = jnp.where(ok, weight * inv**3, 0.0)
+        h = (x * inv, y * inv, z * inv)
+        c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]
+        c2 = c * c
+        w5 = w * (1.0 - 5.0 * c2)
+        terms = [jnp.sum(w), jnp.sum(w * (1.0 - 3.0 * c2))] + [jnp.sum(w * c * h[i]) for i in range(3)]
+        terms += [jnp.sum(w5 * h[i] * h[j]) for i in range(3) for j in range(i, 3)]
+        return acc + jnp.stack(terms)
+
+    t = _scan_pairs(body, jnp.zeros(11, dt), positions, box, chunk)
+    s0, s1, v = t[0], t[1], t[2:5]
+    q = jnp.stack([jnp.stack([t[5 + _UPPER[min(i, j), max(i, j)]] for j in range(3)]) for i in range(3)])
+    sym = jnp.outer(v, e) + jnp.outer(e, v)
+    # Both pair stresslets are even in R (S_ab = S_ba), so each unordered pair counts twice.
+    icep = 2.0 * ICEP_PREFACTOR * (2.0 * s0 * ee - 3.0 * sym)
+    hyd = 2.0 * H_PREFACTOR * (s1 * jnp.eye(3, dtype=dt) - 3.0 * q - 3.0 * sym)
+    return icep, hyd
+
+
+_UPPER = {(i, j): n for n, (i, j) in enumerate((i, j) for i in range(3) for j in range(i, 3))}
+
+
+def stresslet_sums(positions, box, field, cutoff=None, *, chunk=None) -> Stresslets:
+    """sum_a S^ICEP_a and sum_a S^H_a (eqs. 11-12), each (3, 3) in eps E0^2 a^3, from one pass over
+    the N (N - 1) / 2 unordered pairs (the pair stresslets are even in R, so a and b receive the
+    same one): half the work of summing `stresslets`, and no (N, 3, 3) array. Same arguments and
+    cutoff rule as `stresslets`; chunk: pair offsets per block (default: the cache-sized budget).
+    Divide by the volume for the particle stress Sigma = n <S>."""
+    positions, box, e, cutoff, _ = _stresslet_args(positions, box, field, cutoff, 1)
+    out = _stresslet_sums_core(positions, box, e, cutoff, chunk=_pair_chunk(positions.shape[0], chunk))
+    return Stresslets(*out)
 
 
 def isolated_stresslet(field):

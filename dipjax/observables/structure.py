@@ -2,7 +2,8 @@
 Shannon entropy of g (eq. 10), and a streaming pair histogram (histogram_accumulator).
 
 Units: lengths in sphere radii a; g is dimensionless (1 for an ideal gas). Pairs are counted over
-the minimum image in all three directions, in chunks of targets (memory O(chunk N)).
+the minimum image in all three directions, each unordered pair once (its mirror image added by
+symmetry), in chunks of pair offsets (memory O(chunk N)).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from jax import lax
 
 from dipjax.constants import CONTACT
 from dipjax.observables._common import (Accumulator, _check_bins, _check_box, _check_positions, _check_r_max,
-                                        _default_chunk, _scan_targets)
+                                        _pair_chunk, _scan_pairs)
 from dipjax.observables.statistics import BlockState, _block_update_core, block_accumulator
 
 
@@ -142,7 +143,7 @@ def histogram_accumulator(geometry="cylindrical", bins=(40, 40), r_max=None, *, 
         box = _check_box(box, positions.dtype)
         _check_r_max(r_max, box)
         return _histogram_update_core(state, positions, box, geometry=geometry, r_max=r_max,
-                                      chunk=_default_chunk(positions.shape[0], chunk))
+                                      chunk=_pair_chunk(positions.shape[0], chunk))
 
     def finalize(state: Histogram) -> Distribution:
         vol = jnp.asarray(vol_np, state.counts.dtype)
@@ -162,14 +163,17 @@ def _histogram_update_core(state, positions, box, geometry, r_max, chunk):
     bins = state.counts.shape
     total = int(np.prod(bins))
 
-    def body(hist, R, valid, _):
-        flat = jnp.where(valid, _bin_index(geometry, R, r_max, bins), total)
-        return hist.at[flat.reshape(-1)].add(1.0), None
+    def body(hist, R, weight):
+        flat = jnp.where(weight > 0, _bin_index(geometry, R, r_max, bins), total)
+        return hist.at[flat.reshape(-1)].add(weight.reshape(-1))
 
-    hist, _ = _scan_targets(body, jnp.zeros(total + 1, state.counts.dtype), positions, box, chunk)
+    # Unordered pairs only: (b, a) has R -> -R, i.e. (s, z) -> (-s, -z) cylindrical and theta ->
+    # pi - theta angular, and the grids are symmetric under it, so the mirrored histogram adds it.
+    half = _scan_pairs(body, jnp.zeros(total + 1, state.counts.dtype), positions, box, chunk)[:total].reshape(bins)
+    mirrored = half if geometry == "radial" else half[::-1, ::-1] if geometry == "cylindrical" else half[:, ::-1]
     n = positions.shape[0]
     volume = box[0] * box[1] * box[2]
-    frame = hist[:total].reshape(bins)
+    frame = half + mirrored
     density = n * (n - 1) / volume
     blocks = None if state.blocks is None else _block_update_core(state.blocks, frame / density)
     return Histogram(state.counts + frame, state.pair_density + density, state.frames + 1, blocks)
@@ -183,7 +187,7 @@ def _distribution(geometry, positions_frames, box, r_max, bins, exclusion, chunk
     box = _check_box(box, pf.dtype)
     r_max = _check_r_max(r_max, box)
     acc = histogram_accumulator(geometry, bins, r_max, exclusion=exclusion, errors=errors, dtype=pf.dtype)
-    state = _histogram_frames(acc.init(), pf, box, geometry, r_max, _default_chunk(pf.shape[1], chunk))
+    state = _histogram_frames(acc.init(), pf, box, geometry, r_max, _pair_chunk(pf.shape[1], chunk))
     return acc.finalize(state)
 
 
