@@ -44,6 +44,7 @@ import environment  # noqa: E402
 
 import dipjax  # noqa: E402
 from dipjax import analysis, driver, io, packing  # noqa: E402
+from dipjax.observables import MIN_TAUS  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 OBSERVABLES = ("pressure", "pressure_contact", "stress_icep", "stress_h", "stress_p")
@@ -145,13 +146,32 @@ def transient(paths, scene, block_steps):
     return int(steps[first * per_block]), profile
 
 
+def guidance(runs, length, skip, args):
+    """How long to run for a relative error of Pi, from R replicas of one phi: the error of one run's
+    mean is the replica spread sd (no single-run estimate needed); it falls as 1/sqrt(length), so
+    a relative error r needs length (sd / (r |Pi|))^2 steps, and at least MIN_TAUS correlation times."""
+    pi = np.array([float(r["pressure"]["value"]) for r in runs])
+    tau = np.array([float(r["pressure"]["tau"]) * args.save_every for r in runs])      # steps
+    sd, mean = float(pi.std(ddof=1)), float(pi.mean())
+    need = {f"{rel:g}": int(max(length * (sd / (rel * abs(mean))) ** 2, MIN_TAUS * float(np.median(tau))))
+            for rel in (0.1, 0.01)}
+    return dict(replicas=len(runs), steps_used=int(length), skip_steps=int(skip), pressure_mean=mean,
+                pressure_sd_of_run_means=sd, relative_error_of_one_run=sd / abs(mean),
+                tau_pressure_steps_median=float(np.median(tau)),
+                tau_pressure_time_median=float(np.median(tau)) * args.dt,
+                tau_pressure_steps_range=[float(tau.min()), float(tau.max())],
+                converged_runs=int(sum(r["pressure"]["converged"] for r in runs)),
+                steps_after_transient_for_relative_error=need,
+                rule="steps = max(length (sd / (r |Pi|))^2, MIN_TAUS tau); sd: spread of the replicas' run means")
+
+
 def report(args):
     env = environment.describe("float64")
     result = dict(description="coverage of single-run 1/2-sigma errors of dipjax analyze against the replica mean",
                   size=dict(n=args.n, replicas=args.replicas, near_field=True, **{k: getattr(args, k) for k in
                                                                                     ("steps", "save_every",
                                                                                      "sample_every", "dt", "tol")}),
-                  environment=env, dipjax_version=dipjax.__version__, phis={})
+                  environment=env, dipjax_version=dipjax.__version__, phis={}, guidance={})
     t0 = time.perf_counter()
     for phi in args.phis:
         scene = dipjax.Scene.from_phi(args.n, phi, tol=args.tol, dt=args.dt)
@@ -161,7 +181,7 @@ def report(args):
         skip, profile = transient(paths, scene, args.transient_block)
         if args.skip is not None:
             skip = args.skip
-        rows = {}
+        rows, per_source = {}, {}
         for source, in_scan in (("in_scan", True), ("frames", False)):
             runs, kept = [], []
             for p in paths:
@@ -170,8 +190,11 @@ def report(args):
                     res = analysis.analyze(p, scene, OBSERVABLES, skip=skip, in_scan=in_scan, out=p + ".analysis.h5")
                 runs.append(samples(res))
                 kept.append(res)
+            if in_scan:
+                kept_scan = kept
                 os.remove(p + ".analysis.h5")
             total, conv, per = coverage(runs)
+            per_source[source] = runs
             pressure = [r["pressure"] for r in kept]
             tau_steps = np.array([float(r["tau"]) * args.save_every for r in pressure])
             length = io.last_step(paths[0]) - skip
@@ -184,6 +207,12 @@ def report(args):
                                                           for r in kept for o in ("stress_h", "stress_p"))))
         result["phis"][str(phi)] = dict(replicas_done=len(paths), steps=io.last_step(paths[0]), skip_steps=skip,
                                         transient=profile, **rows)
+        result["guidance"][str(phi)] = guidance(kept_scan, io.last_step(paths[0]) - skip, skip, args)
+        # how much the in-scan series tighten the errors: one run's error from it over that from frames alone
+        ratio = {q: float(np.median([a[q][1] / b[q][1] for a, b in zip(per_source["in_scan"], per_source["frames"])
+                                     if b[q][1] > 0]))
+                 for q in per_source["in_scan"][0]}
+        result["phis"][str(phi)]["error_in_scan_over_frames_median"] = ratio
         print(phi, json.dumps({k: rows[k]["all"] for k in rows}), flush=True)
     result["wall_s"] = time.perf_counter() - t0
     result["load_average_after"] = environment.describe("float64")["load_average"]

@@ -405,8 +405,9 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
     from_scan = frozenset(k for k in frame_needs if scanned is not None and k in IN_SCAN_KEYS
                           and all(key in scanned["values"] for key in IN_SCAN_KEYS[k]))
     if (frame_needs - from_scan) or streams.g is not None or streams.correlators:
+        # a short run's one chunk is its own length: no padded frames computed for nothing
         q, states, good, bad_frames = _scan_frames(trajectory, scene, frame_needs - from_scan, streams, skip,
-                                                   int(chunk), skip_bad_frames)
+                                                   max(1, min(int(chunk), len(used))), skip_bad_frames)
     else:    # every requested series was sampled in the scan: the frames are not needed
         q, states, good, bad_frames = {}, {}, len(used), 0
     if good < 2:
@@ -638,6 +639,9 @@ def format_summary(results: dict, header: str) -> str:
                      "spread with the single-run errors (about 1 when those are honest)")
     elif any("tau" in r for r in results.values()):
         lines.append("  errors: 1 sigma from the integrated autocorrelation time (Sokal window, as emcee)")
+    used = sorted({r["samples"] for r in results.values() if "samples" in r})
+    if used:
+        lines.append(f"  time series from: {'; '.join(used)}")
     if short:
         worst = max(s for _, s in short)
         lines.append(f"  unconverged ({', '.join(n for n, _ in short)}): the run is shorter than "

@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--chi", type=float, default=None, help="confinement 2a/Lz (with --walls)")
     run.add_argument("--out", default="run.h5", help="output H5MD file")
     run.add_argument("--force", action="store_true", help="replace an existing --out file")
+    run.add_argument("--sample-every", type=_POSITIVE_INT, default=None,
+                     help="also sample the stresses every K steps inside the scan (K divides --save-every); "
+                          "`dipjax analyze` then averages those instead of the saved frames")
     _add_sweep_parser(sub, common)
     ana = sub.add_parser("analyze", help="observables of a run (or of replicas of one scene), written into its file",
                          description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -170,7 +173,7 @@ def run(args) -> int:
         try:
             traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
                                    resume=args.resume, progress=not args.quiet, chunk_steps=args.checkpoint_every,
-                                   overwrite=args.force,
+                                   overwrite=args.force, sample_every=args.sample_every,
                                    parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
         except driver.RunInterrupted as exc:
             print(f"dipjax run: {exc}; continue with the same command and --resume", file=sys.stderr)
