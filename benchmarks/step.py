@@ -19,10 +19,10 @@ jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 import dipjax
 from dipjax import Scene, integrate, packing
 
-CONFIGS = [
-    ("far field + contact", dict()),
+CONFIGS = [  # the near field is on by default in a Scene: every row says it
+    ("far field + contact", dict(near_field=False)),
     ("far field + near field + contact", dict(near_field=True)),
-    ("ICEP only + contact", dict(dep=False)),
+    ("ICEP only + contact", dict(dep=False, near_field=False)),
     ("contact only", dict(dep=False, icep=False)),
 ]
 
@@ -47,10 +47,35 @@ def overhead(scene, x, steps, save_every):
     return dict(bare_steps_per_s=bare, simulate_steps_per_s=full, overhead=bare / full - 1.0)
 
 
+def n1000(here, steps=100):
+    """Steps/s at N = 1000, phi = 0.3 (float64) for each physics switch, interleaved with the FFT yardstick."""
+    from environment import describe, fft_round_trip_seconds
+
+    n, phi = 1000, 0.3
+    L = (n * 4 / 3 * math.pi / phi) ** (1 / 3)
+    x = packing.random_packing(n, (L, L, L), seed=0)
+    rows = []
+    for label, kw in CONFIGS:
+        scene = Scene.create(n, (L, L, L), tol=1e-4, **kw)
+        best = max(steps_per_second(scene, x, steps) for _ in range(2))
+        rows.append(dict(physics=label, steps_per_s=best, grid=scene.grid, order=scene.order, r_cut=scene.r_cut,
+                         fft_round_trip_64_ms=1e3 * fft_round_trip_seconds()))
+        print(f"N={n} phi={phi} {label:34s} float64: {best:7.1f} steps/s", flush=True)
+    with open(os.path.join(here, "results", "step.json")) as f:
+        out = json.load(f)
+    out["n1000"] = dict(environment=describe("float64"), n=n, phi=phi, steps=steps, rows=rows,
+                        near_field_adds=rows[0]["steps_per_s"] / rows[1]["steps_per_s"] - 1.0,
+                        target="far field + near field + contact >= 60 steps/s; near field adds <= 10%")
+    with open(os.path.join(here, "results", "step.json"), "w") as f:
+        json.dump(out, f, indent=1)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--overhead-only", action="store_true")
+    ap.add_argument("--n1000-only", action="store_true", help="N = 1000 at phi 0.3 only, float64, side by side "
+                    "with the 64^3 FFT round trip; stored under 'n1000' in the existing step.json")
     args = ap.parse_args()
     here = os.path.dirname(os.path.abspath(__file__))
     if args.overhead_only:  # refresh only the simulate-overhead entry of an existing step.json
@@ -63,6 +88,9 @@ def main():
         out["overhead"] = ov
         with open(os.path.join(here, "results", "step.json"), "w") as f:
             json.dump(out, f, indent=1)
+        return
+    if args.n1000_only:
+        n1000(here)
         return
     cases = [(200, 0.3), (1000, 0.3), (1222, 0.64)]
     steps = 50 if args.quick else 200

@@ -89,20 +89,56 @@ def influence_function(grid, order, box, xi, field, c_s, c_t, dtype):
 
 
 def _stencil(positions, box, grid, order):
-    """Flat grid indices (N, p^3) and weights (N, p^3) of each sphere's B-spline stencil."""
+    """Each sphere's B-spline stencil as a p x p x p block: its lowest grid index (N, 3) int32 and the
+    per-axis weights (N, 3, p) of grid points start + j, j = 0..p-1."""
     grid_arr = jnp.asarray(grid, jnp.int32)
     u = positions / box * grid_arr.astype(positions.dtype)  # grid coordinates
     base = jnp.floor(u)
-    w = bspline_weights(u - base, order)  # (N, 3, p)
-    offsets = jnp.arange(order)
-    cell = (base.astype(jnp.int32)[:, :, None] - offsets) % grid_arr[None, :, None]  # (N, 3, p)
-    flat = (cell[:, 0, :, None, None] * grid[1] + cell[:, 1, None, :, None]) * grid[2] + cell[:, 2, None, None, :]
-    weight = w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]
-    n = positions.shape[0]
-    return flat.reshape(n, -1), weight.reshape(n, -1)
+    w = bspline_weights(u - base, order)[:, :, ::-1]  # M_p(frac + j) belongs to point base - j
+    start = (base.astype(jnp.int32) - (order - 1)) % grid_arr
+    return start, w
 
 
-#: Spheres per block of spreading and interpolation: bounds the stencil arrays (N p^3 indices and
+def _slab_indices(start, grid, order):
+    """(N, p, p, 3) indices of the stencil's z-rows: (x, y) wrapped, z the row's first point in a mesh
+    padded by p along z (so that every row is one contiguous slice)."""
+    n = start.shape[0]
+    offsets = jnp.arange(order, dtype=jnp.int32)
+    ix = (start[:, 0, None] + offsets) % grid[0]
+    iy = (start[:, 1, None] + offsets) % grid[1]
+    shape = (n, order, order)
+    return jnp.stack([jnp.broadcast_to(ix[:, :, None], shape), jnp.broadcast_to(iy[:, None, :], shape),
+                      jnp.broadcast_to(start[:, 2, None, None], shape)], axis=-1)
+
+
+_SPREAD = jax.lax.ScatterDimensionNumbers(update_window_dims=(3,), inserted_window_dims=(0, 1),
+                                          scatter_dims_to_operand_dims=(0, 1, 2))
+_GATHER = jax.lax.GatherDimensionNumbers(offset_dims=(3, 4), collapsed_slice_dims=(0, 1), start_index_map=(0, 1, 2))
+
+
+def _spread(padded, positions, weight, box, grid, order):
+    """Add the spheres' stencils (times weight (N,)) to a z-padded charge mesh (Kx, Ky, Kz + p): one
+    scatter of p^2 contiguous rows of p points per sphere (2x faster on CPU than p^3 single points)."""
+    start, w = _stencil(positions, box, grid, order)
+    w = w * weight[:, None, None]
+    rows = w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]
+    return jax.lax.scatter_add(padded, _slab_indices(start, grid, order), rows, _SPREAD, mode="promise_in_bounds")
+
+
+def _fold(padded, grid, order):
+    """z-padded mesh (Kx, Ky, Kz + p) -> periodic mesh (Kx, Ky, Kz)."""
+    return padded[:, :, : grid[2]].at[:, :, :order].add(padded[:, :, grid[2]:])
+
+
+def _interpolate(fields_padded, positions, box, grid, order):
+    """The z-padded fields (Kx, Ky, Kz + p, 3) at the spheres, (N, 3): one gather of p^2 rows."""
+    start, w = _stencil(positions, box, grid, order)
+    rows = jax.lax.gather(fields_padded, _slab_indices(start, grid, order), _GATHER, slice_sizes=(1, 1, order, 3),
+                          mode="promise_in_bounds")  # (N, p, p, p, 3)
+    return jnp.einsum("na,nb,nc,nabci->ni", w[:, 0], w[:, 1], w[:, 2], rows)
+
+
+#: Spheres per block of spreading and interpolation: bounds the stencil arrays (N p^3 rows and
 #: weights) so that memory stays linear in the mesh, not in N p^3, for N ~ 1e5.
 STENCIL_BLOCK = 8192
 
@@ -118,44 +154,39 @@ def _blocks(positions):
 
 
 def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
-    """Charge mesh (K^3,) -> the three velocity fields (3, K^3): one rfftn, the combined influence
-    function, three irfftn."""
-    spectrum = jnp.fft.rfftn(charge.reshape(grid))
+    """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, z-padded and component-last
+    (Kx, Ky, Kz + p, 3): one rfftn, the combined influence function, three irfftn."""
+    spectrum = jnp.fft.rfftn(charge)
     influence = influence_function(grid, order, box, xi, field, c_s, c_t, charge.dtype)
-    return jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)).reshape(3, -1)
+    fields = jnp.moveaxis(jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3)), 0, -1)
+    return jnp.concatenate([fields, fields[:, :, :order]], axis=2)
 
 
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3).
 
-    Up to STENCIL_BLOCK spheres the stencil is computed once and shared by spreading and
-    interpolation; beyond, both run block by block (lax.scan / lax.map) to bound memory.
+    Up to STENCIL_BLOCK spheres spreading and interpolation run at once; beyond, block by block
+    (lax.scan / lax.map) to bound memory.
     """
     dtype = positions.dtype
-    total = grid[0] * grid[1] * grid[2]
-    volume = box[0] * box[1] * box[2]
+    scale = grid[0] * grid[1] * grid[2] / (box[0] * box[1] * box[2])
     n = positions.shape[0]
+    empty = jnp.zeros((grid[0], grid[1], grid[2] + order), dtype)
     if n <= STENCIL_BLOCK:
-        flat, weight = _stencil(positions, box, grid, order)
-        charge = jnp.zeros(total, dtype).at[flat.reshape(-1)].add(weight.reshape(-1))
-        fields = _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t)
-        return jnp.einsum("np,inp->ni", weight, fields[:, flat]) * (total / volume)
+        charge = _spread(empty, positions, jnp.ones(n, dtype), box, grid, order)
+        fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
+        return _interpolate(fields, positions, box, grid, order) * scale
 
     blocks, real = _blocks(positions)
 
     def add_block(charge, block):
         x, mask = block
-        flat, weight = _stencil(x, box, grid, order)
-        return charge.at[flat.reshape(-1)].add((weight * mask[:, None]).reshape(-1)), None
+        return _spread(charge, x, mask.astype(dtype), box, grid, order), None
 
-    charge = jax.lax.scan(add_block, jnp.zeros(total, dtype), (blocks, real))[0]
-    fields = _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t)
-
-    def gather(x):
-        flat, weight = _stencil(x, box, grid, order)
-        return jnp.einsum("np,inp->ni", weight, fields[:, flat])
-
-    return jax.lax.map(gather, blocks).reshape(-1, 3)[:n] * (total / volume)
+    charge = jax.lax.scan(add_block, empty, (blocks, real))[0]
+    fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
+    gathered = jax.lax.map(lambda x: _interpolate(fields, x, box, grid, order), blocks)
+    return gathered.reshape(-1, 3)[:n] * scale
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
