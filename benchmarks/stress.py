@@ -39,46 +39,76 @@ import platform
 import random
 import signal
 import subprocess
+import threading
 import time
 
+import environment
 import h5py
 import numpy as np
 
 import dipjax
-from dipjax import Scene, cli, driver, io, packing
+from dipjax import Scene, cli, contact, driver, io, packing
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CHUNK = 50
+SAVE_EVERY = 50
 OVERLAP_LIMIT = {"float64": 1e-6, "float32": 1e-4}
 FAULT_RUN = ["run", "--n", "60", "--phi", "0.3", "--steps", "300", "--save-every", "10", "--checkpoint-every", "50",
              "--tol", "1e-2", "--no-near-field", "--seed", "3", "--quiet"]
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
 
-def dense_run(n, steps, dtype, phi=0.64):
+def dense_run(n, steps, dtype, folder, budget=None, phi=0.64):
+    """One dense run, resumable in pieces: the trajectory and its checkpoint live in `folder`; with
+    `budget` (s) a SIGINT to this process stops the piece at the next chunk boundary (checkpoint
+    written), and a rerun resumes it (driver.simulate, bit-identical by construction). The per-chunk
+    health goes to a JSON-lines file next to the trajectory. Returns the run's summary so far."""
     scene = Scene.from_phi(n, phi, dtype=dtype)
-    x = packing.pack(scene, seed=0)
-    chunks = []
+    out = os.path.join(folder, f"dense_{dtype}_n{n}.h5")
+    log = out[:-3] + "_chunks.jsonl"
+    resume = os.path.exists(out + ".ckpt")
+    x = None if resume else packing.pack(scene, seed=0)
+    if not resume and os.path.exists(log):
+        os.remove(log)
 
     def record(step, health, positions):
-        chunks.append(dict(step=step, max_overlap=health["max_overlap"], max_sweeps=int(health["max_sweeps"]),
-                           contact_capped=bool(health["contact_capped"]),
-                           max_displacement=health["max_displacement"],
-                           nonfinite=int(np.count_nonzero(~np.isfinite(positions)))))
+        row = {"step": step, "max_overlap": health["max_overlap"], "max_sweeps": int(health["max_sweeps"]),
+               "contact_capped": bool(health["contact_capped"]), "max_displacement": health["max_displacement"],
+               "nonfinite": int(np.count_nonzero(~np.isfinite(positions))), "wall_time": time.time()}
+        with open(log, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
 
+    timer = threading.Timer(budget, os.kill, (os.getpid(), signal.SIGINT)) if budget else None
     t0 = time.perf_counter()
-    traj = driver.simulate(scene, x, steps, save_every=10, chunk_steps=CHUNK, on_chunk=record)
+    interrupted = None
+    try:
+        if timer:
+            timer.start()
+        driver.simulate(scene, x, steps, save_every=SAVE_EVERY, chunk_steps=CHUNK, out=out, resume=resume,
+                        overwrite=not resume, on_chunk=record)
+    except driver.RunInterrupted as e:
+        interrupted = e.step
+    finally:
+        if timer:
+            timer.cancel()
     seconds = time.perf_counter() - t0
-    nonfinite = sum(c["nonfinite"] for c in chunks) + int(np.count_nonzero(~np.isfinite(traj.velocities)))
+    with open(log) as fh:
+        chunks = {r["step"]: r for r in map(json.loads, fh)}  # a step recorded twice (a resumed chunk) counts once
+    chunks = [chunks[k] for k in sorted(chunks)]
+    done = chunks[-1]["step"] if chunks else 0
+    traj = io.read_trajectory(out)
+    nonfinite = sum(c["nonfinite"] for c in chunks) + int(np.count_nonzero(~np.isfinite(traj["velocities"])))
     deepest = max(c["max_overlap"] for c in chunks)
     capped = sum(c["contact_capped"] for c in chunks)
     sweeps = [c["max_sweeps"] for c in chunks]
-    return dict(n=n, phi=float(scene.phi), steps=steps, dtype=dtype, dt=float(scene.dt), tol=scene.tol,
-                near_field=scene.near_field, seconds=seconds, nonfinite_values=nonfinite,
-                deepest_overlap=deepest, overlap_limit=OVERLAP_LIMIT[dtype], chunks_with_capped_contact=capped,
-                max_sweeps=max(sweeps), median_chunk_max_sweeps=float(np.median(sweeps)),
-                passed=bool(nonfinite == 0 and deepest <= OVERLAP_LIMIT[dtype] and capped == 0),
-                per_chunk=chunks)
+    return {"n": n, "phi": float(scene.phi), "steps": steps, "steps_done": done, "complete": done >= steps,
+            "dtype": dtype, "dt": float(scene.dt), "tol": scene.tol, "near_field": scene.near_field,
+            "contact_max_sweeps": contact.MAX_SWEEPS, "resumed": resume, "piece_seconds": seconds, "piece_interrupted_at": interrupted,
+            "nonfinite_values": nonfinite, "deepest_overlap": deepest, "overlap_limit": OVERLAP_LIMIT[dtype],
+            "chunks_with_capped_contact": capped, "max_sweeps": max(sweeps),
+            "median_chunk_max_sweeps": float(np.median(sweeps)),
+            "passed": bool(done >= steps and nonfinite == 0 and deepest <= OVERLAP_LIMIT[dtype] and capped == 0),
+            "per_chunk": chunks}
 
 
 def score(row, steps=300, save_every=10):
@@ -182,20 +212,38 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-delay", type=float, default=10.0, help="faults land 0..this many s after the file appears")
     p.add_argument("--tag", default="", help="suffix of the faults part's file name")
+    p.add_argument("--dtype", choices=("float64", "float32", "both"), default="both", help="dense runs to advance")
+    p.add_argument("--budget", type=float, default=None,
+                   help="stop each dense run after this many s (checkpointed); rerun the same command to resume")
+    p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "dipjax_stress_dense"),
+                   help="folder of the dense runs' trajectories and checkpoints (kept between pieces)")
     args = p.parse_args()
     results = os.path.join(HERE, "results")
     os.makedirs(results, exist_ok=True)
     common = dict(device=str(jax.devices()[0]), jax_version=jax.__version__, dipjax_version=dipjax.__version__,
                   platform=platform.platform(), machine_shared_and_loaded=True)
     if args.part in ("dense", "all"):
-        dense = [dense_run(args.n, args.steps, dtype) for dtype in ("float64", "float32")]
-        for d in dense:
+        os.makedirs(args.work, exist_ok=True)
+        path = os.path.join(results, "stress_dense.json")
+        recorded = {}
+        if os.path.exists(path):
+            with open(path) as fh:
+                recorded = {d["dtype"]: d for d in json.load(fh)["dense"] if d.get("n") == args.n}
+        for dtype in ("float64", "float32") if args.dtype == "both" else (args.dtype,):
+            d = dense_run(args.n, args.steps, dtype, args.work, args.budget)
+            before = recorded.get(dtype, {}) if d["resumed"] else {}
+            d["seconds"] = before.get("seconds", 0.0) + d["piece_seconds"]
+            d["pieces"] = before.get("pieces", []) + [{"seconds": d["piece_seconds"], "to_step": d["steps_done"],
+                                                       "load_average": list(os.getloadavg())}]
+            recorded[dtype] = d
             print({k: v for k, v in d.items() if k != "per_chunk"}, flush=True)
-        _dump(os.path.join(results, "stress_dense.json"), dict(
-            requested=dict(phi=0.64, n=1000, steps=10000),
-            used=dict(n=args.n, steps=args.steps, note="reduced: a shared, heavily loaded 2-core CPU (six engineers); "
-                      "n=120 is near the smallest N whose box (>= 9) fits the near-field list at phi=0.64"),
-            dense=dense, **common))
+        dense = [recorded[k] for k in ("float64", "float32") if k in recorded]
+        _dump(path, {
+            "requested": {"phi": 0.64, "n": 1000, "steps": 10000},
+            "used": {"n": args.n, "steps": args.steps, "chunk": CHUNK, "save_every": SAVE_EVERY,
+                     "note": "run in checkpointed pieces (--budget) under the shared CPU lock; resumed pieces "
+                             "continue bit-identically from the checkpoint"},
+            "dense": dense, **common, "environment": environment.describe(",".join(d["dtype"] for d in dense))})
     if args.part in ("faults", "all"):
         def save(faults):  # after every fault, so that a cut-short run still records what it did
             _dump(os.path.join(results, f"stress_faults{args.tag}.json"), dict(

@@ -3,12 +3,22 @@
 The paper's excluded-volume potential U = k (2 - R)^2 / 2 with k = 3 pi eta a / dt and the
 single-sphere mobility M0 = 1 / (6 pi eta a) moves each sphere of an overlapping pair by
 (2 - R) / 2 along the line of centres in one step: exactly back to contact. That is the first
-sweep. Dense clusters (phi ~ 0.64) need more, because resolving one contact can create another;
-later sweeps are over-relaxed (factor OVER_RELAXATION: plain Jacobi needs ~60 sweeps to reach
-1e-10 at phi = 0.52, over-relaxed ~10; rare jammed clusters at phi = 0.6 need ~100) and run until the
-deepest overlap is below `overlap_tol` or `max_sweeps` (256) is reached; the sweep count and a
-`converged` flag come back with the positions (ContactInfo), so a projection stopped by its cap is
-never silent. Sweeps run over a compact list of the pairs that can touch (closer
+sweep. Dense clusters (phi ~ 0.64) need more, because resolving one contact can create another.
+The sweeps are an accelerated projected-gradient (FISTA) iteration on the overlaps: each sweep
+extrapolates y = x + beta m along the momentum m (the pair-caused part of the last move) and pushes
+every pair overlapping at y apart along its line of centres by step * depth, the step 2 / (c_a + c_b)
+(c: the sphere's overlaps at y) being the safe 1/L step of the linearised problem (Gershgorin bound
+of its Hessian, see `_pair_steps`; 1 for an isolated pair, which the first sweep, with beta = 0, puts
+exactly at contact). beta follows FISTA's t-sequence with adaptive restart (momentum dropped when
+the overlap function sum depth^2 grows). Pushes only separate, so the result is feasible, not the
+minimal-displacement projection: on a dense test case (phi = 0.63) its squared displacement is
+1.21x the minimum from SciPy's SLSQP (tests/test_contact.py). Measured sweeps to 1e-10 along a
+phi = 0.64 run (N = 120, near field): 40-180, where the previous over-relaxed Jacobi sweeps stopped
+at their cap of 256 with 1e-8 left in every step; projected Jacobi on the dual QP (minimal
+displacement, KKT to 1e-10) took 300-970 even with FISTA. The sweeps run until the deepest overlap
+is below `overlap_tol` or `max_sweeps` (MAX_SWEEPS) is reached; the sweep count and a `converged`
+flag come back with the positions (ContactInfo), so a projection stopped by its cap is never
+silent. Sweeps run over a compact list of the pairs that can touch (closer
 than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
 cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list.
 Walls normal to z at z = 0 and z = Lz get the same treatment against the sphere surfaces
@@ -20,10 +30,13 @@ pieces change where a pair starts or stops touching). Its derivative is that of 
 run: the composition of the K sweeps actually taken. The sweeps run in a lax.while_loop, which
 has forward-mode (jvp) rules but no reverse rule, so `autodiff="reverse"` (the default) wraps the
 loop in a jax.custom_vjp: the primal is the same while_loop (no extra cost when nothing is
-differentiated); the differentiated forward also records the K iterates (a (max_sweeps, N, 3)
-buffer), and the backward pass runs the K single-sweep VJPs in reverse in a second while_loop. That
-is the exact gradient of what the forward did, at a cost of ~2K sweeps instead of the max_sweeps
-a bounded scan would always pay (typical steps need 1-3 sweeps, dense ones ~10, the cap is 256).
+differentiated); the differentiated forward also records the K states entering each sweep
+(positions and momentum, two (max_sweeps, N, 3) buffers, plus the per-slot momentum
+(max_sweeps, N, M, 3) with `with_displacements`) and their beta, and the backward pass runs the K
+single-sweep VJPs in reverse in a second while_loop (beta, the steps' overlap counts and the restart
+decisions are piecewise constant). That is the exact gradient of what the forward did, at a cost
+of ~2K sweeps instead of the max_sweeps a bounded scan would always pay (typical steps need 1-3
+sweeps, dense ones 40-180).
 Implicit differentiation of the converged state is not available: every non-overlapping
 configuration is a fixed point of a sweep, so the fixed-point equation says nothing about how the
 result depends on the input. A custom_vjp admits no forward mode, so `autodiff="forward"` runs the
@@ -42,15 +55,17 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dipjax import neighbors
+from dipjax import batching, neighbors
 from dipjax.scene import Scene
 
 #: Stokes drag 6 pi eta a: force = DRAG * displacement / dt.
 DRAG = 6.0 * jnp.pi
-OVER_RELAXATION = 1.5
 CANDIDATES = 16
 CANDIDATE_MARGIN = 0.1
 AUTODIFF_MODES = ("reverse", "forward")
+#: Default sweep cap: dense runs (phi = 0.64) take up to ~200 sweeps (module notes); the reverse-mode
+#: buffers are max_sweeps long.
+MAX_SWEEPS = 1024
 
 
 class ContactInfo(NamedTuple):
@@ -89,7 +104,7 @@ def max_overlap(positions, idx, scene: Scene):
     return jnp.maximum(jnp.max(depth, initial=0.0), wall)
 
 
-def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=256, with_displacements=False,
+def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SWEEPS, with_displacements=False,
             autodiff="reverse"):
     """Move overlapping spheres back to contact (and inside the walls).
 
@@ -114,44 +129,73 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=256, w
         R, valid = neighbors.pair_displacements(positions, idx, scene.box)
         near = valid & (jnp.sum(R * R, axis=-1) < (2.0 + CANDIDATE_MARGIN) ** 2)
         close, overflow = neighbors.compact(idx, near, min(CANDIDATES, idx.shape[1]))
-        x, acc, sweeps, converged = jax.lax.cond(
+        x, acc, sweeps, converged = batching.member_cond(
             overflow, lambda: run(start, scene.box, idx, with_displacements=False),
             lambda: run(start, scene.box, close, with_displacements=False))
     info = ContactInfo(sweeps, converged)
     return (x, acc, info) if with_displacements else (x, info)
 
 
-def _sweep(x, box, idx, walls, relax):
-    """One (relaxed) Jacobi sweep: (new positions, per-slot pushes (N, M, 3), deepest overlap)."""
-    push, depth = _pair_pushes(x, idx, box, walls)
-    push = relax * push
-    x_new = x + jnp.sum(push, axis=1)
-    return x_new + _wall_push(x_new, box, walls), push, jnp.max(depth, initial=0.0)
+def _sweep(state, box, idx, walls, beta, with_displacements):
+    """One accelerated sweep from state (x, m, s): extrapolate y = x + beta m, push every overlapping
+    pair at y apart by the step of `_pair_steps`. Returns (new state, the
+    overlap function sum depth^2 at y, the deepest overlap at y). m (N, 3) is the pair-caused part of the
+    last move (the momentum; wall clips carry none); s (N, M, 3) the same per slot (only with
+    `with_displacements`, else a dummy scalar), so that the per-slot displacements sum to the moves."""
+    x, m, s = state
+    y = x + beta * m
+    y = y + _wall_push(y, box, walls)
+    push, depth = _pair_pushes(y, idx, box, walls)
+    push = _pair_steps(depth, idx)[..., None] * push
+    total = jnp.sum(push, axis=1)
+    x_new = y + total
+    x_new = x_new + _wall_push(x_new, box, walls)
+    s_new = beta * s + push if with_displacements else s
+    return (x_new, beta * m + total, s_new), jnp.sum(depth * depth), jnp.max(depth, initial=0.0)
 
 
-def _relax(k, dtype):
-    return jnp.where(k == 0, 1.0, OVER_RELAXATION).astype(dtype)
+def _pair_steps(depth, idx):
+    """Step of each slot's push (N, M): 2 / (c_a + c_b), c the number of overlaps of a sphere at this
+    iterate (>= 1). An isolated pair gets 1 (back to contact). The pair's constraint row of the
+    linearised problem (gap change per unit push: 2 on the diagonal, |n.n'| <= 1 per other overlap of
+    a or b) sums to at most c_a + c_b, so this diagonal step dominates the Hessian (Gershgorin): the
+    safe 1/L step of the accelerated method. Symmetric in a and b (equal and opposite pushes)."""
+    n = idx.shape[0]
+    count = jnp.maximum(jnp.sum(depth > 0, axis=1), 1).astype(depth.dtype)
+    return 2.0 / (count[:, None] + count[jnp.minimum(idx, n - 1)])
+
+
+def _momentum(restart, t):
+    """FISTA's next (t, beta), with adaptive restart (O'Donoghue & Candes 2015): when the overlap
+    function grew, t = 1 and beta = 0 (momentum dropped)."""
+    t_new = (1.0 + jnp.sqrt(1.0 + 4.0 * t * t)) / 2.0
+    return jnp.where(restart, 1.0, t_new).astype(t.dtype), jnp.where(restart, 0.0, (t - 1.0) / t_new).astype(t.dtype)
 
 
 def _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, record):
-    """Sweeps until the deepest overlap is <= tol or max_sweeps; with `record`, also the buffer of
-    the iterate entering each sweep, (max_sweeps, N, 3)."""
+    """Sweeps until the deepest overlap is <= tol or max_sweeps; with `record`, also the buffers of
+    the state entering each sweep ((max_sweeps, ...) for x, m, s) and of its beta (max_sweeps,)."""
+    dtype = start.dtype
+
     def body(carry):
-        x, acc, _, k, buf = carry
+        state, acc, beta, t, f_prev, _, k, buf = carry
         if record:
-            buf = buf.at[k].set(x)
-        x_new, push, depth = _sweep(x, box, idx, walls, _relax(k, x.dtype))
-        return x_new, (acc + push if with_displacements else acc), depth, k + 1, buf
+            buf = jax.tree_util.tree_map(lambda b, v: b.at[k].set(v), buf, (state, beta))
+        state, f, depth = _sweep(state, box, idx, walls, beta, with_displacements)
+        t, beta = _momentum(f > f_prev, t)
+        return state, (acc + state[2] if with_displacements else acc), beta, t, f, depth, k + 1, buf
 
     def not_done(carry):
-        _, _, depth, k, _ = carry
+        depth, k = carry[5], carry[6]
         return (depth > tol) & (k < max_sweeps)
 
-    acc0 = jnp.zeros(idx.shape + (3,) if with_displacements else (), start.dtype)
-    buf0 = jnp.zeros((max_sweeps,) + start.shape, start.dtype) if record else jnp.zeros((), start.dtype)
-    init = (start, acc0, jnp.asarray(jnp.inf, start.dtype), jnp.asarray(0, jnp.int32), buf0)
-    x, acc, depth, k, buf = jax.lax.while_loop(not_done, body, init)
-    return x, acc, k, depth <= tol, buf
+    s0 = jnp.zeros(idx.shape + (3,) if with_displacements else (), dtype)
+    state0 = (start, jnp.zeros_like(start), s0)
+    zero, inf = jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype)
+    buf0 = jax.tree_util.tree_map(lambda v: jnp.zeros((max_sweeps,) + v.shape, dtype), (state0, zero)) if record else ()
+    init = (state0, s0, zero, jnp.ones((), dtype), inf, inf, jnp.asarray(0, jnp.int32), buf0)
+    state, acc, _, _, _, depth, k, buf = jax.lax.while_loop(not_done, body, init)
+    return state[0], acc, k, depth <= tol, buf
 
 
 def _sweeps(start, box, idx, *, walls, tol, max_sweeps, with_displacements):
@@ -171,24 +215,26 @@ def _sweeps_fwd(start, box, idx, walls, tol, max_sweeps, with_displacements):
 
 
 def _sweeps_bwd(walls, tol, max_sweeps, with_displacements, residuals, cotangents):
-    buf, k_taken, box, idx = residuals
+    (states, betas), k_taken, box, idx = residuals
     ct_x, ct_acc = cotangents[0], cotangents[1]
 
     def body(carry):
         k, ct, ct_box = carry
         k = k - 1
+        state = jax.tree_util.tree_map(lambda b: b[k], states)
 
-        def one(x, b):
-            x_new, push, _ = _sweep(x, b, idx, walls, _relax(k, x.dtype))
-            return x_new, push
+        def one(st, b):
+            return _sweep(st, b, idx, walls, betas[k], with_displacements)[0]
 
-        _, vjp = jax.vjp(one, buf[k], box)
-        # every sweep's pushes add into the displacement output, so each receives its cotangent
-        ct_x_k, ct_box_k = vjp((ct, ct_acc if with_displacements else jnp.zeros(idx.shape + (3,), ct.dtype)))
-        return k, ct_x_k, ct_box + ct_box_k
+        _, vjp = jax.vjp(one, state, box)
+        # every sweep's per-slot momentum adds into the displacement output, so each receives its cotangent
+        ct_in = (ct[0], ct[1], ct[2] + ct_acc) if with_displacements else ct
+        ct_state, ct_box_k = vjp(ct_in)
+        return k, ct_state, ct_box + ct_box_k
 
-    _, ct_start, ct_box = jax.lax.while_loop(lambda c: c[0] > 0, body, (k_taken, ct_x, jnp.zeros_like(box)))
-    return ct_start, ct_box, None
+    ct0 = (ct_x, jnp.zeros_like(ct_x), jnp.zeros_like(states[2][0]))
+    _, ct_start, ct_box = jax.lax.while_loop(lambda c: c[0] > 0, body, (k_taken, ct0, jnp.zeros_like(box)))
+    return ct_start[0], ct_box, None
 
 
 _sweeps_vjp.defvjp(_sweeps_fwd, _sweeps_bwd)

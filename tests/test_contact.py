@@ -94,7 +94,7 @@ def test_gradients_finite_with_padding_and_distant_pairs():
     x = jnp.asarray([[3.0, 3.0, 3.0], [5.0, 3.0, 3.0], [9.0, 9.0, 9.0]])
     idx = jnp.asarray([[1, 3, 3], [0, 3, 3], [3, 3, 3]])  # 3 = N marks empty slots
     for wd in (False, True):
-        g = jax.grad(lambda p: jnp.sum(contact.project(p, idx, scene, with_displacements=wd)[1 if wd else 0] ** 2))(x)
+        g = jax.grad(lambda p, wd=wd: jnp.sum(contact.project(p, idx, scene, with_displacements=wd)[1 if wd else 0] ** 2))(x)
         assert bool(jnp.all(jnp.isfinite(g)))
 
 
@@ -113,3 +113,80 @@ def test_displacement_output_is_reverse_differentiable():
     h = 1e-6
     fd = float((f(x + h * v) - f(x - h * v)) / (2 * h))
     assert g == pytest.approx(fd, rel=1e-6)  # FD error ~1e-10 relative, as above
+
+
+def _dense_case(n, phi, seed):
+    """A random packing at volume fraction phi (contact-only scene), every centre displaced by a normal
+    deviate of 0.01 (a few times one step's move): overlaps up to ~0.03 in a jammed network."""
+    from dipjax import packing
+
+    side = (n * 4.0 / 3.0 * np.pi / phi) ** (1.0 / 3.0)
+    scene = Scene.create(n, (side, side, side), dep=False, icep=False)
+    x = packing.random_packing(n, np.asarray(scene.box), seed=seed)
+    x0 = x + 0.01 * np.random.default_rng(0).normal(size=x.shape)
+    idx = neighbors.neighbor_fn(scene).allocate(jnp.mod(jnp.asarray(x0), scene.box)).idx
+    return scene, x0, idx, side
+
+
+def _all_pair_distances(x, side):
+    d = x[:, None] - x[None]
+    d -= side * np.round(d / side)
+    return np.sqrt(np.sum(d * d, axis=-1)) + 3.0 * np.eye(len(x))  # the diagonal is no pair
+
+
+def _minimal_displacement(x0, side):
+    """Independent reference: SLSQP on min |x - x0|^2 / 2 subject to |x_a - x_b|^2 >= 4 for every
+    pair closer than 2.3 (the nearest feasible configuration, locally)."""
+    from scipy.optimize import minimize
+
+    n = len(x0)
+    i, j = np.nonzero(np.triu(_all_pair_distances(x0, side) < 2.3, 1))
+
+    def separation(z):
+        d = z.reshape(n, 3)[i] - z.reshape(n, 3)[j]
+        return d - side * np.round(d / side)
+
+    def jac(z):
+        d, rows = separation(z), np.arange(len(i))
+        out = np.zeros((len(i), n, 3))
+        out[rows, i], out[rows, j] = 2 * d, -2 * d
+        return out.reshape(len(i), -1)
+
+    res = minimize(lambda z: 0.5 * np.sum((z - x0.ravel()) ** 2), x0.ravel(), jac=lambda z: z - x0.ravel(),
+                   method="SLSQP", options={"maxiter": 500, "ftol": 1e-14},
+                   constraints=[{"type": "ineq", "fun": lambda z: np.sum(separation(z) ** 2, -1) - 4.0, "jac": jac}])
+    assert np.min(np.sum(separation(res.x) ** 2, -1)) - 4.0 > -1e-12  # SLSQP's answer is feasible
+    return res.fun
+
+
+def _check_dense_projection(n, phi, seed, ratio_limit):
+    scene, x0, idx, side = _dense_case(n, phi, seed)
+    y, disp, info = contact.project(jnp.asarray(x0), idx, scene, with_displacements=True)
+    y, disp = np.asarray(y), np.asarray(disp)
+    assert bool(info.converged) and int(info.sweeps) < contact.MAX_SWEEPS
+    # feasibility from all N^2 pairs, independent of the neighbour list; tolerance 1e-10 per sweep input
+    assert np.min(_all_pair_distances(y, side)) > 2.0 - 1e-9
+    # the per-slot displacements add up to each sphere's move, and are equal and opposite per pair
+    np.testing.assert_allclose(disp.sum(axis=1), y - x0, atol=1e-12)
+    idx_np = np.asarray(idx)
+    for a, m in zip(*np.nonzero(np.abs(disp).sum(-1) > 0)):
+        b = idx_np[a, m]
+        (back,) = np.nonzero(idx_np[b] == a)
+        np.testing.assert_allclose(disp[a, m], -disp[b, back[0]], atol=1e-12)
+    # pushes only separate, so the result is feasible but not the nearest feasible configuration:
+    # its squared displacement exceeds SLSQP's minimum by a bounded factor (see each caller)
+    ratio = 0.5 * np.sum((y - x0) ** 2) / _minimal_displacement(x0, side)
+    assert 1.0 - 1e-6 <= ratio <= ratio_limit
+    return int(info.sweeps)
+
+
+def test_dense_projection_is_feasible_and_close_to_the_minimal_displacement():
+    # N = 48, phi = 0.63: 5 sweeps, squared displacement 1.04x the minimum (the previous Jacobi
+    # sweeps: 1.06x); 1.15 bounds it with room for round-off in the sweep count
+    _check_dense_projection(48, 0.63, seed=1, ratio_limit=1.15)
+
+
+@pytest.mark.slow
+def test_jammed_projection_is_feasible_and_close_to_the_minimal_displacement():
+    # N = 64, phi = 0.63: 17 sweeps, 1.21x the minimum (previous Jacobi sweeps: 1.15x); SLSQP takes ~30 s
+    assert _check_dense_projection(64, 0.63, seed=1, ratio_limit=1.3) > 10
