@@ -146,6 +146,28 @@ def test_sigkill_at_random_moments_leaves_a_resumable_file(tmp_path, cache_env, 
     _kill_and_resume(tmp_path, cache_env, reference, capsys, random.Random(seed).uniform(0.0, 15.0))
 
 
+@pytest.mark.slow  # ~19 s under load (a fresh subprocess run)
+def test_sigint_storm_after_the_run_completes_is_ignored(tmp_path, cache_env):
+    # SIGINTs from the summary line until the process has gone land in interpreter teardown, where a
+    # handler once raised (an ignored-exception traceback); the finished run must exit 0 and say nothing
+    import time
+
+    from dipjax import io
+
+    path = tmp_path / "done.h5"
+    proc = _start([a if a != "300" else "100" for a in RUN] + ["--out", path], cache_env)
+    summary = proc.stdout.readline()  # printed once the run's work is done
+    sent = 0
+    while proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        sent += 1
+        time.sleep(0.005)
+    _, err = proc.communicate(timeout=60)
+    assert "finished" in summary and sent > 0
+    assert proc.returncode == 0 and "Traceback" not in err and "Exception ignored" not in err, err
+    assert io.last_step(path) == 100
+
+
 def test_too_large_dt_stops_naming_the_step_and_a_dt(tmp_path, cache_env):
     res = _dipjax(*[a if a != "300" else "100" for a in RUN], "--dt", "5", "--out", tmp_path / "fast.h5")
     assert "warning: dt=5 moves a sphere" in res.stderr
