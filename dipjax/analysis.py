@@ -1,6 +1,11 @@
 """`analyze`: the paper's observables of a run (or of independent replicas), with honest error bars.
 
-Frames are read in chunks (from a Trajectory in memory or an H5MD file). Time-series observables
+Frames are read in chunks (from a Trajectory in memory or an H5MD file) and each chunk runs as one
+jitted lax.scan (_analyze_chunk): no per-frame host round trip, one neighbour list updated in the
+scan, pair sums over unordered pairs (the stresslets are even in R, g is mirrored). Runs made
+with in-scan sampling (`simulate(sample_every=k)`, `dipjax run --sample-every k`) hold the
+stresses sampled every k steps, averaged over each save interval (/observables/in_scan); analyze
+uses those where present (results say which in "samples"). Time-series observables
 (stresses, pressures, mean gap) keep one small sample per frame and get their error from the
 integrated autocorrelation time (observables.mean_error: Sokal's automatic window, as
 emcee.autocorr.integrated_time). Each says whether it is converged: the window was found and the
@@ -282,9 +287,19 @@ def _analyze_chunk(carry, pos, vel, use, correlate, scene, needs, streams):
             nbrs = nbrs.update(jnp.mod(x, scene.box))
             overflow = ok & nbrs.did_buffer_overflow
             idx = nbrs.idx
-        q = frame_quantities(scene, needs, x, u, idx)
+        fused = "stress" in needs and "g" in acc
+        q = frame_quantities(scene, needs - {"stress"} if fused else needs, x, u, idx)
         new = dict(states)
-        if "g" in acc:
+        if fused:   # stresslet sums and g in one pass over the pairs
+            wrapped = jnp.mod(x, scene.box)
+            e = scene.field / jnp.linalg.norm(scene.field)
+            parts = (obs.stress.stresslet_pair_part(e, jnp.min(scene.box) / 2, x.dtype),
+                     obs.structure.histogram_pair_part("cylindrical", streams.g[1], streams.g[0], x.dtype))
+            (icep, hyd), counts = obs.run_pair_parts(parts, wrapped, scene.box, obs.pair_chunk(scene.n, None))
+            q["icep"], q["h"] = icep / scene.volume, hyd / scene.volume
+            g = obs.structure.add_frame_counts(states["g"], counts, scene.n, scene.box)
+            new["g"] = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), g, states["g"])
+        elif "g" in acc:
             g = acc["g"].update(states["g"], jnp.mod(x, scene.box), scene.box)
             new["g"] = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), g, states["g"])
         for kind in ("msd", "vacf"):
@@ -370,7 +385,7 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
     """
     if isinstance(trajectory, (list, tuple)):
         return combine(trajectory, observables, skip=skip, out=out, r_max=r_max, bins=bins, max_lag=max_lag,
-                       chunk=chunk, skip_bad_frames=skip_bad_frames)
+                       chunk=chunk, skip_bad_frames=skip_bad_frames, in_scan=in_scan)
     unknown = [o for o in observables if o not in REGISTRY]
     if unknown:
         raise ValueError(f"unknown observables {unknown}: choose from {OBSERVABLES}")
@@ -400,6 +415,7 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
                        dt_frame=dt_frame)
     if "g" in needs:
         obs.histogram_accumulator("cylindrical", tuple(bins), r_max)    # bad bins / r_max: one clear line
+        obs.structure._check_r_max(r_max, np.asarray(box))
     frame_needs = frozenset(needs) & frozenset(FRAME_QUANTITIES)
     scanned = read_in_scan(trajectory, skip) if (in_scan and is_path) else None
     from_scan = frozenset(k for k in frame_needs if scanned is not None and k in IN_SCAN_KEYS
@@ -518,7 +534,8 @@ def combine(paths, observables=OBSERVABLES, *, out=None, **kwargs):
     results = {}
     for name in runs[0]:
         rs = [r[name] for r in runs]
-        base = {k: v for k, v in rs[0].items() if k in ("units", "description", "edges", "components", "time", "step")}
+        base = {k: v for k, v in rs[0].items()
+                if k in ("units", "description", "edges", "components", "time", "step", "samples")}
         if REGISTRY[name].series is not None:
             est = obs.combine_replicas([r["value"] for r in rs], [r["error"] for r in rs])
             results[name] = dict(base, value=est.mean, error=est.error, spread_error=est.spread_error,

@@ -116,6 +116,21 @@ def test_stresslets_match_direct_paper_formula_any_field():
     np.testing.assert_allclose(ob.stresslet_h(pos, box, e, cutoff), ref_h, rtol=1e-11, atol=1e-14)
 
 
+@pytest.mark.parametrize("n", [40, 41])
+def test_stresslet_sums_over_unordered_pairs_equal_the_particle_sums(n):
+    """stresslet_sums (each unordered pair once, counted twice since S_ab = S_ba; for even N the
+    offset N/2 lists each pair twice at weight 1/2) against the pair-by-pair eqs. (11)/(12) summed
+    over particles, for a tilted field and a cutoff below min(box)/2."""
+    rng = np.random.default_rng(5)
+    pos, box = rsa(n, 0.2, rng, aspect=(1.0, 1.2, 0.9))
+    e = np.array([0.3, -0.5, 0.8])
+    cutoff = 0.45 * box.min()
+    ref_icep, ref_h = direct_stresslets(pos, box, e, cutoff)
+    t = ob.stresslet_sums(pos, box, e, cutoff=cutoff, chunk=3)   # 3 does not divide N // 2: padded offsets
+    np.testing.assert_allclose(t.icep, ref_icep.sum(0), rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(t.h, ref_h.sum(0), rtol=1e-11, atol=1e-14)
+
+
 def test_structure_of_h_and_icep_for_every_configuration():
     rng = np.random.default_rng(4)
     for phi in (0.05, 0.2, 0.3):

@@ -22,13 +22,18 @@ Periodic images: every pair sum uses the minimum image in all three directions a
 with |R| < cutoff <= min(box) / 2, so each pair is counted once, over a sphere of images around the
 target. With walls this is the same periodic treatment the paper gives long-range hydrodynamics.
 
+Fused pair passes: `stress.stresslet_pair_part` and `structure.histogram_pair_part` are PairParts
+(init, body, finish) that `run_pair_parts` runs in one pass over the unordered pairs.
+
 Streaming: `*_accumulator(settings)` returns an Accumulator (init, update, finalize) that closes
 over its settings (bins, r_max, kind, shape), so an update and a finalize can never disagree; the
 state is a small fixed-size pytree: memory does not grow with the number of frames.
 """
 from dipjax.constants import CONTACT
 from dipjax.neighbors import minimum_image
-from dipjax.observables._common import PAIR_CHUNK_ELEMENTS, PAIR_CHUNK_ELEMENTS_ACCELERATOR, Accumulator
+from dipjax.observables._common import PAIR_CHUNK_ELEMENTS, PAIR_CHUNK_ELEMENTS_ACCELERATOR, Accumulator, PairPart
+from dipjax.observables._common import _pair_chunk as pair_chunk
+from dipjax.observables._common import run_pair_parts
 from dipjax.observables.dynamics import (CORRELATOR_KINDS, CorrelatorState, correlator_accumulator, mean_gap, msd,
                                          nearest_neighbor_distance, relaxation_time, velocity_autocorrelation)
 from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS, MIN_REPLICAS_SPREAD, MIN_TAUS,

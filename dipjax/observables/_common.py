@@ -159,6 +159,24 @@ def _scan_targets(body, init, positions, box, chunk):
 
 
 
+class PairPart(NamedTuple):
+    """One sum over unordered pairs, to be run alone or fused with others in one pass
+    (run_pair_parts): init (a pytree), body(carry, R, weight) -> carry (see _scan_pairs), and
+    finish(carry) -> the result."""
+    init: Any
+    body: Callable
+    finish: Callable
+
+
+def run_pair_parts(parts, positions, box, chunk):
+    """Run several PairParts in ONE pass over the unordered pairs (one gather and minimum image
+    per pair for all of them); returns their finished results, in order."""
+    def body(carry, R, weight):
+        return tuple(p.body(c, R, weight) for p, c in zip(parts, carry))
+    carry = _scan_pairs(body, tuple(p.init for p in parts), positions, box, chunk)
+    return tuple(p.finish(c) for p, c in zip(parts, carry))
+
+
 def _scan_pairs(body, init, positions, box, chunk):
     """Fold carry = body(carry, R, weight) over chunks of the N (N - 1) / 2 unordered pairs {a, b}.
 

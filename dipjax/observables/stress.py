@@ -18,7 +18,7 @@ from jax import lax
 
 from dipjax import contact, neighbors
 from dipjax.observables._common import (_check_box, _check_cutoff, _check_field, _check_positions, _concrete,
-                                        _default_chunk, _pair_chunk, _scan_pairs, _scan_targets)
+                                        _default_chunk, _pair_chunk, _scan_targets, PairPart, run_pair_parts)
 
 #: Prefactors of the paper's eqs. (11) and (12).
 ICEP_PREFACTOR = 9.0 / 16.0
@@ -106,9 +106,9 @@ def stresslets(positions, box, field, cutoff=None, *, chunk=None) -> Stresslets:
     return Stresslets(out["icep"], out["h"])
 
 
-@functools.partial(jax.jit, static_argnames=("chunk",))
-def _stresslet_sums_core(positions, box, e, cutoff, chunk):
-    dt = positions.dtype
+def stresslet_pair_part(e, cutoff, dtype) -> PairPart:
+    """The sums of S^ICEP and S^H over unordered pairs as a PairPart (for one fused pair pass);
+    its finish gives (sum_a S^ICEP_a, sum_a S^H_a), each (3, 3)."""
     ee = jnp.outer(e, e)
 
     def body(acc, R, weight):
@@ -125,14 +125,21 @@ def _stresslet_sums_core(positions, box, e, cutoff, chunk):
         terms += [jnp.sum(w5 * h[i] * h[j]) for i in range(3) for j in range(i, 3)]
         return acc + jnp.stack(terms)
 
-    t = _scan_pairs(body, jnp.zeros(11, dt), positions, box, chunk)
-    s0, s1, v = t[0], t[1], t[2:5]
-    q = jnp.stack([jnp.stack([t[5 + _UPPER[min(i, j), max(i, j)]] for j in range(3)]) for i in range(3)])
-    sym = jnp.outer(v, e) + jnp.outer(e, v)
-    # Both pair stresslets are even in R (S_ab = S_ba), so each unordered pair counts twice.
-    icep = 2.0 * ICEP_PREFACTOR * (2.0 * s0 * ee - 3.0 * sym)
-    hyd = 2.0 * H_PREFACTOR * (s1 * jnp.eye(3, dtype=dt) - 3.0 * q - 3.0 * sym)
-    return icep, hyd
+    def finish(t):
+        s0, s1, v = t[0], t[1], t[2:5]
+        q = jnp.stack([jnp.stack([t[5 + _UPPER[min(i, j), max(i, j)]] for j in range(3)]) for i in range(3)])
+        sym = jnp.outer(v, e) + jnp.outer(e, v)
+        # Both pair stresslets are even in R (S_ab = S_ba), so each unordered pair counts twice.
+        icep = 2.0 * ICEP_PREFACTOR * (2.0 * s0 * ee - 3.0 * sym)
+        hyd = 2.0 * H_PREFACTOR * (s1 * jnp.eye(3, dtype=dtype) - 3.0 * q - 3.0 * sym)
+        return icep, hyd
+
+    return PairPart(jnp.zeros(11, dtype), body, finish)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _stresslet_sums_core(positions, box, e, cutoff, chunk):
+    return run_pair_parts((stresslet_pair_part(e, cutoff, positions.dtype),), positions, box, chunk)[0]
 
 
 _UPPER = {(i, j): n for n, (i, j) in enumerate((i, j) for i in range(3) for j in range(i, 3))}

@@ -18,7 +18,7 @@ from jax import lax
 
 from dipjax.constants import CONTACT
 from dipjax.observables._common import (Accumulator, _check_bins, _check_box, _check_positions, _check_r_max,
-                                        _pair_chunk, _scan_pairs)
+                                        PairPart, _pair_chunk, run_pair_parts)
 from dipjax.observables.statistics import BlockState, _block_update_core, block_accumulator
 
 
@@ -158,25 +158,37 @@ def histogram_accumulator(geometry="cylindrical", bins=(40, 40), r_max=None, *, 
     return Accumulator(init, update, finalize)
 
 
-@functools.partial(jax.jit, static_argnames=("geometry", "r_max", "chunk"))
-def _histogram_update_core(state, positions, box, geometry, r_max, chunk):
-    bins = state.counts.shape
+def histogram_pair_part(geometry, r_max, bins, dtype) -> PairPart:
+    """The pair histogram of one frame over unordered pairs as a PairPart (for one fused pair pass);
+    its finish gives the ordered-pair counts (bins...)."""
     total = int(np.prod(bins))
 
     def body(hist, R, weight):
         flat = jnp.where(weight > 0, _bin_index(geometry, R, r_max, bins), total)
         return hist.at[flat.reshape(-1)].add(weight.reshape(-1))
 
-    # Unordered pairs only: (b, a) has R -> -R, i.e. (s, z) -> (-s, -z) cylindrical and theta ->
-    # pi - theta angular, and the grids are symmetric under it, so the mirrored histogram adds it.
-    half = _scan_pairs(body, jnp.zeros(total + 1, state.counts.dtype), positions, box, chunk)[:total].reshape(bins)
-    mirrored = half if geometry == "radial" else half[::-1, ::-1] if geometry == "cylindrical" else half[:, ::-1]
-    n = positions.shape[0]
-    volume = box[0] * box[1] * box[2]
-    frame = half + mirrored
-    density = n * (n - 1) / volume
+    def finish(hist):
+        # Unordered pairs only: (b, a) has R -> -R, i.e. (s, z) -> (-s, -z) cylindrical and theta ->
+        # pi - theta angular, and the grids are symmetric under it, so the mirrored histogram adds it.
+        half = hist[:total].reshape(bins)
+        return half + (half if geometry == "radial" else half[::-1, ::-1] if geometry == "cylindrical"
+                       else half[:, ::-1])
+
+    return PairPart(jnp.zeros(total + 1, dtype), body, finish)
+
+
+def add_frame_counts(state: Histogram, frame, n, box) -> Histogram:
+    """state with one frame's ordered-pair counts (histogram_pair_part's finish) of n particles added."""
+    density = n * (n - 1) / (box[0] * box[1] * box[2])
     blocks = None if state.blocks is None else _block_update_core(state.blocks, frame / density)
     return Histogram(state.counts + frame, state.pair_density + density, state.frames + 1, blocks)
+
+
+@functools.partial(jax.jit, static_argnames=("geometry", "r_max", "chunk"))
+def _histogram_update_core(state, positions, box, geometry, r_max, chunk):
+    part = histogram_pair_part(geometry, r_max, state.counts.shape, state.counts.dtype)
+    frame, = run_pair_parts((part,), positions, box, chunk)
+    return add_frame_counts(state, frame, positions.shape[0], box)
 
 
 def _distribution(geometry, positions_frames, box, r_max, bins, exclusion, chunk, errors=False):
