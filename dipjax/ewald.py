@@ -190,15 +190,19 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
-    """Real-space part over a Dense neighbour list idx (N, M); positions (N, 3) -> (N, 3)."""
-    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, box)
-    mask = valid & (Rx * Rx + Ry * Ry + Rz * Rz < r_cut**2)
-    # harmless filler where masked, so the kernel and its gradient stay finite
-    Rx = jnp.where(mask, Rx, r_cut)
-    Ry = jnp.where(mask, Ry, 0.0)
-    Rz = jnp.where(mask, Rz, 0.0)
-    u = tensors.real_space_components(Rx, Ry, Rz, field, xi, c_s, c_t)
-    return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=1) for c in u], axis=-1)
+    """Real-space part over a Dense neighbour list idx (N, M); positions (N, 3) -> (N, 3), in blocks of
+    neighbors.PAIR_ROW_BLOCK rows."""
+    def block(rows, rows_idx):
+        (Rx, Ry, Rz), valid = neighbors.pair_components(positions, rows_idx, box, rows)
+        mask = valid & (Rx * Rx + Ry * Ry + Rz * Rz < r_cut**2)
+        # harmless filler where masked, so the kernel and its gradient stay finite
+        Rx = jnp.where(mask, Rx, r_cut)
+        Ry = jnp.where(mask, Ry, 0.0)
+        Rz = jnp.where(mask, Rz, 0.0)
+        u = tensors.real_space_components(Rx, Ry, Rz, field, xi, c_s, c_t)
+        return jnp.stack([jnp.sum(jnp.where(mask, c, 0.0), axis=1) for c in u], axis=-1)
+
+    return neighbors.map_row_blocks(block, positions, idx)
 
 
 def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t, mesh_dtype=None):

@@ -25,13 +25,20 @@ def near_field_velocity(positions, idx, scene: Scene):
 
     The pairs closer than 4 are first packed into a compact list (about (4 / list cutoff)^3 of the
     slots), so the tabulated functions are evaluated only where they act; a row with more such
-    pairs than the compact width falls back to the full list (lax.cond), so none is dropped.
+    pairs than the compact width falls back to the full list (lax.cond), so none is dropped. Evaluated in blocks of neighbors.PAIR_ROW_BLOCK rows (memory).
     """
+    return neighbors.map_row_blocks(lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene),
+                                    positions, idx)
+
+
+def _near_field_rows(positions, rows, idx, scene: Scene):
+    """near_field_velocity of the spheres at rows (b, 3), whose listed neighbours are idx (b, M)."""
+    n = positions.shape[0]
+
     def components(near_idx):
-        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box)
+        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box, rows)
         if scene.walls:  # z is not periodic for short-range physics: the direct z separation
-            n = positions.shape[0]
-            Z = positions[jnp.minimum(near_idx, n - 1), 2] - positions[:, None, 2]
+            Z = positions[jnp.minimum(near_idx, n - 1), 2] - rows[:, None, 2]
         return (X, Y, Z), ok
 
     (Rx, Ry, Rz), valid = components(idx)
@@ -47,8 +54,8 @@ def near_field_velocity(positions, idx, scene: Scene):
 
     if width >= idx.shape[1]:
         return summed(idx, close)
-    compact, overflow = neighbors.compact(idx, close, width)
-    return jax.lax.cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < idx.shape[0]))
+    compact, overflow = neighbors.compact(idx, close, width, n)
+    return jax.lax.cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
 
 
 def velocity(positions, idx, scene: Scene):

@@ -264,15 +264,17 @@ def pair_displacements(positions, idx, box):
     return R, valid
 
 
-def pair_components(positions, idx, box):
+def pair_components(positions, idx, box, rows=None):
     """Minimum-image components (Rx, Ry, Rz), each (N, M), and valid (N, M), as pair_displacements
-    but component-major (vectorises on CPU)."""
+    but component-major (vectorises on CPU). rows: the positions (b, 3) of the rows of a block of
+    idx (b, M) (map_row_blocks), by default all of them."""
     n = positions.shape[0]
+    rows = positions if rows is None else rows
     valid = idx < n
     j = jnp.minimum(idx, n - 1)
     comps = []
     for d in range(3):
-        dd = positions[j, d] - positions[:, d][:, None]
+        dd = positions[j, d] - rows[:, d][:, None]
         comps.append(dd - box[d] * jnp.round(dd / box[d]))
     return tuple(comps), valid
 
@@ -285,17 +287,40 @@ def same_side_of_walls(positions, idx, box):
     return jnp.abs(dz) <= 0.5 * box[2]
 
 
-def compact(idx, mask, k: int):
+def compact(idx, mask, k: int, n: int | None = None):
     """The listed neighbours where `mask` holds, packed into the first k slots of each row.
 
-    idx (N, M) Dense indices, mask (N, M) bool, k static. Returns (idx_k (N, k) with N marking an
+    idx (N, M) Dense indices, mask (N, M) bool, k static; n: the number of spheres (the empty-slot
+    marker), by default N (give it for a block of rows). Returns (idx_k (N, k) with n marking an
     empty slot, overflow bool: some row had more than k). A cumulative-sum scatter, O(N M).
     """
-    n = idx.shape[0]
+    n = idx.shape[0] if n is None else n
     position = jnp.cumsum(mask, axis=1) - 1
     target = jnp.where(mask, jnp.minimum(position, k), k)  # slot k collects the unused and the excess
-    out = jnp.full((n, k + 1), n, idx.dtype)
-    rows = jnp.arange(n)[:, None]
+    out = jnp.full((idx.shape[0], k + 1), n, idx.dtype)
+    rows = jnp.arange(idx.shape[0])[:, None]
     out = out.at[rows, target].set(jnp.where(mask, idx, n), mode="drop")
     overflow = jnp.any(position[:, -1] >= k)
     return out[:, :k], overflow
+
+
+#: Rows of a pair sum evaluated at once (map_row_blocks): bounds its (rows, M) pair arrays, which
+#: at N = 1e5 took 1.1 GB (real space) and 0.8 GB (near field) unblocked.
+PAIR_ROW_BLOCK = 16384
+
+
+def map_row_blocks(fn, positions, idx):
+    """fn(rows (b, 3), idx_rows (b, M)) -> (b, k), over blocks of PAIR_ROW_BLOCK rows; returns (N, k).
+
+    At most PAIR_ROW_BLOCK rows it is fn(positions, idx); beyond, a lax.map over blocks (the last
+    padded with empty rows)."""
+    n, m = idx.shape
+    if n <= PAIR_ROW_BLOCK:
+        return fn(positions, idx)
+    blocks = -(-n // PAIR_ROW_BLOCK)
+    pad = blocks * PAIR_ROW_BLOCK - n
+    rows = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
+    padded = jnp.concatenate([idx, jnp.full((pad, m), n, idx.dtype)])
+    out = jax.lax.map(lambda a: fn(*a), (rows.reshape(blocks, PAIR_ROW_BLOCK, 3),
+                                         padded.reshape(blocks, PAIR_ROW_BLOCK, m)))
+    return out.reshape(blocks * PAIR_ROW_BLOCK, -1)[:n]

@@ -68,3 +68,24 @@ def test_full_rows_and_full_cells_are_flagged():
     # The flag is sticky: a later build of a harmless configuration keeps it until reallocation.
     assert rebuild(jnp.asarray(x), crowded).did_buffer_overflow
     assert not rebuild(jnp.asarray(x), nbrs).did_buffer_overflow
+
+
+def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
+    # Row blocks bound the (rows, M) pair arrays only: real-space Ewald and near-field sums agree with
+    # the one-block sums to round-off (the same terms; 1e-13 relative, float64).
+    from dipjax import Scene, ewald, mobility, packing
+
+    scene = Scene.create(100, (11.0, 11.0, 11.0), tol=1e-3)
+    x = jnp.asarray(packing.pack(scene, seed=0))
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    c_s, c_t = scene.kernel_coefficients
+
+    def sums():  # a fresh jit each time: the block size is read at tracing
+        real = jax.jit(lambda: ewald.real_space_velocity(x, idx, scene.box, scene.xi, scene.field, scene.r_cut,
+                                                         c_s, c_t))()
+        return np.asarray(real), np.asarray(jax.jit(lambda: mobility.near_field_velocity(x, idx, scene))())
+
+    whole = sums()
+    monkeypatch.setattr(neighbors, "PAIR_ROW_BLOCK", 30)  # 100 rows -> 4 blocks, the last padded
+    for blocked, one in zip(sums(), whole):
+        np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
