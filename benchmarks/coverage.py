@@ -165,6 +165,20 @@ def guidance(runs, length, skip, args):
                 rule="steps = max(length (sd / (r |Pi|))^2, MIN_TAUS tau); sd: spread of the replicas' run means")
 
 
+def guidance_table(result) -> str:
+    """The run-length guidance of a coverage.json as a plain-text table (for the README and
+    `dipjax analyze --help`), every number copied from the JSON."""
+    rows = ["phi   runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%"]
+    for phi, g in sorted(result["guidance"].items(), key=lambda kv: float(kv[0])):
+        need = g["steps_after_transient_for_relative_error"]
+        tau = f"{g['tau_pressure_steps_median']:.0f} [{g['tau_pressure_time_median']:.2g}]"
+        total = g["steps_used"] + g["skip_steps"]
+        rows.append(f"{float(phi):<5g} {g['replicas']:>3d} x {total:<6d} {g['skip_steps']:>8d}"
+                    f"   {tau:<20s}  {g['converged_runs']:>3d}/{g['replicas']:<3d}   {g['pressure_mean']:>10.2e}"
+                    f"   {need['0.1']:>12d}  {need['0.01']:>7d}")
+    return "\n".join(rows)
+
+
 def report(args):
     env = environment.describe("float64")
     result = dict(description="coverage of single-run 1/2-sigma errors of dipjax analyze against the replica mean",
@@ -214,6 +228,8 @@ def report(args):
                  for q in per_source["in_scan"][0]}
         result["phis"][str(phi)]["error_in_scan_over_frames_median"] = ratio
         print(phi, json.dumps({k: rows[k]["all"] for k in rows}), flush=True)
+    result["guidance_table"] = guidance_table(result)
+    print(result["guidance_table"])
     result["wall_s"] = time.perf_counter() - t0
     result["load_average_after"] = environment.describe("float64")["load_average"]
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
