@@ -493,8 +493,51 @@ def test_stresslets_exact_overflow_flag_and_bad_input():
     x, box = _config()
     got = exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=1)
     assert bool(got.overflow)  # more near pairs than one per target in some chunk: flagged
+    assert bool(exact.stress_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=1).overflow)
     with pytest.raises(ValueError, match="near_per_particle"):
         exact.stresslets_exact(jnp.asarray(x), jnp.asarray(box), Z, near_per_particle=0)
+
+
+def test_compaction_matches_flatnonzero():
+    """exact._compact (bit-packed words, popcounts) against NumPy's flatnonzero: exact integers,
+    across word boundaries and a padded last word (40 x 33 entries), with fewer entries than the
+    budget, more, and none."""
+    from dipjax.observables import exact
+    compact = jax.jit(exact._compact, static_argnums=1)
+    for p in (0.05, 0.3, 0.0):
+        m = np.random.default_rng(1).random((40, 33)) < p
+        flat, used, count = compact(jnp.asarray(m), 100)
+        assert int(count) == m.sum()
+        assert np.array_equal(np.asarray(flat)[np.asarray(used)], np.flatnonzero(m)[:100])
+        assert int(np.asarray(used).sum()) == min(100, m.sum())
+
+
+def test_stress_exact_pair_once_sums_on_a_lattice_ordered_configuration():
+    """stress_exact visits each pair once, by cyclic index offset, after a fixed relabelling. On a
+    lattice listed in lattice order the near pairs crowd into few offsets: without the relabelling
+    some block of 4 offsets would hold more than its budget (checked here by counting), with it
+    the sum equals the per-particle stresslets summed, and nothing overflows."""
+    from dipjax.observables import exact
+    k = np.arange(4)
+    x = 2.3 * np.stack(np.meshgrid(k, k, k, indexing="ij"), -1).reshape(-1, 3) + 0.01 * np.arange(64)[:, None] % 0.05
+    box = np.full(3, 9.2)
+    n, chunk, npp = 64, 4, 40
+
+    def block_counts(order):
+        y = x[order]
+        off = np.arange(1, n // 2 + 1)
+        R = y[(np.arange(n)[None] + off[:, None]) % n] - y[None]
+        r = np.linalg.norm(R - box * np.round(R / box), axis=-1)
+        return (r < 4.0).reshape(-1, chunk, n).sum(axis=(1, 2))
+    assert block_counts(np.arange(n)).max() > chunk * npp            # lattice order: would overflow
+    order = np.asarray(exact.relabelled(jnp.arange(n)[:, None]))[:, 0]
+    assert block_counts(order).max() < chunk * npp
+    xs, b = jnp.asarray(x), jnp.asarray(box)
+    st = exact.stress_exact(xs, b, Z, chunk=chunk, near_per_particle=npp)
+    assert not bool(st.overflow)
+    want = np.asarray(exact.stresslets_exact(xs, b, Z).stresslets).sum(0) / box.prod()
+    # the same pair terms summed in another order: rounding only
+    np.testing.assert_allclose(np.asarray(st.sigma), want, atol=1e-12 * np.abs(want).max())
 
 
 @pytest.mark.slow  # compiles the gradient of the whole pair loop: ~15 s idle, minutes when loaded

@@ -20,8 +20,10 @@ stresslets eps E0^2 a^3, stresses and pressures eps E0^2.
 Cost: one pass over the pairs; the chosen mechanisms are summed in the pair functions (their
 components add), so the far field takes 11 pair reductions, as many as the paper's two sums. The
 exact correction (exact - far field) is evaluated only on the pairs closer than 4, compacted per
-chunk of targets into a fixed budget (near_per_particle per target); `overflow` says when a chunk
-had more near pairs than its budget (then some corrections are missing: raise the budget).
+block into a fixed budget (near_per_particle per target or per pair offset); `overflow` says when
+a block had more near pairs than its budget (then some corrections are missing: raise the budget).
+`stress_exact` (what analyze uses) visits each unordered pair once, like `stress.stresslet_sums`:
+half the far-field arithmetic and half the near-field evaluations of `stresslets_exact`.
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ import numpy as np
 
 from dipjax import nearfield
 from dipjax.observables._common import (_check_box, _check_cutoff, _check_field, _check_positions,
-                                        _default_chunk, _scan_targets)
+                                        _default_chunk, _pair_chunk, _scan_targets, PairPart, run_pair_parts)
 
 #: Mechanisms of the exact stresslets (nearfield.STRESSLET_MECHANISMS); the paper's Sigma^p is icep + h.
 EXACT_MECHANISMS = nearfield.STRESSLET_MECHANISMS
@@ -61,54 +63,140 @@ class ExactStress(NamedTuple):
 
 
 
+def _far_invariants(mechanisms):
+    """(f1, ..., f6) of the summed O(R^-3) far field, per unit R^-3 (nearfield.stresslet_tensor's form)."""
+    far = sum(np.asarray(nearfield.FAR_STRESSLET_COEFFICIENTS[m]) for m in mechanisms) * math.pi
+    return tuple(float(f) for f in nearfield.stresslet_invariants(far))
+
+
+def _far_sums(R, w, e, f):
+    """The far-field pair terms of a block, reduced along its last axis: sum w (f1 c^2 + f3) n_i n_j
+    (6, upper triangle), sum w (f2 c^2 + f4), sum w c n (3), sum w; w = (weight) R^-3 (0 off)."""
+    x, y, z = R
+    inv = jax.lax.rsqrt(jnp.where(w != 0, x * x + y * y + z * z, 1.0))
+    h = (x * inv, y * inv, z * inv)
+    c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]
+    c2 = c * c
+    wnn = w * (f[0] * c2 + f[2])
+    return ([jnp.sum(wnn * h[i] * h[j], axis=-1) for i in range(3) for j in range(i, 3)]
+            + [jnp.sum(w * (f[1] * c2 + f[3]), axis=-1)] + [jnp.sum(w * c * h[i], axis=-1) for i in range(3)]
+            + [jnp.sum(w, axis=-1)])
+
+
+def _far_tensor(sums, e, f):
+    """Assemble the (..., 3, 3) far-field stresslet sums from `_far_sums`."""
+    upper = {(i, j): k for k, (i, j) in enumerate((i, j) for i in range(3) for j in range(i, 3))}
+    nn = jnp.stack([jnp.stack([sums[upper[min(i, j), max(i, j)]] for j in range(3)], -1) for i in range(3)], -2)
+    v = jnp.stack(sums[7:10], -1)
+    ve = v[..., :, None] * e
+    eye = jnp.eye(3, dtype=e.dtype)
+    return (nn + sums[6][..., None, None] * eye + f[4] * (ve + jnp.swapaxes(ve, -1, -2))
+            + (f[5] * sums[10])[..., None, None] * jnp.outer(e, e))
+
+
+#: Mask bits packed per word in `_compact`.
+_WORD = 32
+
+
+def _compact(mask, budget):
+    """Indices of the first `budget` True entries of mask (any shape; flat order), by a gather
+    rather than jnp.nonzero's scatter: the mask is packed into 32-bit words, slot k finds its word
+    by a binary search in the running popcount (a cumsum 32x shorter than over the entries) and its
+    bit by prefix popcounts in that word (measured 2.5x cheaper than a cumsum over the entries).
+    Returns (flat (budget,) int32, used (budget,) bool, count: the number of True entries)."""
+    m = mask.ravel()
+    words = jnp.pad(m, (0, (-m.size) % _WORD)).reshape(-1, _WORD).astype(jnp.uint32)
+    code = jnp.sum(words << jnp.arange(_WORD, dtype=jnp.uint32), axis=1, dtype=jnp.uint32)
+    bits = jax.lax.population_count(code).astype(jnp.int32)
+    running = jnp.cumsum(bits)
+    slots = jnp.arange(1, budget + 1, dtype=jnp.int32)
+    word = jnp.minimum(jnp.searchsorted(running, slots, side="left", method="scan_unrolled"), bits.size - 1)
+    rank = slots - (running[word] - bits[word])               # 1-based rank of the slot within its word
+    c = code[word]
+    below = [jax.lax.population_count(c & np.uint32((1 << (i + 1)) - 1)).astype(jnp.int32) < rank
+             for i in range(_WORD)]
+    flat = jnp.minimum(word * _WORD + sum(b.astype(jnp.int32) for b in below), m.size - 1)
+    return flat, slots <= running[-1], running[-1]
+
+
+def _near_corrections(R, near, budget, e, mechanisms):
+    """(exact - far field) stresslets of the near pairs of a block, compacted into `budget` slots.
+
+    Returns (S (budget, 3, 3), 0 in unused slots; flat (budget,) index of each slot's pair in the
+    block (`_compact`); the block's near count)."""
+    x, y, z = R
+    flat, used, count = _compact(near, budget)
+    Rn = jnp.stack([x.ravel()[flat], y.ravel()[flat], z.ravel()[flat]], -1)
+    Rn = jnp.where(used[:, None], Rn, 3.0 * e)                        # a safe separation when unused
+    rn = jnp.sqrt(jnp.sum(Rn * Rn, axis=-1))
+    d = (nearfield.near_stresslet_components(rn, mechanisms)
+         - nearfield.far_field_stresslet_components(rn, mechanisms))
+    return nearfield.stresslet_tensor(jnp.where(used[:, None], d, 0.0), Rn / rn[:, None], e), flat, count
+
+
 @functools.partial(jax.jit, static_argnames=("chunk", "budget", "mechanisms"))
 def _exact_core(positions, box, e, cutoff, chunk, budget, mechanisms):
     n = positions.shape[0]
-    dt = positions.dtype
-    eye = jnp.eye(3, dtype=dt)
-    ee = jnp.outer(e, e)
+    f = _far_invariants(mechanisms)
     near_cut2 = float(nearfield.CUTOFF) ** 2
-    far = sum(np.asarray(nearfield.FAR_STRESSLET_COEFFICIENTS[m]) for m in mechanisms) * math.pi
-    f1, f2, f3, f4, f5, f6 = (float(f) for f in nearfield.stresslet_invariants(far))
 
     def body(overflow, R, valid, _):
         x, y, z = R
         r2 = x * x + y * y + z * z
         ok = valid & (r2 < cutoff**2) & (r2 > 0)
-        inv = jax.lax.rsqrt(jnp.where(ok, r2, 1.0))
-        w = jnp.where(ok, inv**3, 0.0)                                   # R^-3
-        h = (x * inv, y * inv, z * inv)
-        c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]
-        c2 = c * c
-        # far field for every pair: 11 reductions, as many as the paper's two sums
-        wnn = w * (f1 * c2 + f3)
-        q = {(i, j): jnp.sum(wnn * h[i] * h[j], axis=1) for i in range(3) for j in range(i, 3)}
-        nn = jnp.stack([jnp.stack([q[min(i, j), max(i, j)] for j in range(3)], -1) for i in range(3)], -2)
-        iso = jnp.sum(w * (f2 * c2 + f4), axis=1)
-        v = jnp.stack([jnp.sum(w * c * h[i], axis=1) for i in range(3)], axis=1)
-        ve = v[:, :, None] * e[None, None, :]
-        s0 = jnp.sum(w, axis=1)
-        out = nn + iso[:, None, None] * eye + f5 * (ve + jnp.swapaxes(ve, 1, 2)) + (f6 * s0)[:, None, None] * ee
-        # exact - far field on the near pairs, compacted into `budget` slots
-        near = ok & (r2 < near_cut2)
-        # compaction by a gather (binary search in the running count) rather than jnp.nonzero's
-        # scatter: slot k holds the (k+1)-th near pair of the chunk (measured ~2x cheaper on CPU)
-        running = jnp.cumsum(near.ravel().astype(jnp.int32))
-        count = running[-1]
-        slots = jnp.arange(1, budget + 1, dtype=jnp.int32)
-        flat = jnp.minimum(jnp.searchsorted(running, slots, side="left", method="scan_unrolled"), near.size - 1)
-        used = slots <= count
-        Rn = jnp.stack([x.ravel()[flat], y.ravel()[flat], z.ravel()[flat]], -1)
-        Rn = jnp.where(used[:, None], Rn, 3.0 * e)                        # a safe separation when unused
-        rn = jnp.sqrt(jnp.sum(Rn * Rn, axis=-1))
-        d = (nearfield.near_stresslet_components(rn, mechanisms)
-             - nearfield.far_field_stresslet_components(rn, mechanisms))
-        S = nearfield.stresslet_tensor(jnp.where(used[:, None], d, 0.0), Rn / rn[:, None], e)
+        w = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, r2, 1.0)) ** 3, 0.0)   # R^-3
+        out = _far_tensor(_far_sums(R, w, e, f), e, f)                    # every pair: 11 reductions
+        S, flat, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
         out = out + jax.ops.segment_sum(S, flat // n, num_segments=chunk)
         return overflow | (count > budget), out
 
     overflow, out = _scan_targets(body, jnp.asarray(False), positions, box, chunk)
     return ExactStresslets(out, overflow)
+
+
+def exact_pair_part(e, cutoff, dtype, mechanisms=PAPER_MECHANISMS, near_per_particle=NEAR_PER_PARTICLE) -> PairPart:
+    """The exact pair stresslets summed over unordered pairs as a PairPart (for one fused pair pass,
+    observables.run_pair_parts): e (3,) unit field, cutoff scalar. Its finish gives
+    (sum_a S_a (3, 3) in eps E0^2 a^3, overflow). The near-pair budget of a block of k offsets is
+    k * near_per_particle: run it on `relabelled` positions (totals do not depend on labels)."""
+    mechanisms = nearfield._check_mechanisms(mechanisms)
+    near_per_particle = _check_budget(near_per_particle)
+    f = _far_invariants(mechanisms)
+    near_cut2 = float(nearfield.CUTOFF) ** 2
+
+    def body(carry, R, weight):
+        sums, corr, overflow = carry
+        x, y, z = R
+        budget = x.shape[0] * near_per_particle
+        r2 = x * x + y * y + z * z
+        ok = (weight > 0) & (r2 < cutoff**2) & (r2 > 0)
+        w = jnp.where(ok, weight * jax.lax.rsqrt(jnp.where(ok, r2, 1.0)) ** 3, 0.0)
+        sums = sums + jnp.stack([jnp.sum(t) for t in _far_sums(R, w, e, f)])
+        S, flat, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
+        corr = corr + jnp.einsum("k,kij->ij", weight.ravel()[flat], S)
+        return sums, corr, overflow | (count > budget)
+
+    def finish(carry):
+        sums, corr, overflow = carry
+        # each unordered pair gives both spheres the same stresslet (nearfield.pair_stresslets)
+        return 2.0 * (_far_tensor(list(sums), e, f) + corr), overflow
+
+    return PairPart((jnp.zeros(11, dtype), jnp.zeros((3, 3), dtype), jnp.asarray(False)), body, finish)
+
+
+def relabelled(positions):
+    """positions (N, 3) in a fixed pseudo-random order. The pair sums take the pairs by cyclic
+    index offset; relabelled, the near pairs spread evenly over the offset blocks whatever order
+    the particles come in (a lattice or cell-sorted order would put them all in the first blocks
+    and overflow their budget). Totals over pairs do not depend on the labels."""
+    return positions[np.random.default_rng(13).permutation(positions.shape[0])]
+
+
+@functools.partial(jax.jit, static_argnames=("chunk", "near_per_particle", "mechanisms"))
+def _exact_sums_core(positions, box, e, cutoff, chunk, near_per_particle, mechanisms):
+    part = exact_pair_part(e, cutoff, positions.dtype, mechanisms, near_per_particle)
+    total, overflow = run_pair_parts((part,), relabelled(positions), box, chunk)[0]
+    return ExactStress(total / jnp.prod(box), overflow)
 
 
 def stresslets_exact(positions, box, field, cutoff=None, *, mechanisms=PAPER_MECHANISMS, chunk=None,
@@ -127,20 +215,30 @@ def stresslets_exact(positions, box, field, cutoff=None, *, mechanisms=PAPER_MEC
     cutoff = _check_cutoff(cutoff, box, positions.dtype)
     chunk = _default_chunk(positions.shape[0], chunk)
     mechanisms = nearfield._check_mechanisms(mechanisms)
+    return _exact_core(positions, box, e, cutoff, chunk=chunk, budget=int(chunk * _check_budget(near_per_particle)),
+                       mechanisms=mechanisms)
+
+
+def _check_budget(near_per_particle):
     if isinstance(near_per_particle, bool) or not isinstance(near_per_particle, (int, np.integer)) \
             or near_per_particle < 1:
         raise ValueError(f"near_per_particle={near_per_particle!r}: a positive int is required")
-    return _exact_core(positions, box, e, cutoff, chunk=chunk, budget=int(chunk * near_per_particle),
-                       mechanisms=mechanisms)
+    return int(near_per_particle)
 
 
 def stress_exact(positions, box, field, cutoff=None, *, mechanisms=PAPER_MECHANISMS, chunk=None,
                  near_per_particle=NEAR_PER_PARTICLE):
-    """Particle stress Sigma = sum_a S_a / V from `stresslets_exact` (same arguments):
-    ExactStress(sigma (3, 3) in eps E0^2, overflow)."""
-    s = stresslets_exact(positions, box, field, cutoff, mechanisms=mechanisms, chunk=chunk,
-                         near_per_particle=near_per_particle)
-    return ExactStress(jnp.sum(s.stresslets, axis=0) / jnp.prod(jnp.asarray(box, s.stresslets.dtype)), s.overflow)
+    """Particle stress Sigma = sum_a S_a / V of `stresslets_exact` (same arguments), summed directly
+    with each pair visited once (`_scan_pairs`; chunk counts pair offsets, near_per_particle the
+    near-pair budget per particle and offset): ExactStress(sigma (3, 3) in eps E0^2, overflow).
+    Pure and jittable (the analysis frame loop calls it under jit)."""
+    positions = _check_positions(positions)
+    box = _check_box(box, positions.dtype)
+    e = _check_field(field, positions.dtype)
+    cutoff = _check_cutoff(cutoff, box, positions.dtype)
+    return _exact_sums_core(positions, box, e, cutoff, chunk=_pair_chunk(positions.shape[0], chunk),
+                            near_per_particle=_check_budget(near_per_particle),
+                            mechanisms=nearfield._check_mechanisms(mechanisms))
 
 
 def pressure_exact(stress: ExactStress):
@@ -206,7 +304,12 @@ def pressure_by_gap(positions, box, field, edges=(0.0, 0.01, 0.03, 0.1, 0.3, 1.0
 
     def trace(mechanisms):
         comp = np.array(nearfield.far_field_stresslet_components(jnp.asarray(r), mechanisms))
-        comp[near] = sum(np.asarray(nearfield.pair_stresslet_components(jnp.asarray(r[near]), m)) for m in mechanisms)
+        # padded to a power of two: a few compiled shapes however the near count varies by frame
+        rn = r[near]
+        padded = np.full(1 << max(int(rn.size - 1).bit_length(), 4), 3.0)
+        padded[:rn.size] = rn
+        comp[near] = sum(np.asarray(nearfield.pair_stresslet_components(jnp.asarray(padded), m))
+                         for m in mechanisms)[:rn.size]
         f1, f2, f3, f4, f5, f6 = nearfield.stresslet_invariants(comp.T)
         return f1 * c * c + 3 * (f2 * c * c + f4) + f3 + 2 * f5 * c * c + f6   # tr S of one sphere
 
