@@ -64,10 +64,13 @@ def simulate(args):
     t0 = time.perf_counter()
     for seed in range(*args.seeds):
         path = run_path(args.dir, args.phi, seed)
-        if os.path.exists(path) and io.last_step(path) == args.steps:
+        done = io.last_step(path) if os.path.exists(path) else None
+        if done == args.steps:
             continue                                        # finished in an earlier turn
-        driver.simulate(scene, packing.pack(scene, seed=seed), args.steps, save_every=args.save_every,
-                        sample_every=args.sample_every, out=path, progress=False, overwrite=True, **SAME_SCENE)
+        resume = done is not None and os.path.exists(path + ".ckpt")   # stopped by an earlier turn's time limit
+        driver.simulate(scene, None if resume else packing.pack(scene, seed=seed), args.steps,
+                        save_every=args.save_every, sample_every=args.sample_every, out=path, progress=False,
+                        overwrite=not resume, resume=resume, **SAME_SCENE)
         print(f"phi {args.phi} seed {seed} done ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
