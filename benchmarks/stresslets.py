@@ -2,9 +2,13 @@
 
     python benchmarks/stresslets.py [--n 1000] [--repeat 15] [--science-n 500]
 
-1. Cost: per-frame time of `stresslets_exact` (all three mechanisms) and of the paper's
-   `observables.stresslets` (icep + h), side by side in one process, jitted, N = n at phi = 0.3
-   from a hard-sphere packing (target: exact <= 1.5x paper).
+1. Cost, side by side in one process, jitted, N = n at phi = 0.3 from a hard-sphere packing, the
+   calls interleaved round by round:
+   - the totals analyze uses: `exact.stress_exact` (icep + h, each pair once) against the paper's
+     `stress.stresslet_sums` (target: exact <= 1.5x paper);
+   - in analyze's fused pair pass: the paper's sums alone against the paper's sums plus the
+     exact part in the same pass (run_pair_parts: one gather and minimum image per pair);
+   - per particle: `exact.stresslets_exact` against `stress.stresslets`.
 2. Science (no dynamics): at phi = 0.1 ... 0.5 from hard-sphere packings (dipjax.packing: an
    equilibrium hard-sphere structure, not the field-driven one of the paper's runs), the paper's
    and the exact normal stresses and Pi, and the DEP stress with Pi_dep / Pi_exact.
@@ -17,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 
 import jax
@@ -26,7 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from dipjax import neighbors, packing
-from dipjax.observables import exact, stress
+from dipjax.observables import exact, pair_chunk, run_pair_parts, stress
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import environment
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 Z = jnp.array([0.0, 0.0, 1.0])
@@ -62,19 +70,45 @@ def main(argv=None):
     box = box_for(args.n, 0.3)
     x = jnp.asarray(packing.random_packing(args.n, box, seed=0))
     b = jnp.asarray(box)
-    t = timed({"paper": lambda: stress.stresslets(x, b, Z),
-               "exact": lambda: exact.stresslets_exact(x, b, Z),
-               "exact_dep": lambda: exact.stresslets_exact(x, b, Z, mechanisms=exact.EXACT_MECHANISMS),
-               "exact_far_only": lambda: exact.stresslets_exact(x, b, Z, near_per_particle=1)}, args.repeat)
-    ov = bool(exact.stresslets_exact(x, b, Z).overflow)
+    cut = float(np.min(box) / 2)
+    chunk = pair_chunk(args.n, None)
+
+    @jax.jit
+    def fused_paper(x):
+        return run_pair_parts((stress.stresslet_pair_part(Z, cut, x.dtype),), x, b, chunk)
+
+    @jax.jit
+    def fused_paper_exact(x):   # analyze's pass: the exact part beside the paper's, on relabelled positions
+        return run_pair_parts((stress.stresslet_pair_part(Z, cut, x.dtype), exact.exact_pair_part(Z, cut, x.dtype)),
+                              exact.relabelled(x), b, chunk)
+
+    load_before = environment.describe("float64")
+    t = timed({"paper_sums": lambda: stress.stresslet_sums(x, b, Z),
+               "stress_exact": lambda: exact.stress_exact(x, b, Z),
+               "stress_exact_dep": lambda: exact.stress_exact(x, b, Z, mechanisms=exact.EXACT_MECHANISMS),
+               "stress_exact_far_only": lambda: exact.stress_exact(x, b, Z, near_per_particle=1),
+               "fused_paper": lambda: fused_paper(x),
+               "fused_paper_plus_exact": lambda: fused_paper_exact(x),
+               "paper_per_particle": lambda: stress.stresslets(x, b, Z),
+               "exact_per_particle": lambda: exact.stresslets_exact(x, b, Z)}, args.repeat)
+    ratio = lambda a, c, k: t[a][k] / t[c][k]
     cost = {"n": args.n, "phi": 0.3, "repeat": args.repeat, "seconds_min_median": t,
-            "ratio_exact_over_paper_min": t["exact"][0] / t["paper"][0],
-            "ratio_exact_over_paper_median": t["exact"][1] / t["paper"][1],
-            "ratio_exact_with_dep_over_paper_min": t["exact_dep"][0] / t["paper"][0], "overflow": ov,
-            "what": "per frame, (N, 3, 3) per-particle stresslets. paper: observables.stresslets (icep and h); "
-                    "exact: observables.exact.stresslets_exact (icep + h summed; exact_dep: with dep; "
-                    "exact_far_only: budget of 1 near pair per target, i.e. the far-field pass plus the "
-                    "near-pair compaction without the near-field evaluation: the cost split)"}
+            "ratio_stress_exact_over_paper_sums_min": ratio("stress_exact", "paper_sums", 0),
+            "ratio_stress_exact_over_paper_sums_median": ratio("stress_exact", "paper_sums", 1),
+            "ratio_stress_exact_with_dep_over_paper_sums_min": ratio("stress_exact_dep", "paper_sums", 0),
+            "ratio_fused_paper_plus_exact_over_fused_paper_min": ratio("fused_paper_plus_exact", "fused_paper", 0),
+            "ratio_fused_paper_plus_exact_over_fused_paper_median": ratio("fused_paper_plus_exact", "fused_paper", 1),
+            "ratio_exact_over_paper_per_particle_min": ratio("exact_per_particle", "paper_per_particle", 0),
+            "ratio_exact_over_paper_per_particle_median": ratio("exact_per_particle", "paper_per_particle", 1),
+            "overflow": bool(exact.stress_exact(x, b, Z).overflow) or bool(exact.stresslets_exact(x, b, Z).overflow),
+            "what": "per frame, jitted. paper_sums: stress.stresslet_sums (sum_a S^ICEP_a and S^H_a, each pair "
+                    "once); stress_exact: exact.stress_exact (icep + h; _dep: with dep; _far_only: a near budget "
+                    "of 1 per offset, i.e. the far field and the compaction without the near evaluation: the "
+                    "cost split); fused_*: analyze's single pair pass (run_pair_parts) with the paper's part "
+                    "alone or with exact.exact_pair_part too, i.e. the exact stress's added cost in analyze; "
+                    "*_per_particle: the (N, 3, 3) per-particle stresslets (stress.stresslets, "
+                    "exact.stresslets_exact)",
+            "environment_before": load_before, "load_average_after": environment.describe("float64")["load_average"]}
     print(json.dumps(cost, indent=1), flush=True)
 
     science = []
@@ -91,7 +125,8 @@ def main(argv=None):
 
     out = {"benchmark": "stresslets", "device": str(jax.devices()[0]), "backend": jax.default_backend(),
            "dtype": "float64", "jax": jax.__version__, "python": platform.python_version(),
-           "machine": f"{platform.machine()} {os.cpu_count()} cores, shared with other jobs (loaded)",
+           "machine": f"{platform.machine()} {os.cpu_count()} cores, shared with other jobs (run under the CPU lock)",
+           "environment": environment.describe("float64"),
            "cost": cost, "science": science,
            "notes": "Exact: two-sphere pair stresslets for R < 4, their O(R^-3) far field beyond (the paper's "
                     "tensor forms with the solver's coefficients), pairwise additive; configurations are "

@@ -110,7 +110,75 @@ pr.save("stress_pressure", dict(phi=phis, pressure=pi, pressure_error=pie, press
                                 stress_icep=si, stress_icep_error=sie, stress_h=sh, stress_h_error=she), fig2)"""),
      ("md", "The paper: S^H_xx > 0 and S^H_zz, S^ICEP_zz < 0 in dilute suspensions, sign changes near phi = 0.325,\n"
             "Pi > 0 below phi ~ 0.3 and < 0 above, minimum at 0.45, and a contact stress of at most O(1e-4).\n"
-            "docs/contact_stress.md measures the contact stress and explains why dipjax's is far larger.")])
+            "docs/contact_stress.md measures the contact stress and explains why dipjax's is far larger."),
+     ("md", ("## Exact two-sphere stresslets against the paper's eqs. 11-12\n\n"
+            "`stress_exact` sums, per pair, the exact two-sphere stresslets (icep + h: the same two mechanisms as the\n"
+            "paper's Sigma^p) for R < 4 and their exact O(R^-3) far field beyond. The far-field coefficients differ\n"
+            "from the paper's: eq. 11 is 1/(8 pi) of the exact slip stresslet with a spurious trace, eq. 12 is\n"
+            "3/(16 pi) of the traceless Faxen stresslet and lacks the pressure moment, so the leading-order pressure\n"
+            "is -8 pi times the paper's (tests/test_stresslets.py). Approximations kept: pairwise additivity, the\n"
+            "R^-3 far field beyond R = 4, stresslets held at their R = 2.001 values below a gap of 1e-3.\n"
+            "Both on the same axes (paper: ICEP + H; error bars of the sum added in quadrature, indicative):")),
+     ("code", """sx, sxe = stack("stress_exact")
+fig4 = dplot.normal_stresses(phis, {"paper eqs. 11-12": si + sh, "exact stresslets": sx},
+                             {"paper eqs. 11-12": np.hypot(sie, she), "exact stresslets": sxe})
+for ax in fig4.axes:
+    ax.set_yscale("symlog", linthresh=1e-4)
+fig5 = dplot.pressure(phis, {"Pi paper eqs. 11-12": pi, "Pi exact stresslets": px},
+                      {"Pi paper eqs. 11-12": pie, "Pi exact stresslets": pxe})
+fig5.axes[0].set_yscale("symlog", linthresh=1e-4)
+display(fig4, fig5)
+for k, p in enumerate(phis):
+    print(f"phi={p:5.3f}  paper: Sigma_xx={si[k,0,0]+sh[k,0,0]:+.2e} Sigma_zz={si[k,2,2]+sh[k,2,2]:+.2e} Pi={pi[k]:+.2e}   "
+          f"exact: Sigma_xx={sx[k,0,0]:+.2e} Sigma_zz={sx[k,2,2]:+.2e} Pi={px[k]:+.2e}")
+pr.save("exact_vs_paper", dict(phi=phis, stress_paper=si + sh, stress_exact=sx, stress_exact_error=sxe,
+                               pressure_paper=pi, pressure_paper_error=pie, pressure_exact=px,
+                               pressure_exact_error=pxe), fig5)"""),
+     ("md", ("Where the difference comes from: each pair's contribution to Pi, binned by its gap h = |R| - 2 and\n"
+            "averaged over 20 frames after the transient (`observables.exact.pressure_by_gap`; the bins sum to the\n"
+            "per-frame totals; the last bin runs to the cutoff min(box)/2). Paper: eqs. 11-12 at every separation; exact: the two-sphere stresslets; DEP: the Maxwell and\n"
+            "DEP-motion stresslets, which the paper leaves out (shown apart, not in Pi).")),
+     ("code", """import h5py
+from dipjax.observables import exact
+
+# gaps below 1e-3 use the stresslets held at R = 2.001 (the tables' end): their share is printed
+EDGES = (0.0, 1e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 2.0)
+
+def by_gap(phi, frames=20):
+    scene = pr.scene_for(phi)
+    with h5py.File(pr.run(phi), "r") as f:
+        steps = f["particles/all/position/step"][()]
+        pos = f["particles/all/position/value"][np.nonzero(steps >= pr.skip_steps())[0]]
+    rows = [exact.pressure_by_gap(x, np.asarray(scene.box), np.asarray(scene.field), edges=EDGES)
+            for x in pos[np.unique(np.linspace(0, len(pos) - 1, frames).astype(int))]]
+    return rows[0]["edges"], {k: np.mean([r[k] for r in rows], axis=0) for k in ("pairs", "paper", "exact", "dep")}
+
+gap_phis = [p for p in phis if p in (0.1, 0.3, 0.5)] or list(phis)
+gaps = {p: by_gap(p) for p in gap_phis}
+fig6, axs = plt.subplots(1, len(gap_phis), figsize=(4.2 * len(gap_phis), 3.4), squeeze=False)
+for ax, p in zip(axs[0], gap_phis):
+    edges, g = gaps[p]
+    k = np.arange(len(edges) - 1)
+    for off, name in ((-0.27, "paper"), (0.0, "exact"), (0.27, "dep")):
+        ax.bar(k + off, g[name], 0.27, label={"paper": "paper eqs. 11-12", "exact": "exact (icep + h)", "dep": "DEP"}[name])
+    ax.set_xticks(k, [f"{lo:g}-{hi:.2g}" for lo, hi in zip(edges[:-1], edges[1:])], rotation=45, fontsize=7)
+    ax.set_yscale("symlog", linthresh=1e-5); ax.axhline(0, color="0.6", lw=0.5)
+    ax.set_xlabel("gap |R| - 2"); ax.set_title(f"phi = {p:g}"); ax.set_ylabel("share of Pi  [eps E0^2]")
+axs[0][0].legend(fontsize=7)
+fig6.tight_layout()
+display(fig6)
+for p in gap_phis:
+    edges, g = gaps[p]
+    print(f"phi={p:g}")
+    for lo, hi, n_, a, b, d in zip(edges[:-1], edges[1:], g["pairs"], g["paper"], g["exact"], g["dep"]):
+        print(f"  gap {lo:6.3g}-{hi:<6.3g} pairs/particle {n_:6.2f}  paper {a:+.2e}  exact {b:+.2e}  DEP {d:+.2e}")
+    print(f"  totals: paper {sum(g['paper']):+.3e}  exact {sum(g['exact']):+.3e}  "
+          f"share of the exact Pi from gaps < 0.1: {sum(g['exact'][:4]) / sum(g['exact']):.2f}, "
+          f"from gaps < 1e-3 (held at R = 2.001): {g['exact'][0] / sum(g['exact']):.2f}")
+pr.save("pressure_by_gap", {f"phi{p:g}": dict(edges=gaps[p][0], **gaps[p][1]) for p in gap_phis}, fig6)"""),
+     ("md", ("The printed shares say which gaps carry each pressure: the paper's pair terms follow its R^-3 law at every\n"
+            "gap, the exact ones the two-sphere solutions (tests/test_stresslets.py checks them against the method of\n"
+            "reflections, the isolated-sphere limit and truncation convergence)."))])
 
 CONFINE = notebook(
     "Confinement: walls at z = 0 and Lz = 2a/chi (paper Figs. 10-12)",
