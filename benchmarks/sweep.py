@@ -49,8 +49,10 @@ def main(argv=None):
         path = os.path.join(HERE, "results", "sweep.json")
         with open(path) as fh:
             result = json.load(fh)
-        result["vmap_tax"] = dict(vmap_tax(), device=str(jax.devices()[0]),
-                                  note="measured separately, same shared loaded CPU")
+        from environment import describe
+
+        result["vmap_tax"] = dict(vmap_tax(), environment=describe("float64"),
+                                  note="measured separately, same shared CPU; best of 3 calls")
         with open(path, "w") as fh:
             json.dump(result, fh, indent=1)
         return print(json.dumps(result["vmap_tax"]))
@@ -90,31 +92,42 @@ def main(argv=None):
     print(json.dumps(result, indent=1))
 
 
-def vmap_tax(n=200, phi=0.3, reps=3):
-    """Seconds per step of one member run by the batch program (vmap, B = 1) and by the unbatched
-    integrate.advance_frames, same scene, list layout and capacity, in this process. Under vmap,
-    lax.cond with a per-member predicate (neighbour-list rebuild, the compact-list fallbacks of the
-    near field and contact) evaluates both branches, which the ratio measures."""
+def vmap_tax(n=200, phis=(0.3, 0.25, 0.35, 0.4), reps=3, frames=2, save_every=10):
+    """Seconds per member-step of the batch program against the unbatched integrate.advance_frames,
+    side by side in this process, for a batch of 1 (phis[0]) and of len(phis) members (same scenes,
+    list layout and capacity): the member sequence run one by one ("single", compiled once: the
+    members share the static layout), the batch under a plain jax.vmap ("plain_vmap": lax.cond with
+    per-member predicates becomes a select, both branches every step, the state before this
+    session) and under the member-axis vmap that dipjax.sweep uses ("member_vmap": batching.member_cond
+    keeps each branch a branch)."""
     import jax
 
     from dipjax import driver, integrate, packing, sweep
 
-    members = sweep.plan(n, [phi])
-    batch = sweep.batch_scene(n, [m.box for m in members], tol=1e-4)
-    scene = batch.members[0].replace(predicted_error=batch.scene.predicted_error)
-    x = driver.check_positions(scene, packing.pack(scene, seed=0))
-    state, nf, capacity = sweep.init_batch(batch, [x])
-    single = integrate.init_state(scene, x, None, nf, capacity)
-    advance = sweep._programs()[0]
-    runs = dict(single=lambda: integrate.advance_frames(single, scene, 2, 10)[0].positions,
-                vmapped_batch_of_1=lambda: advance(state, batch.scene, 2, 10)[0].positions)
-    best = {}
-    for _ in range(reps + 1):  # the first round compiles
-        for name, f in runs.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(f())
-            best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t0) / 20)
-    return dict(n=n, phi=phi, near_field=True, s_per_step=best, ratio=best["vmapped_batch_of_1"] / best["single"])
+    steps = frames * save_every
+    out = {}
+    for size in (1, len(phis)):
+        members = sweep.plan(n, phis[:size])
+        batch = sweep.batch_scene(n, [m.box for m in members], tol=1e-4)
+        scenes = [s.replace(predicted_error=batch.scene.predicted_error) for s in batch.members]
+        xs = [driver.check_positions(s, packing.pack(s, seed=0)) for s in scenes]
+        state, nf, capacity = sweep.init_batch(batch, xs)
+        singles = [integrate.init_state(s, x, None, nf, capacity) for s, x in zip(scenes, xs)]
+        plain, member = sweep._programs(None, False)[0], sweep._programs(None, True)[0]
+        runs = dict(single=lambda: [integrate.advance_frames(st, s, frames, save_every)[0].positions
+                                    for st, s in zip(singles, scenes)],
+                    plain_vmap=lambda: plain(state, batch.scene, frames, save_every)[0].positions,
+                    member_vmap=lambda: member(state, batch.scene, frames, save_every)[0].positions)
+        best = {}
+        for _ in range(reps + 1):  # the first round compiles
+            for name, f in runs.items():
+                t0 = time.perf_counter()
+                jax.block_until_ready(f())
+                best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t0) / (steps * size))
+        out[f"batch_of_{size}"] = dict(phis=list(phis[:size]), s_per_member_step=best,
+                                       plain_over_single=best["plain_vmap"] / best["single"],
+                                       member_over_single=best["member_vmap"] / best["single"])
+    return dict(n=n, near_field=True, tol=1e-4, steps_per_call=steps, **out)
 
 
 def plot(result, path=os.path.join(HERE, "results", "sweep.png")):

@@ -90,7 +90,12 @@ def _common_options() -> argparse.ArgumentParser:
 def _add_sweep_parser(sub, common):
     """`dipjax sweep`: the options it shares with `run`, with lists for --phi and --chi."""
     sw = sub.add_parser("sweep", parents=[common],
-                        help="a phi (or chi) sweep as one batched program: DIR/<member>.h5 and DIR/sweep.json")
+                        help="a phi (or chi) sweep as one batched program: DIR/<member>.h5 and DIR/sweep.json",
+                        description="A phi (or chi) sweep as one batched program. With --resume, the sweep in --out "
+                                    "is brought up to the members and --steps given: members already at --steps are "
+                                    "left untouched, unfinished ones continue from their checkpoints, and new "
+                                    "members run as a new batch, so a sweep grows without rerunning its members. "
+                                    "A directory of a sweep with other run options is refused.")
     sw.add_argument("--phi", type=_POSITIVE, nargs="*", default=[0.3], help="volume fractions of the members")
     sw.add_argument("--chi", type=_POSITIVE, nargs="*", default=None, help="confinements 2a/Lz (with --walls)")
     sw.add_argument("--seeds", type=_POSITIVE_INT, default=1, help="independent packings (replicas) per point")

@@ -229,55 +229,91 @@ def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = N
     return integrate.State(x, jnp.zeros_like(x), nbrs, jnp.zeros(b, jnp.int32), keys), nf, capacity
 
 
-@functools.lru_cache(maxsize=None)
-def _programs():
-    """The jitted batch programs (built on first use, so importing sweep does not import jax)."""
-    import jax
+#: The name of the 1-D device mesh's axis that the batch is split over.
+DEVICE_AXIS = "devices"
 
-    from dipjax import integrate, mobility
+
+@functools.lru_cache(maxsize=None)
+def _programs(devices: tuple | None = None, member_axis: bool = True):
+    """The jitted batch programs (built on first use, so importing sweep does not import jax):
+    (advance, rebuild, velocity), each a vmap over the members.
+
+    The vmap names its axis batching.MEMBER_AXIS, so the step's branches (neighbour-list rebuild,
+    compact-list fallbacks) stay branches, run only when some member needs them (batching); with
+    devices (a tuple of several), each device vmaps its own members under shard_map, so that even
+    this reduction stays on the device: no collective. member_axis=False: a plain vmap, whose
+    branches become selects that evaluate both sides every step (kept for benchmarks/sweep.py)."""
+    import jax
+    from jax.sharding import Mesh, PartitionSpec
+
+    from dipjax import batching, integrate, mobility
+
+    def over_members(f, n_args):
+        g = jax.vmap(f, axis_name=batching.MEMBER_AXIS if member_axis else None)
+        if devices is None:
+            return g
+        spec = PartitionSpec(DEVICE_AXIS)
+        return jax.shard_map(g, mesh=Mesh(np.asarray(devices), (DEVICE_AXIS,)), in_specs=(spec,) * n_args,
+                             out_specs=spec, check_vma=False)
 
     @functools.partial(jax.jit, static_argnames=("n_frames", "save_every"))
     def advance(state, scene, n_frames, save_every):
-        return jax.vmap(lambda st, sc: integrate.advance_frames(st, sc, n_frames, save_every))(state, scene)
+        return over_members(lambda st, sc: integrate.advance_frames(st, sc, n_frames, save_every), 2)(state, scene)
 
     @jax.jit
     def rebuild(nbrs, positions, box):
-        return jax.vmap(lambda nb, x, b: nb.update(x, box=b, rebuild=True))(nbrs, positions, box)
+        return over_members(lambda nb, x, b: nb.update(x, box=b, rebuild=True), 3)(nbrs, positions, box)
 
-    velocity = jax.jit(jax.vmap(mobility.velocity))
+    velocity = jax.jit(over_members(mobility.velocity, 3))
     return advance, rebuild, velocity
 
 
-def shard(tree, devices=None):
-    """Place a batched pytree with its leading (batch) axis split over a 1-D device mesh.
+def shard_devices_for(batch_size: int, devices=None) -> tuple:
+    """The devices a batch of batch_size members is split over: the largest number of this
+    process's devices (jax.local_devices(): with several processes, each runs its own members, see
+    docs/multihost.md) that divides the batch (members never communicate, so any split is exact)."""
+    import jax
 
-    Uses the largest number of this process's devices (jax.local_devices(): with several processes,
-    each runs its own members, see docs/multihost.md) that divides the batch size (members never
-    communicate, so any split is exact). Returns (tree, number of devices used)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    k = max(d for d in range(1, len(devices) + 1) if batch_size % d == 0)
+    return tuple(devices[:k])
+
+
+def shard(tree, devices=None):
+    """Place a batched pytree with its leading (batch) axis split over a 1-D device mesh
+    (shard_devices_for). Returns (tree, number of devices used)."""
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = list(jax.local_devices() if devices is None else devices)
-    b = jax.tree_util.tree_leaves(tree)[0].shape[0]
-    k = max(d for d in range(1, len(devices) + 1) if b % d == 0)
-    if k == 1:
+    devices = shard_devices_for(jax.tree_util.tree_leaves(tree)[0].shape[0], devices)
+    if len(devices) == 1:
         return tree, 1
-    mesh = Mesh(np.asarray(devices[:k]), ("members",))
-    spec = NamedSharding(mesh, PartitionSpec("members"))
-    return jax.tree_util.tree_map(lambda a: jax.device_put(a, spec), tree), k
+    spec = NamedSharding(Mesh(np.asarray(devices), (DEVICE_AXIS,)), PartitionSpec(DEVICE_AXIS))
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, spec), tree), len(devices)
 
 
 # ---------------------------------------------------------------------------------------------- run
+#: The run parameters every group of a sweep shares: a sweep directory holding other values is a
+#: different sweep. (steps may grow on resume; chunk_steps is each group's own.)
+STATIC_PARAMETERS = ("n", "save_every", "tol", "walls", "near_field", "dep", "icep", "dt", "dtype")
+
+
 @dataclasses.dataclass
 class SweepResult:
-    """What `run` did: the members, their files, their predicted Ewald errors, the final batched
-    state, the number of devices the batch was split over, and the wall time (s)."""
+    """What `run` did. members, paths, errors: every member of the sweep in out_dir (sweep.json
+    order), its file and its predicted Ewald error; ran: the names of the members this call
+    advanced (the others were already at `steps`, their files untouched); final_state: the batched
+    state of the last group run (None if none ran); devices: the most devices a group was split
+    over; steps; member_steps: the member-steps this call ran; seconds: its wall time."""
 
     members: list
     paths: list
     errors: np.ndarray
+    ran: list
     final_state: object
     devices: int
+    steps: int
+    member_steps: int
     seconds: float
 
 
@@ -285,16 +321,23 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         tol: float = 1e-4, walls: bool = False, near_field: bool = True, dep: bool = True, icep: bool = True,
         dt: float = 0.005, dtype: str = "float64", resume: bool = False, force: bool = False, progress: bool = False,
         shard_devices: bool = True, handle_signals: bool = True, command: str | None = None) -> SweepResult:
-    """Run every member of `members` (from `plan`) for `steps` steps as one batch, into out_dir.
+    """Run every member of `members` (from `plan`) for `steps` steps into out_dir, as batches.
 
     Writes out_dir/<member>.h5 (the `dipjax run` layout: each file is analysed as a single run),
-    out_dir/sweep.json and the batch checkpoint out_dir/sweep.ckpt after every chunk (frames first).
-    `resume=True` continues a sweep from its checkpoint bit-identically (same members and
-    parameters; steps may grow); an existing sweep in out_dir is refused unless `force`. A NaN/Inf or an unstable step in any member stops the batch with an
-    error naming the member and the step; every member's frames up to the last good state stay on
-    disk and the checkpoint holds the batch at the chunk before.
+    out_dir/sweep.json (parameters, members, groups; replaced atomically) and each group's batch
+    checkpoint after every chunk (frames first). A group is a batch run as one program with its own
+    tuning (batch_scene), list layout and checkpoint; a new sweep is one group.
+
+    resume=True brings the sweep in out_dir up to `members` and `steps`, so a sweep grows by new
+    members without rerunning the old ones: its STATIC_PARAMETERS must be the same (ValueError
+    naming the first that differs) and `members` must list all of its members; groups already at
+    `steps` are left untouched, the others continue from their checkpoints bit-identically (steps
+    may grow), and the members it lacks run as one new group. Without resume an existing sweep is
+    refused, unless `force` (which replaces it). A NaN/Inf or an unstable step in any member stops
+    its group with an error naming the member and the step; every member's frames up to the last
+    good state stay on disk and the checkpoint holds the group at the chunk before.
     """
-    from dipjax import driver, io
+    from dipjax import driver
 
     steps = driver._check_int("steps", steps, 0)
     save_every = driver._check_int("save_every", save_every, 1)
@@ -307,22 +350,73 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     if len(set(names)) != len(names):
         raise ValueError(f"member {next(x for x in names if names.count(x) > 1)} appears twice")
     out_dir = os.fspath(out_dir)
-    chunk_steps = chunk_steps or driver.default_checkpoint_every(n * len(members), save_every)
-    chunk_steps = max(save_every, chunk_steps // save_every * save_every)
-    config = dict(n=int(n), save_every=save_every, chunk_steps=chunk_steps, tol=float(tol), walls=bool(walls),
-                  near_field=bool(near_field), dep=bool(dep), icep=bool(icep), dt=float(dt), dtype=dtype)
-    description = dict(config, members=[dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
-                                             file=m.name + ".h5") for m in members])
-    sweep_json, checkpoint = os.path.join(out_dir, SWEEP_FILE), os.path.join(out_dir, CHECKPOINT_FILE)
-    if not force or resume:
-        _check_directory(out_dir, description, resume)
+    config = dict(n=int(n), save_every=save_every, tol=float(tol), walls=bool(walls), near_field=bool(near_field),
+                  dep=bool(dep), icep=bool(icep), dt=float(dt), dtype=dtype)
+    description = _existing_sweep(out_dir, config, names, resume, force)
     t0 = _time.perf_counter()
-    batch = batch_scene(n, [m.box for m in members], tol=tol, walls=walls, near_field=near_field, dep=dep,
-                        icep=icep, dt=dt, dtype=dtype)
+    if description is None:
+        description = dict(config, sweep_id=driver.new_run_id(), command=command, members=[], groups=[])
+    known = {e["name"] for e in description["members"]}
+    new = [m for m in members if m.name not in known]
+    if new:
+        k = len(description["groups"])
+        group_chunk = chunk_steps or driver.default_checkpoint_every(n * len(new), save_every)
+        description["groups"].append(dict(checkpoint=CHECKPOINT_FILE if k == 0 else f"sweep.{k}.ckpt",
+                                          members=[m.name for m in new], steps_done=0, fresh=True,
+                                          chunk_steps=max(save_every, group_chunk // save_every * save_every)))
+        description["members"] += [dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
+                                        file=m.name + ".h5", group=k, predicted_error=None) for m in new]
+    done = max(g["steps_done"] for g in description["groups"])
+    if done > steps:
+        raise ValueError(f"steps={steps} is not allowed: members of {out_dir} have already run {done} steps "
+                         "(give at least that many)")
+    todo = [g for g in description["groups"] if g["steps_done"] < steps]
+    for g in todo:
+        if chunk_steps is not None and not g.get("fresh") and chunk_steps != g["chunk_steps"]:
+            raise ValueError(f"checkpoint_every={chunk_steps} is not allowed: members of {out_dir} were run with "
+                             f"checkpoint_every={g['chunk_steps']}; resume them with that value (or leave it out)")
+    entries = {e["name"]: e for e in description["members"]}
+    starts = [0 if g.get("fresh") else _checkpoint_step(os.path.join(out_dir, g["checkpoint"])) for g in todo]
+    bar = driver._Progress(sum(len(g["members"]) * steps for g in todo),
+                           sum(len(g["members"]) * s for g, s in zip(todo, starts)), progress, unit="member-step")
+    state, devices = None, 1
+    try:
+        for g in todo:
+            group_members = [Member(entries[x]["phi"], entries[x]["chi"], entries[x]["seed"], tuple(entries[x]["box"]))
+                             for x in g["members"]]
+            state, errors, used = _run_group(out_dir, description, g, group_members, steps, config, bar,
+                                             shard_devices, handle_signals, command)
+            devices = max(devices, used)
+            for x, e in zip(g["members"], errors):
+                entries[x]["predicted_error"] = float(e)
+            g["steps_done"] = steps
+            _write_description(out_dir, description)
+    finally:
+        bar.close()
+    everyone = description["members"]
+    return SweepResult([Member(e["phi"], e["chi"], e["seed"], tuple(e["box"])) for e in everyone],
+                       [os.path.join(out_dir, e["file"]) for e in everyone],
+                       np.array([np.nan if e.get("predicted_error") is None else e["predicted_error"] for e in everyone]),
+                       [x for g in todo for x in g["members"]], state, devices, steps, bar.done - bar.start,
+                       _time.perf_counter() - t0)
+
+
+def _run_group(out_dir, description, group, members, steps, config, bar, shard_devices, handle_signals, command):
+    """Tune, start or resume, and run one group of a sweep (see `run`); returns (final batched
+    state, the members' predicted errors, devices used). A group marked fresh (new, or whose
+    first checkpoint was never written) starts from its packings."""
+    from dipjax import driver, io
+
+    n, save_every, chunk_steps = config["n"], config["save_every"], group["chunk_steps"]
+    checkpoint = os.path.join(out_dir, group["checkpoint"])
+    batch = batch_scene(n, [m.box for m in members], tol=config["tol"], walls=config["walls"],
+                        near_field=config["near_field"], dep=config["dep"], icep=config["icep"], dt=config["dt"],
+                        dtype=config["dtype"])
     paths = [os.path.join(out_dir, m.name + ".h5") for m in members]
-    advance, rebuild_all, velocity_all = _programs()
-    if resume:
-        state, capacity, run_ids, sweep_id = _load_batch(checkpoint, batch, paths, config)
+    fresh = bool(group.get("fresh"))
+    if not fresh:
+        state, capacity, run_ids, sweep_id = _load_batch(checkpoint, batch, paths,
+                                                         dict(save_every=save_every, chunk_steps=chunk_steps))
         for p in paths:
             io.truncate_to_step(p, int(state.step[0]) - 1)  # frame `step` is written again by the next chunk
     else:
@@ -331,26 +425,28 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
             driver.check_dt(s)
             positions.append(driver.check_positions(s, packing.pack(s, seed=m.seed)))
         state, _, capacity = init_batch(batch, positions)
-        sweep_id, run_ids = driver.new_run_id(), [driver.new_run_id() for _ in members]
+        sweep_id, run_ids = description["sweep_id"], [driver.new_run_id() for _ in members]
         os.makedirs(out_dir, exist_ok=True)
         if os.path.exists(checkpoint):
             os.remove(checkpoint)
-        with open(sweep_json, "w") as fh:
-            json.dump(dict(description, sweep_id=sweep_id, command=command), fh, indent=1)
+        _write_description(out_dir, description)  # lists the group's members before any of their frames exist
+    meta = dict(run_ids=run_ids, sweep_id=sweep_id, save_every=save_every, chunk_steps=chunk_steps)
     writers = []
-    meta = dict(run_ids=run_ids, sweep_id=sweep_id, **{k: config[k] for k in ("save_every", "chunk_steps")})
     try:
         for m, s, p, rid in zip(members, batch.members, paths, run_ids):
             params = dict(seed=m.seed, phi=m.phi, chi=m.chi if m.chi is not None else float("nan"), member=m.name,
                           sweep_id=sweep_id, command=command or "dipjax.sweep.run", steps=steps, save_every=save_every)
-            writers.append(io.TrajectoryWriter(p, s, parameters=params, mode="a" if resume else "w", run_id=rid))
+            writers.append(io.TrajectoryWriter(p, s, parameters=params, mode="w" if fresh else "a", run_id=rid))
         scene, devices = batch.scene, 1
         if shard_devices:
             (state, scene), devices = shard((state, scene))
-        if not resume:
+        advance, rebuild_all, velocity_all = _programs(shard_devices_for(len(members)) if devices > 1 else None)
+        if fresh:
             _save_batch(checkpoint, state, batch, capacity, meta)
+            group.pop("fresh")
+            _write_description(out_dir, description)  # from here on, the group resumes from its checkpoint
         state = _loop(state, scene, batch, capacity, writers, members, steps, save_every, chunk_steps, checkpoint,
-                      meta, progress, handle_signals, advance, rebuild_all)
+                      meta, bar, handle_signals, advance, rebuild_all)
         u = np.asarray(velocity_all(state.positions, state.nbrs.idx, scene))
         x, stp = np.asarray(state.positions), np.asarray(state.step)
         for k, w in enumerate(writers):
@@ -358,12 +454,12 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     finally:
         for w in writers:
             w.close()
-    return SweepResult(members, paths, batch.errors, state, devices, _time.perf_counter() - t0)
+    return state, batch.errors, devices
 
 
 def _loop(state, scene, batch, capacity, writers, members, steps, save_every, chunk_steps, checkpoint, meta,
-          progress, handle_signals, advance, rebuild_all):
-    """The chunk loop of `run` (state is batched; every member is at the same step). Returns the
+          bar, handle_signals, advance, rebuild_all):
+    """The chunk loop of a group (state is batched; every member is at the same step). Returns the
     final batched state."""
     import dataclasses as dc
 
@@ -373,41 +469,37 @@ def _loop(state, scene, batch, capacity, writers, members, steps, save_every, ch
     start = int(np.asarray(state.step)[0])
     if start > steps:
         raise ValueError(f"the checkpoint is at step {start}, beyond steps={steps}")
-    bar = driver._Progress(b * steps, b * start, progress, unit="member-step")
     guard = driver.stop_on_signals() if handle_signals else contextlib.nullcontext(driver.StopFlag())
     chunk_frames = max(1, chunk_steps // save_every)
-    try:
-        with guard as flag:
-            while int(np.asarray(state.step)[0]) < steps and not flag.stop_requested():
-                now = int(np.asarray(state.step)[0])
-                n_frames = min(chunk_frames, (steps - now) // save_every)
+    with guard as flag:
+        while int(np.asarray(state.step)[0]) < steps and not flag.stop_requested():
+            now = int(np.asarray(state.step)[0])
+            n_frames = min(chunk_frames, (steps - now) // save_every)
+            new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
+            while bool(np.any(driver.wait(overflow))):  # more room for every member, recompute the chunk
+                capacity = int(math.ceil(capacity * 1.5)) + 1
+                fresh, _, _ = init_batch(batch, np.asarray(state.positions), np.asarray(state.key), capacity)
+                state = dc.replace(state, nbrs=_like(fresh.nbrs, state.nbrs))
                 new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
-                while bool(np.any(driver.wait(overflow))):  # more room for every member, recompute the chunk
-                    capacity = int(math.ceil(capacity * 1.5)) + 1
-                    fresh, _, _ = init_batch(batch, np.asarray(state.positions), np.asarray(state.key), capacity)
-                    state = dc.replace(state, nbrs=_like(fresh.nbrs, state.nbrs))
-                    new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
-                pos, vel, stp = (np.asarray(f) for f in frames)
-                bad, unstable = np.asarray(bad), np.asarray(health["unstable_step"])
-                failed = [k for k in range(b) if bad[k] >= 0 or unstable[k] >= 0]
-                for k, w in enumerate(writers):
-                    first = min((s for s in (bad[k], unstable[k]) if s >= 0), default=steps + 1)
-                    good = stp[k] <= first  # the frame at the start of the bad step's block is still good
-                    driver._store(w, [], [], [], pos[k][good], vel[k][good], stp[k][good], float(batch.members[k].dt))
-                if failed:
-                    k = failed[0]
-                    first = min(int(s) for s in (bad[k], unstable[k]) if s >= 0)
-                    member_health = {key: np.asarray(v)[k] for key, v in health.items()}
-                    err = driver._failure(first, int(bad[k]), member_health, batch.members[k], now, checkpoint)
-                    others = "" if len(failed) == 1 else f" (also failing: {', '.join(members[j].name for j in failed[1:])})"
-                    raise type(err)(f"sweep member {members[k].name} (number {k}): {err}{others}")
-                state = dc.replace(new, nbrs=rebuild_all(new.nbrs, new.positions, scene.box))
-                _save_batch(checkpoint, state, batch, capacity, meta)
-                bar.update(b * n_frames * save_every)
-            if int(np.asarray(state.step)[0]) < steps:
-                raise driver.RunInterrupted(flag.signum, int(np.asarray(state.step)[0]), checkpoint, None)
-    finally:
-        bar.close()
+            pos, vel, stp = (np.asarray(f) for f in frames)
+            bad, unstable = np.asarray(bad), np.asarray(health["unstable_step"])
+            failed = [k for k in range(b) if bad[k] >= 0 or unstable[k] >= 0]
+            for k, w in enumerate(writers):
+                first = min((s for s in (bad[k], unstable[k]) if s >= 0), default=steps + 1)
+                good = stp[k] <= first  # the frame at the start of the bad step's block is still good
+                driver._store(w, [], [], [], pos[k][good], vel[k][good], stp[k][good], float(batch.members[k].dt))
+            if failed:
+                k = failed[0]
+                first = min(int(s) for s in (bad[k], unstable[k]) if s >= 0)
+                member_health = {key: np.asarray(v)[k] for key, v in health.items()}
+                err = driver._failure(first, int(bad[k]), member_health, batch.members[k], now, checkpoint)
+                others = "" if len(failed) == 1 else f" (also failing: {', '.join(members[j].name for j in failed[1:])})"
+                raise type(err)(f"sweep member {members[k].name} (number {k}): {err}{others}")
+            state = dc.replace(new, nbrs=rebuild_all(new.nbrs, new.positions, scene.box))
+            _save_batch(checkpoint, state, batch, capacity, meta)
+            bar.update(b * n_frames * save_every)
+        if int(np.asarray(state.step)[0]) < steps:
+            raise driver.RunInterrupted(flag.signum, int(np.asarray(state.step)[0]), checkpoint, None)
     return state
 
 
@@ -458,26 +550,66 @@ def _load_batch(path, batch: BatchScene, paths, config):
     return state, int(attrs["capacity"]), run_ids, str(attrs["sweep_id"])
 
 
-def _check_directory(out_dir, description, resume):
-    """Refuse an existing directory of another sweep (or, without resume, of any sweep)."""
+def _checkpoint_step(path) -> int:
+    """The step a group's checkpoint is at (0 if it has none yet: _load_batch then says so)."""
+    from dipjax import io
+
+    if not os.path.exists(path):
+        return 0
+    return int(np.asarray(io.load_checkpoint(path)[0]["step"]).reshape(-1)[0])
+
+
+def _write_description(out_dir, description):
+    """out_dir/sweep.json, replaced atomically (a crash leaves the old or the new one, whole)."""
+    path = os.path.join(out_dir, SWEEP_FILE)
+    with open(path + ".tmp", "w") as fh:
+        json.dump(description, fh, indent=1)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(path + ".tmp", path)
+
+
+def _existing_sweep(out_dir, config, names, resume, force):
+    """The description of the sweep already in out_dir that this call continues or grows (None:
+    a new sweep). Refuses a directory of another sweep (or, without resume, of any sweep) in one
+    line naming what differs."""
     path = os.path.join(out_dir, SWEEP_FILE)
     if not os.path.exists(path):
         if resume:
             raise FileNotFoundError(f"no sweep in {out_dir} to resume (no {SWEEP_FILE})")
         if os.path.isdir(out_dir) and any(f.endswith(".h5") for f in os.listdir(out_dir)):
             raise FileExistsError(f"{out_dir} already holds .h5 files but no {SWEEP_FILE}: choose another directory")
-        return
+        return None
     with open(path) as fh:
         old = json.load(fh)
-    same = {k: old.get(k) for k in description} == json.loads(json.dumps(description))
+    config = json.loads(json.dumps(config))
+    changed = [k for k in STATIC_PARAMETERS if old.get(k) != config[k]]
+    missing = [e.get("name") for e in old.get("members", []) if e.get("name") not in names]
+    if force and not resume:
+        for g in old.get("groups", []):  # the replaced sweep's checkpoints must not be resumed by mistake
+            stale = os.path.join(out_dir, g.get("checkpoint", CHECKPOINT_FILE))
+            if os.path.exists(stale):
+                os.remove(stale)
+        return None
     if not resume:
-        what = "this sweep" if same else "a different sweep"
-        raise FileExistsError(f"{out_dir} already holds {what} ({SWEEP_FILE}): "
-                              + ("pass --resume to continue it" if same else "choose another directory"))
-    if not same:
-        changed = sorted(k for k in description if old.get(k) != json.loads(json.dumps(description[k])))
-        raise ValueError(f"{out_dir} holds a different sweep (differs in {', '.join(changed)}): resume with the "
-                         "same members and parameters, or choose another directory")
+        if changed or missing:
+            raise FileExistsError(f"{out_dir} already holds a different sweep ({SWEEP_FILE}): choose another "
+                                  "directory (or --force to replace it)")
+        what = "this sweep" if len(old["members"]) == len(names) else "part of this sweep"
+        raise FileExistsError(f"{out_dir} already holds {what} ({SWEEP_FILE}): pass --resume to run only what it "
+                              "lacks (or --force to replace it)")
+    if changed:
+        k = changed[0]
+        raise ValueError(f"{out_dir} holds a different sweep: its {k} is {old.get(k)!r}, not {config[k]!r}; resume "
+                         f"or grow it with the same {k}, or choose another directory")
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise ValueError(f"{out_dir} holds a different sweep: its member {missing[0]}{more} is not in this one; list "
+                         "every member it has to resume or grow it")
+    if "groups" not in old:  # written before sweeps could grow: one group, its chunk length at the top level
+        old["groups"] = [dict(checkpoint=CHECKPOINT_FILE, members=[e["name"] for e in old["members"]], steps_done=0,
+                              chunk_steps=int(old["chunk_steps"]))]
+    return old
 
 
 # ---------------------------------------------------------------------------------------------- summary
@@ -624,10 +756,10 @@ def plot_summary(points, path, walls: bool = False):
 
 def format_result(res: SweepResult, seconds: float, out_dir) -> str:
     """The lines `dipjax sweep` prints when it finishes."""
-    steps = int(np.asarray(res.final_state.step)[0])
-    lines = [f"dipjax sweep finished: {len(res.members)} members, {steps} steps each, "
-             f"{res.devices} device(s)",
-             f"  wall time {seconds:.1f} s ({len(res.members) * steps / max(seconds, 1e-9):.1f} member-steps/s "
+    kept = len(res.members) - len(res.ran)
+    lines = [f"dipjax sweep finished: {len(res.members)} members at {res.steps} steps, {len(res.ran)} run now"
+             + (f" ({kept} already done, untouched)" if kept else "") + f", {res.devices} device(s)",
+             f"  wall time {seconds:.1f} s ({res.member_steps / max(seconds, 1e-9):.1f} member-steps/s "
              "incl. compilation)"]
     lines += [f"  {m.name:28s} box {np.round(m.box, 3).tolist()}  predicted Ewald error {e:.2e}"
               for m, e in zip(res.members, res.errors)]

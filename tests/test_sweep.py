@@ -157,6 +157,96 @@ def test_batch_resume_is_bit_identical(batch_run, tmp_path):
         assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["velocities"], b["velocities"])
 
 
+@pytest.mark.slow
+def test_growing_while_resuming_continues_the_old_members_and_runs_the_new(batch_run, grown, tmp_path):
+    from dipjax import io, sweep
+
+    out, members, _ = batch_run
+    part = tmp_path / "part"
+    sweep.run(part, members, 20, chunk_steps=20, **RUN)
+    # Resumed while growing by a second replica of every point: the unfinished members continue
+    # from their checkpoint, the new ones run as a group of their own.
+    more = sweep.plan(N, PHIS, seeds=2)
+    again = sweep.run(part, more, 40, chunk_steps=20, resume=True, **RUN)
+    assert sorted(again.ran) == sorted(m.name for m in more)
+    for m in members:  # bit-identical to not stopping
+        a, b = io.read_trajectory(out / f"{m.name}.h5"), io.read_trajectory(part / f"{m.name}.h5")
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["velocities"], b["velocities"])
+    # A new member's file does not depend on what else is in the directory: bit for bit the one
+    # that growing the finished sweep from the command line wrote (same program, same packing).
+    for m in more[1::2]:
+        a, b = io.read_trajectory(grown[0] / f"{m.name}.h5"), io.read_trajectory(part / f"{m.name}.h5")
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["velocities"], b["velocities"])
+
+
+def _grow_argv(out):
+    return ["sweep", "--n", str(N), "--steps", "40", "--save-every", "10", "--checkpoint-every", "20", "--tol", str(TOL),
+            "--no-near-field", "--quiet", "--out", str(out), "--phi", *map(str, PHIS)]
+
+
+@pytest.fixture(scope="module")
+def grown(batch_run, tmp_path_factory):
+    """The fixture's finished sweep, copied, then grown by a user from the command line (a
+    subprocess) by a second replica of every point: (directory, its files' bytes before, the
+    completed process)."""
+    import shutil
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("grow") / "grown"
+    shutil.copytree(batch_run[0], out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    done = subprocess.run([sys.executable, "-m", "dipjax.cli", *_grow_argv(out), "--seeds", "2", "--resume"],
+                          capture_output=True, text=True, timeout=900)
+    return out, before, done
+
+
+def test_sweep_grows_from_the_command_line_without_rerunning_its_members(batch_run, grown):
+    import json
+
+    from dipjax import driver, io, packing, sweep
+
+    out, before, done = grown
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "3 run now (3 already done, untouched)" in done.stdout
+    old, new = batch_run[1], sweep.plan(N, PHIS, seeds=2)[1::2]
+    for name in [m.name + ".h5" for m in old] + ["sweep.ckpt"]:  # the finished members: not rewritten
+        assert (out / name).read_bytes() == before[name], name
+    description = json.loads((out / "sweep.json").read_text())
+    assert [e["name"] for e in description["members"]] == [m.name for m in old + new]
+    assert [g["members"] for g in description["groups"]] == [[m.name for m in old], [m.name for m in new]]
+    assert [g["steps_done"] for g in description["groups"]] == [40, 40]
+    # The new members started from their own packings (seed 1) and ran every step.
+    batch = sweep.batch_scene(N, [m.box for m in new], tol=TOL, near_field=False)
+    for m, s in zip(new, batch.members):
+        data = io.read_trajectory(out / f"{m.name}.h5")
+        assert list(data["steps"]) == [0, 10, 20, 30, 40] and np.all(np.isfinite(data["positions"]))
+        assert np.array_equal(data["positions"][0], driver.check_positions(s, packing.pack(s, seed=m.seed)))
+    rows = sweep.summarize(out, plot=False)  # the summary reads the grown sweep: one row per member
+    assert [r["member"] for r in rows] == [m.name for m in old + new] and {r["steps"] for r in rows} == {40}
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (["--n", "41"], "its n is 40, not 41"),
+    (["--walls"], "its walls is False, not True"),
+    (["--dt", "0.01"], "its dt is 0.005, not 0.01"),
+    (["--steps", "20"], "steps=20 is not allowed"),
+    (["--phi", "0.05", "0.1"], "its member phi0.15_seed0 is not in this one"),
+])
+def test_growing_refuses_a_directory_of_another_sweep_in_one_line(batch_run, tmp_path, capsys, change, fragment):
+    import shutil
+
+    from dipjax import cli
+
+    d = tmp_path / "d"
+    d.mkdir()
+    shutil.copy(batch_run[0] / "sweep.json", d)  # refused before anything else is read or written
+    assert cli.main([*_grow_argv(d), *change, "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err and len(err.splitlines()) == 1
+    assert sorted(p.name for p in d.iterdir()) == ["sweep.json"]
+
+
 def test_nan_in_one_member_names_it_and_keeps_every_file(batch_run, tmp_path, monkeypatch):
     from dipjax import io, sweep
 
