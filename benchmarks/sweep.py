@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -21,12 +22,25 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+#: The jitted chunk program of each side (dipjax.sweep's batch program, integrate.advance_frames).
+PROGRAMS = ("advance", "advance_frames")
+
+
 def _timed(cmd):
+    """Wall time of a subprocess and its compilations (JAX_LOG_COMPILES): dict(seconds,
+    compilations (all jit compilations), program_compilations (of the chunk program),
+    program_compile_s (XLA compilation seconds of the chunk program))."""
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, capture_output=True, text=True)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, JAX_LOG_COMPILES="1"))
+    seconds = time.perf_counter() - t0
     if done.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed: {done.stderr[-1500:]}")
-    return time.perf_counter() - t0
+    log = done.stderr
+    program = [m for m in re.findall(r"Compiling jit\((\w+)\)", log) if m in PROGRAMS]
+    compile_s = [float(s) for name, s in re.findall(r"Finished XLA compilation of jit\((\w+)\) in ([0-9.eE+-]+) sec", log)
+                 if name in PROGRAMS]
+    return dict(seconds=seconds, compilations=len(re.findall(r"Compiling jit\(", log)),
+                program_compilations=len(program), program_compile_s=sum(compile_s))
 
 
 def main(argv=None):
@@ -39,6 +53,8 @@ def main(argv=None):
     p.add_argument("--tol", type=float, default=1e-4)
     p.add_argument("--no-near-field", action="store_true")
     p.add_argument("--note", default="")
+    p.add_argument("--results", default=os.path.join(HERE, "results", "sweep.json"),
+                   help="the JSON to write (its plot beside it, .png)")
     p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
     p.add_argument("--vmap-tax", action="store_true", help="add the per-step cost of vmap (B = 1) to results/sweep.json")
     args = p.parse_args(argv)
@@ -46,7 +62,7 @@ def main(argv=None):
         import jax
 
         jax.config.update("jax_enable_x64", True)
-        path = os.path.join(HERE, "results", "sweep.json")
+        path = args.results
         with open(path) as fh:
             result = json.load(fh)
         from environment import describe
@@ -57,8 +73,8 @@ def main(argv=None):
             json.dump(result, fh, indent=1)
         return print(json.dumps(result["vmap_tax"]))
     if args.plot_only:
-        with open(os.path.join(HERE, "results", "sweep.json")) as fh:
-            return plot(json.load(fh))
+        with open(args.results) as fh:
+            return plot(json.load(fh), args.results[:-5] + ".png")
     import jax
     import numpy as np
 
@@ -67,28 +83,43 @@ def main(argv=None):
     if args.no_near_field:
         common.append("--no-near-field")
     exe = [sys.executable, "-m", "dipjax.cli"]
+    from environment import describe
+
+    before = describe("float64")
     with tempfile.TemporaryDirectory() as tmp:
         batched = _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, "sweep"), *common])
         sequential = [_timed(exe + ["run", "--phi", str(phi), "--out", os.path.join(tmp, f"run{k}.h5"), *common])
                       for k, phi in enumerate(phis)]
     member_steps = args.members * args.steps
+    sequential_s = sum(r["seconds"] for r in sequential)
     result = dict(
         benchmark="sweep: batched dipjax sweep vs sequential dipjax run (wall time, compilation included)",
         device=str(jax.devices()[0]), platform=platform.platform(), processor=platform.processor(),
         cpu_count=os.cpu_count(), jax_version=jax.__version__, dtype="float64",
+        environment_before=before, environment_after=describe("float64"),
         n=args.n, steps=args.steps, members=args.members, phis=phis, tol=args.tol,
-        near_field=not args.no_near_field,
-        batched_s=batched, sequential_s=sum(sequential), sequential_each_s=sequential,
-        ratio_batched_over_sequential=batched / sum(sequential),
-        member_steps_per_s_batched=member_steps / batched, member_steps_per_s_sequential=member_steps / sum(sequential),
+        near_field=not args.no_near_field, save_every=50, checkpoint_every="default",
+        batched_s=batched["seconds"], sequential_s=sequential_s,
+        sequential_each_s=[r["seconds"] for r in sequential],
+        ratio_batched_over_sequential=batched["seconds"] / sequential_s,
+        member_steps_per_s_batched=member_steps / batched["seconds"],
+        member_steps_per_s_sequential=member_steps / sequential_s,
+        compilations=dict(
+            note="from JAX_LOG_COMPILES in each subprocess: program = the chunk program (sweep: jit(advance), "
+                 "run: jit(advance_frames)); all = every jit compilation (small helpers included)",
+            batched_program=batched["program_compilations"], batched_all=batched["compilations"],
+            batched_program_compile_s=batched["program_compile_s"],
+            sequential_program=[r["program_compilations"] for r in sequential],
+            sequential_all=[r["compilations"] for r in sequential],
+            sequential_program_compile_s=[r["program_compile_s"] for r in sequential]),
         target="batched <= 0.6 x sequential (issue 11, N = 400, 1000 steps, phi 0.1..0.55)",
-        machine_note="shared 2-core CPU, loaded by five other engineers' jobs during the measurement; "
+        machine_note="shared 2-core CPU (other engineers' jobs may run beside it: see environment load_average); "
                      + (args.note or "the issue's size"),
     )
-    os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-    with open(os.path.join(HERE, "results", "sweep.json"), "w") as fh:
+    os.makedirs(os.path.dirname(os.path.abspath(args.results)), exist_ok=True)
+    with open(args.results, "w") as fh:
         json.dump(result, fh, indent=1)
-    plot(result)
+    plot(result, args.results[:-5] + ".png")
     print(json.dumps(result, indent=1))
 
 
@@ -146,7 +177,9 @@ def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
     ax.bar(1, result["batched_s"], color="tab:blue", edgecolor="k")
     ax.set_xticks([0, 1], [f"{result['members']} x dipjax run", "dipjax sweep"])
     ax.set_ylabel("wall time incl. compilation (s)")
-    ax.set_title(f"N = {result['n']}, {result['steps']} steps: ratio {result['ratio_batched_over_sequential']:.2f}",
+    compiled = result.get("compilations", {}).get("batched_program", "?")
+    ax.set_title(f"N = {result['n']}, {result['steps']} steps: ratio {result['ratio_batched_over_sequential']:.2f}, "
+                 f"{compiled} compilation(s) of the sweep's program",
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

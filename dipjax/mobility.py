@@ -16,7 +16,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from dipjax import ewald, nearfield, neighbors
+from dipjax import batching, ewald, nearfield, neighbors
 from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
@@ -25,7 +25,8 @@ def near_field_velocity(positions, idx, scene: Scene):
 
     The pairs closer than 4 are first packed into a compact list (about (4 / list cutoff)^3 of the
     slots), so the tabulated functions are evaluated only where they act; a row with more such
-    pairs than the compact width falls back to the full list (lax.cond), so none is dropped. Evaluated in blocks of neighbors.PAIR_ROW_BLOCK rows (memory).
+    pairs than the compact width falls back to the full list (a branch, batching.member_cond), so none
+    is dropped. Evaluated in blocks of neighbors.PAIR_ROW_BLOCK rows (memory).
     """
     return neighbors.map_row_blocks(lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene),
                                     positions, idx)
@@ -55,7 +56,7 @@ def _near_field_rows(positions, rows, idx, scene: Scene):
     if width >= idx.shape[1]:
         return summed(idx, close)
     compact, overflow = neighbors.compact(idx, close, width, n)
-    return jax.lax.cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
+    return batching.member_cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
 
 
 def velocity(positions, idx, scene: Scene):

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dipjax import batching
 from dipjax.scene import Scene
 
 #: Overflow bits of NeighborList.error (the values jax-md uses).
@@ -219,7 +220,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
             return build(u, member_box, nbrs)
         moved = _displacement(u, nbrs.reference_position, layout, member_box)
         stale = jnp.any(jnp.sum(moved * moved, axis=-1) > threshold2)
-        return jax.lax.cond(stale, lambda: build(u, member_box, nbrs), lambda: nbrs)
+        return batching.member_cond(stale, lambda: build(u, member_box, nbrs), lambda: nbrs)  # a branch in a batch too
 
     @functools.partial(jax.jit, static_argnums=(2,))
     def occupancy_of(u, member_box, cell_capacity):

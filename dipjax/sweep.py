@@ -2,19 +2,24 @@
 
     batch = sweep.batch_scene(400, boxes, tol=1e-4)          # one static Ewald layout for all boxes
     sweep.run(out_dir, sweep.plan(400, phis=[0.1, 0.3]), steps=2000)
+    sweep.run(out_dir, sweep.plan(400, phis=[0.1, 0.2, 0.3]), steps=2000, resume=True)  # grows: runs 0.2 only
     sweep.summarize(out_dir)                                 # after analysis.analyze of each member
 
 A sweep member is (phi, chi, seed) with N fixed: phi varies through the box volume, chi = 2a/Lz
 through Lz (walls), with Lx = Ly holding phi. Every member shares one Scene layout (grid, spline
 order, real-space cutoff, neighbour-list layout and capacity), so the batch is one jit(vmap(...))
-of integrate.advance_frames; traced per member: box, field, dt and the Ewald splitting xi, tuned
-per member so that each member's predicted error is <= tol. Positions are Cartesian; the one
+of integrate.advance_frames, vmapped over batching.MEMBER_AXIS so that the step's branches stay
+branches (batching.member_cond); traced per member: box, field, dt and the Ewald splitting xi,
+tuned per member so that each member's predicted error is <= tol. Positions are Cartesian; the one
 neighbour list works in box-scaled coordinates (neighbors: layout box = per-axis minimum box).
 
 Files: DIR/<member>.h5, each in the layout of `dipjax run` (io.TrajectoryWriter, the member's own
-Scene), DIR/sweep.json (members and run parameters), DIR/sweep.ckpt (the whole batch's state at
-the last chunk boundary, written after every member's frames are flushed). The batch axis is
-sharded over the available devices (a 1-D mesh, NamedSharding); members never communicate.
+Scene); DIR/sweep.json (run parameters, members, groups); per group, a checkpoint (DIR/sweep.ckpt,
+then sweep.1.ckpt, ...: the group's state at the last chunk boundary, written after every member's
+frames are flushed). A group is one batch with its own tuning: a sweep starts as one, and each
+`run(..., resume=True)` that adds members adds one, leaving finished groups untouched. The batch
+axis is sharded over the available devices (a 1-D mesh: shard_map, each device vmapping its own
+members); members never communicate.
 """
 from __future__ import annotations
 

@@ -42,6 +42,33 @@ def test_one_layout_lists_exactly_the_pairs_of_every_box(boxes):
     assert _brute_force_pairs(s[1] * wider, wider, 3.1 - 0.5) <= _listed_pairs(np.asarray(moved.idx))
 
 
+def test_member_cond_runs_the_rare_branch_only_when_some_member_needs_it():
+    from dipjax import batching
+
+    calls = []
+
+    def f(x):
+        def rare():
+            jax.debug.callback(lambda: calls.append(1))  # counts the rare branch's evaluations
+            return x * 2.0
+        return batching.member_cond(x > 10.0, rare, lambda: x + 1.0)
+
+    over_members = jax.jit(jax.vmap(f, axis_name=batching.MEMBER_AXIS))
+    usual, mixed = jnp.array([1.0, 2.0, 3.0]), jnp.array([1.0, 20.0, 3.0])
+    assert np.array_equal(over_members(usual), [2.0, 3.0, 4.0])
+    jax.effects_barrier()
+    assert calls == []  # never evaluated
+    # one member needs it: both branches run, each member keeps its own (exactly lax.cond's values)
+    assert np.array_equal(over_members(mixed), [2.0, 40.0, 4.0])
+    jax.effects_barrier()
+    assert calls
+    calls.clear()
+    jax.block_until_ready(jax.jit(jax.vmap(f))(usual))  # a plain vmap: the cond became a select
+    jax.effects_barrier()
+    assert calls
+    assert float(f(jnp.asarray(20.0))) == 40.0 and float(jax.grad(f)(1.0)) == 1.0  # unbatched: lax.cond
+
+
 # ------------------------------------------------------------------------------------ batch tuner
 N = 40
 PHIS = (0.05, 0.1, 0.15)
@@ -308,10 +335,11 @@ def test_sharded_batch_equals_unsharded(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["devices"] == 4 and result["used"] == 4 and result["plain"] == 1
-    # Each device runs the same per-member arithmetic; members never communicate, so the split
-    # can only change round-off: XLA compiles a batch of 1 per device differently from a batch of 4,
-    # and a contact projection stopping at its 1e-10 tolerance one sweep apart turns that into
-    # ~1e-10 jumps (measured: 2e-9 after 20 steps). A member mixed up or mis-sharded differs by O(1).
+    # Each device runs the same per-member arithmetic (shard_map: a vmap of its own members);
+    # members never communicate, so the split can only change round-off: XLA compiles a batch of 1
+    # per device apart from a batch of 4, and a contact projection stopping at its 1e-10 tolerance
+    # one sweep apart turns that into ~1e-10 jumps (measured: 2e-16 after 20 steps with shard_map,
+    # 2e-9 with jit's own partitioning before). A member mixed up or mis-sharded differs by O(1).
     assert result["diff"] < 1e-7
 
 
