@@ -17,6 +17,7 @@ Run (under the CPU lock): python benchmarks/gradients_validation.py fd --budget 
                           python benchmarks/gradients_validation.py report
 """
 import argparse
+import dataclasses
 import json
 import math
 import operator
@@ -30,7 +31,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import gradients, integrate, sweep
+from dipjax import gradients, integrate, neighbors, sweep
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import environment
@@ -41,6 +42,9 @@ N, PHI, TOL, CHI_PACK = 200, 0.1, 1e-3, 0.1
 #: chi = 0.1 by central difference over 0.05..0.15; chi = 0.2 over 0.18..0.22 (Lz = 2/chi >= 9: the
 #: neighbour-list cutoff 4.5 must fit in half the box, so chi <= 0.222); 0.1 and 0.2 give <Pi> and starts.
 CHIS = (0.05, 0.10, 0.15, 0.18, 0.20, 0.22)
+#: a second ensemble, the same packings, for chi = 0.1 by a small step (0.08, 0.12): nearby boxes stay
+#: correlated longer (common random numbers work better) and relax from a smaller deformation.
+SMALL_CHIS = (0.08, 0.12)
 POINTS = {0.1: (0.05, 0.15), 0.2: (0.18, 0.22)}
 REPLICAS, SAMPLE_EVERY, CHUNK_SAMPLES = 8, 10, 20
 if os.environ.get("DIPJAX_VALIDATION_SMOKE"):  # a seconds-long check of the script itself
@@ -54,15 +58,35 @@ def _work(args):
     return os.path.join(args.work, "fd.npz"), os.path.join(args.work, "pathwise_{:.2f}.npz")
 
 
-def _batch():
-    """The batch (replica-major: member r * len(CHIS) + k at CHIS[k]); Ewald tuned once per chi."""
-    one = gradients._batch(N, [np.asarray(box_fn(c)) for c in CHIS], True, dict(tol=TOL))
+def _batch(chis=CHIS):
+    """The batch (replica-major: member r * len(chis) + k at chis[k]); Ewald tuned once per chi."""
+    one = gradients._batch(N, [np.asarray(box_fn(c)) for c in chis], True, dict(tol=TOL))
     members = one.members * REPLICAS
     return sweep.BatchScene(sweep.stack_scenes(members), members, np.tile(one.errors, REPLICAS), one.layout)
 
 
+def _init_batch(batch, positions, capacity=None):
+    """sweep.init_batch, with one cell capacity for every member: the neighbour list's static
+    cell_list_capacity depends on each member's allocation, and stacked lists must agree (the
+    largest serves all; each list is rebuilt with it)."""
+    scenes = batch.members
+    nf = neighbors.neighbor_fn(scenes[0], layout=batch.layout)
+    wrapped = [integrate.wrap(jnp.asarray(np.asarray(x, float)), s) for x, s in zip(positions, scenes)]
+    if capacity is None:
+        capacity = max(int(nf.allocate(w, box=s.box).max_occupancy) for w, s in zip(wrapped, scenes))
+    lists = [integrate.allocate(nf, w, capacity, s.box) for w, s in zip(wrapped, scenes)]
+    cells = [lst.cell_list_capacity for lst in lists]
+    cells = None if None in cells else max(cells)
+    lists = [integrate.rebuild(dataclasses.replace(lst, cell_list_capacity=cells), w, s.box)
+             for lst, w, s in zip(lists, wrapped, scenes)]
+    nbrs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
+    x = jnp.stack([jnp.asarray(np.asarray(p, float)) for p in positions])
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(len(x))])
+    return integrate.State(x, jnp.zeros_like(x), nbrs, jnp.zeros(len(x), jnp.int32), keys), capacity
+
+
 def _state(batch, positions, velocity, step, capacity):
-    state, _, capacity = sweep.init_batch(batch, positions, capacity=capacity)
+    state, capacity = _init_batch(batch, positions, capacity)
     return integrate.State(state.positions, jnp.asarray(velocity), state.nbrs, jnp.asarray(step, jnp.int32),
                            state.key), capacity
 
@@ -82,8 +106,10 @@ def _chunk_fn():
 
 def fd(args):
     path, _ = _work(args)
+    chis = SMALL_CHIS if args.small else CHIS
+    path = path.replace("fd.npz", "fd_small.npz") if args.small else path
     t0 = time.perf_counter()
-    batch = _batch()
+    batch = _batch(chis)
     if os.path.exists(path):
         saved = dict(np.load(path))
         x, v, step, capacity = saved["positions"], saved["velocity"], saved["step"], int(saved["capacity"])
@@ -93,12 +119,12 @@ def fd(args):
         box0 = np.asarray(box_fn(CHI_PACK))
         xs = gradients._packings(N, box0, True, REPLICAS, 0)
         x = np.stack([np.asarray(gradients.rescale(jnp.asarray(p), jnp.asarray(box0), jnp.asarray(box_fn(c)), True))
-                      for p in xs for c in CHIS])
+                      for p in xs for c in chis])
         v, step, capacity, pis, walls_s, flags_log = np.zeros_like(x), np.zeros(len(x), np.int32), None, [], 0.0, []
     state, capacity = _state(batch, x, v, step, capacity)
     chunk = _chunk_fn()
-    setup, chunks = time.perf_counter() - t0, 0
-    while chunks == 0 or time.perf_counter() - t0 < args.budget:
+    setup, chunks, last = time.perf_counter() - t0, 0, 0.0
+    while chunks == 0 or time.perf_counter() - t0 + last < args.budget:  # stop before the budget, not after
         chunks += 1
         t = time.perf_counter()
         (new, flags), pi = chunk(state, batch.scene)
@@ -109,7 +135,8 @@ def fd(args):
                                      np.asarray(state.step), math.ceil(capacity * 1.5) + 1)
             continue
         gradients._check_flags(flags)
-        walls_s += time.perf_counter() - t
+        last = time.perf_counter() - t
+        walls_s += last
         flags_log.append([int(np.max(f.max_sweeps)), int(np.any(f.contact_capped))])
         pis.extend(np.asarray(pi).T)  # (samples, members)
         state = new
@@ -117,7 +144,7 @@ def fd(args):
                  step=np.asarray(state.step), capacity=capacity, pi=np.asarray(pis).T, wall_seconds=walls_s,
                  flags=np.asarray(flags_log), load=np.asarray(os.getloadavg()))
         print(f"fd: {len(pis) * SAMPLE_EVERY} steps per member, {walls_s:.0f} s of stepping "
-              f"({len(CHIS) * REPLICAS * len(pis) * SAMPLE_EVERY / walls_s:.0f} member-steps/s), "
+              f"({len(chis) * REPLICAS * len(pis) * SAMPLE_EVERY / walls_s:.0f} member-steps/s), "
               f"load {os.getloadavg()[0]:.1f}", flush=True)
     print(f"fd: setup {setup:.0f} s", flush=True)
 
@@ -128,15 +155,16 @@ def _starts(chi, args):
     k = CHIS.index(chi)
     members = [r * len(CHIS) + k for r in range(REPLICAS)]
     scene = _batch().members[k]  # the fd run's Ewald parameters at chi
-    states = [integrate.init_state(scene, saved["positions"][m], capacity=int(saved["capacity"])) for m in members]
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+    same = sweep.BatchScene(sweep.stack_scenes([scene] * REPLICAS), (scene,) * REPLICAS, np.zeros(REPLICAS),
+                            np.asarray(scene.box))
+    stacked, _ = _init_batch(same, saved["positions"][members], int(saved["capacity"]))
     return scene, stacked, int(saved["step"][members[0]])
 
 
 def pathwise(args):
     chi = float(args.chi)
     _, pattern = _work(args)
-    path = pattern.format(chi)
+    path = pattern.format(chi).replace(".npz", f"{args.tag}.npz")
     t0 = time.perf_counter()
     scene, starts, start_step = _starts(chi, args)
     saved = dict(np.load(path)) if os.path.exists(path) else {}
@@ -149,10 +177,11 @@ def pathwise(args):
         np.savez(path, **saved)
         print(f"pathwise chi={chi}: lambda = {lyap.exponent:.4g} +- {lyap.error:.2g} (T_L = {lyap.lyapunov_time:.3g}; "
               f"{saved['lyapunov_seconds']:.0f} s)", flush=True)
+    t0 = time.perf_counter()  # the budget is for the gradient curves
     done = int(saved["dpi"].shape[0]) if "dpi" in saved else 0
     curve = jax.jit(lambda s: gradients.pathwise_curve(scene, s, box_fn, chi, args.window))
-    calls = 0
-    while done < REPLICAS and (calls == 0 or time.perf_counter() - t0 < args.budget):
+    calls, sec = 0, 0.0
+    while done < REPLICAS and (calls == 0 or time.perf_counter() - t0 + sec < args.budget):
         calls += 1
         idx = list(range(done, min(REPLICAS, done + args.per_call)))
         t = time.perf_counter()
@@ -175,44 +204,60 @@ def _mean_error(a):
     return float(a.mean()), float(a.std(ddof=1) / math.sqrt(len(a)))
 
 
+def _fd_slope(saved, chis, a, b, burn_in):
+    """Central-difference slope over (a, b) per replica, mean and error, with its cost and the
+    check of the burn-in (the slope against the discarded steps)."""
+    pi = saved["pi"]  # (members, samples), member = replica * len(chis) + chi index
+    steps_done = pi.shape[1] * SAMPLE_EVERY
+    burn = min(burn_in, steps_done // 2)
+    ia, ib = chis.index(a), chis.index(b)
+
+    def slopes(skip):
+        m = pi[:, skip // SAMPLE_EVERY:].mean(axis=1).reshape(REPLICAS, len(chis))
+        return (m[:, ib] - m[:, ia]) / (b - a)
+
+    value, error = _mean_error(slopes(burn))
+    rate = pi.size * SAMPLE_EVERY / float(saved["wall_seconds"])  # member-steps/s of that ensemble
+    avg = steps_done - burn
+    # this estimate's own cost: two chi members per replica, burn-in included
+    return dict(value=value, error=error, chi_pair=[a, b], slopes=slopes(burn).tolist(), steps_per_member=steps_done,
+                burn_in=burn, averaged_steps=avg, member_steps_per_second=rate,
+                wall_seconds=2 * REPLICAS * steps_done / rate,
+                wall_seconds_to_target=2 * REPLICAS * (burn + avg * (error / TARGET_ERROR) ** 2) / rate,
+                target_error=TARGET_ERROR,
+                burn_in_check=[dict(zip(("burn_in", "value", "error"), (k, *_mean_error(slopes(k)))))
+                               for k in range(0, steps_done - 199, 250)])
+
+
 def report(args):
     fd_path, pattern = _work(args)
     saved = np.load(fd_path)
-    pi = saved["pi"]  # (members, samples), member = replica * len(CHIS) + chi index
+    small_path = fd_path.replace("fd.npz", "fd_small.npz")
+    small = np.load(small_path) if os.path.exists(small_path) else None
+    pi = saved["pi"]
     steps_done = pi.shape[1] * SAMPLE_EVERY
     burn = min(args.burn_in, steps_done // 2)
     means = pi[:, burn // SAMPLE_EVERY:].mean(axis=1).reshape(REPLICAS, len(CHIS))
-    member_steps_per_s = pi.size * SAMPLE_EVERY / float(saved["wall_seconds"])
+    trace = pi.reshape(REPLICAS, len(CHIS), -1).mean(axis=0)  # ensemble-mean Pi(t) per chi: the relaxation
+    blocks = trace.reshape(len(CHIS), -1, 10).mean(axis=-1)  # 100-step blocks
     out = dict(environment=environment.describe("float64"), shared_machine=True, n=N, phi=PHI, tol=TOL, dt=0.005,
                chis=list(CHIS), packed_at_chi=CHI_PACK, replicas=REPLICAS, sample_every=SAMPLE_EVERY,
                steps_per_member=steps_done, burn_in=burn, averaged_steps=steps_done - burn,
-               fd_wall_seconds=float(saved["wall_seconds"]), member_steps_per_second=member_steps_per_s,
+               fd_wall_seconds=float(saved["wall_seconds"]),
                max_contact_sweeps=int(saved["flags"][:, 0].max()), contact_capped=bool(saved["flags"][:, 1].any()),
                pressure=[dict(chi=c, value=_mean_error(means[:, k])[0], error=_mean_error(means[:, k])[1])
-                         for k, c in enumerate(CHIS)], points=[])
-    # the burn-in choice: fd slope at chi = 0.1 against the discarded steps
-    out["burn_in_check"] = []
-    for b in (0, 500, 1000, 2000):
-        if b < steps_done - 500:
-            m = pi[:, b // SAMPLE_EVERY:].mean(axis=1).reshape(REPLICAS, len(CHIS))
-            lo, hi = CHIS.index(0.05), CHIS.index(0.15)
-            out["burn_in_check"].append(dict(burn_in=b, slope_chi_0_1=_mean_error((m[:, hi] - m[:, lo]) / 0.1)))
+                         for k, c in enumerate(CHIS)],
+               relaxation=dict(block_steps=10 * SAMPLE_EVERY, chis=list(CHIS), mean_pi=blocks.tolist()), points=[])
     for chi, (a, b) in POINTS.items():
-        ia, ib = CHIS.index(a), CHIS.index(b)
-        slopes = (means[:, ib] - means[:, ia]) / (b - a)
-        value, error = _mean_error(slopes)
-        # cost of this fd estimate: two chi members per replica, burn-in included
-        wall = float(saved["wall_seconds"]) * 2 / len(CHIS)
-        avg_steps = steps_done - burn
-        wall_target = (2 * REPLICAS * burn + 2 * REPLICAS * avg_steps * (error / TARGET_ERROR) ** 2) / member_steps_per_s
-        point = dict(chi=chi, fd=dict(value=value, error=error, chi_pair=[a, b], slopes=slopes.tolist(),
-                                      wall_seconds=wall, wall_seconds_to_target=wall_target,
-                                      target_error=TARGET_ERROR))
-        ppath = pattern.format(chi)
-        if os.path.exists(ppath):
-            pw = np.load(ppath)
-            if "dpi" in pw and pw["dpi"].shape[0] >= 2:
-                point["pathwise"] = _pathwise_rows(pw, value, error, args)
+        point = dict(chi=chi, fd=_fd_slope(saved, CHIS, a, b, args.burn_in))
+        if chi == 0.1 and small is not None:  # the small step is the estimate; the wide one is kept
+            point["fd_wide"], point["fd"] = point["fd"], _fd_slope(small, SMALL_CHIS, *SMALL_CHIS, args.burn_in)
+        for key, tag in (("pathwise", ""), ("pathwise_long", "_long")):
+            ppath = pattern.format(chi).replace(".npz", f"{tag}.npz")
+            if os.path.exists(ppath):
+                pw = np.load(ppath)
+                if "dpi" in pw and pw["dpi"].shape[0] >= 2:
+                    point[key] = _pathwise_rows(pw, point["fd"]["value"], point["fd"]["error"], args)
         out["points"].append(point)
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
     for key, value in out.items():
@@ -347,6 +392,8 @@ def main():
     ap.add_argument("what", choices=("fd", "pathwise", "report", "confinement"))
     ap.add_argument("--budget", type=float, default=800.0, help="seconds of stepping in this call")
     ap.add_argument("--chi", type=float, default=0.1)
+    ap.add_argument("--small", action="store_true", help="fd: the small-step ensemble SMALL_CHIS")
+    ap.add_argument("--tag", default="", help="pathwise: a second curve file (e.g. _long windows)")
     ap.add_argument("--window", type=int, default=2000, help="pathwise curve length (steps)")
     ap.add_argument("--per-call", type=int, default=2, help="pathwise starts per compiled call")
     ap.add_argument("--lyapunov-steps", type=int, default=1000)

@@ -12,10 +12,24 @@ This module therefore offers
   over the replicas. Unbiased up to O(delta^2); the baseline.
 * method="pathwise": jax.grad of the Pi averaged over a short window (one to MAX_WINDOW_LYAPUNOV
   Lyapunov times), started from many points of steady-state trajectories (vmapped), averaged over
-  the starts; error from the spread of the per-replica means. Short windows miss the slow
-  relaxation of the structure after a change of chi (a bias, measured against "fd" in
-  benchmarks/gradients.py); long ones explode. A window beyond MAX_WINDOW_LYAPUNOV Lyapunov times
-  is refused.
+  the starts; error from the spread of the per-replica means. A window beyond MAX_WINDOW_LYAPUNOV
+  Lyapunov times is refused.
+
+Why the pathwise estimator is biased, and when to use which. A start is a stationary state at
+chi carried to chi + dchi at fixed box-scaled coordinates, so the window gradient differentiates a
+distribution that begins as the *affinely deformed* stationary state and reaches the stationary
+state of the new box only after the structural relaxation time tau_s (the wall layers and pair
+structure re-forming). With R(t) = <dPi_t/dchi> over starts (t after the start: R(0) the affine
+response of the instantaneous Pi, R(inf) = d<Pi>/dchi by linear response), the window-W gradient
+has mean (1/W) int_0^W R dt: a bias (1/W) int_0^W (R - R(inf)) dt that falls only like tau_s / W,
+while the variance grows like exp(2 lambda W). No window is both unbiased and precise unless
+tau_s << 1 / lambda. (Shadowing methods, e.g. least-squares shadowing, remove this trade-off; not
+implemented.) Measured at N = 200, phi = 0.1 (benchmarks/results/gradients_validation.json): from a
+hard-sphere packing <Pi> relaxes with tau_s = 2.4-6 time units; see that file for the pathwise
+bias against the window. Use method="fd" for d<Pi>/dchi and d<Pi>/dphi (burn in several tau_s; a
+small delta keeps the replicas correlated, so common random numbers pay off); "pathwise" measures
+the short-time response and serves solve_confinement as a search direction: the root search stops
+where <Pi> = target whatever the slope's size, provided its sign is right.
 
 Every estimate carries an error bar. Geometry: at fixed N and phi, wrt="chi" changes Lz = 2 / chi
 between walls with Lx = Ly = sqrt(V / Lz) (V = N (4/3) pi / phi); wrt="phi" scales a periodic cube
@@ -306,7 +320,7 @@ def _take(tree, i):
 
 
 def pressure_derivative(n: int, phi: float, chi: float | None = None, *, wrt: str = "chi", method: str = "fd",
-                        observable: str = "pressure", replicas: int = 8, steps: int = 3000, burn_in: int = 1000,
+                        observable: str = "pressure", replicas: int = 8, steps: int = 3000, burn_in: int = 2000,
                         window: int | None = None, window_lyapunov: float = 1.0, starts: int = 4, delta: float | None = None,
                         lyapunov_steps: int = 400, seed: int = 0, sample_every: int = 10,
                         **scene_kwargs) -> Derivative:
@@ -314,14 +328,15 @@ def pressure_derivative(n: int, phi: float, chi: float | None = None, *, wrt: st
     (wrt="phi", periodic cube, fixed N) with a standard error.
 
     method="fd": `replicas` packings at the point, each carried (box-scaled) to p - delta, p, p + delta
-    (delta default 0.2 p), run burn_in steps, then Pi averaged over `steps` steps (every
+    (delta default 0.2 p), run burn_in steps (default 2000: 10 time units at dt 0.005; <Pi> relaxes from a packing with
+    tau_s = 2.4-6 at N = 200, phi = 0.1), then Pi averaged over `steps` steps (every
     sample_every); per-replica slope by central difference; mean and spread error over replicas.
     method="pathwise": `replicas` trajectories at p burn in, then `starts` window starts per replica
     spaced by steps // starts; at each, jax.grad of Pi averaged over `window` steps (default
     window_lyapunov Lyapunov times, measured with `lyapunov` over lyapunov_steps); mean and error over the
     replicas' means. A window longer than MAX_WINDOW_LYAPUNOV Lyapunov times (or a non-chaotic
-    run) is refused: long backpropagation through chaos explodes. Short windows are biased low in
-    structural relaxation: compare with "fd".
+    run) is refused: long backpropagation through chaos explodes. Windows shorter than the
+    structural relaxation time are biased (module docstring): compare with "fd".
     observable: a pressure `dipjax analyze` reports (PRESSURES). scene_kwargs go to Scene.create
     (tol, dt, near_field, ...).
     """
@@ -384,7 +399,7 @@ def _fd(n, p0, box_fn, walls, xs, observable, steps, burn_in, delta, sample_ever
 
 
 def mean_pressure(n: int, phi: float, chis, *, observable: str = "pressure", replicas: int = 4, steps: int = 3000,
-                  burn_in: int = 1000, sample_every: int = 10, seed: int = 0, **scene_kwargs):
+                  burn_in: int = 2000, sample_every: int = 10, seed: int = 0, **scene_kwargs):
     """<Pi>(chi) on a grid of confinements at fixed N and phi (walls; Lz = 2/chi, Lx = Ly = sqrt(V/Lz)):
     `replicas` packings made at chis[0], carried to every chi in box-scaled coordinates (common
     random numbers), burn_in steps, Pi averaged over `steps`. Returns (means (len(chis),), standard
@@ -491,7 +506,7 @@ def _steady_starts(n, box0, walls, xs, burn_in, starts, spacing, scene_kwargs):
 
 
 def steady_starts(n: int, phi: float, chi: float | None = None, *, replicas: int = 4, starts: int = 4,
-                  burn_in: int = 1000, spacing: int = 200, seed: int = 0, **scene_kwargs):
+                  burn_in: int = 2000, spacing: int = 200, seed: int = 0, **scene_kwargs):
     """Window starts for the pathwise estimator: `replicas` packings (seeds seed, seed+1, ...) at
     the point (walls with chi; a periodic cube without) run burn_in steps, then `starts` states
     every `spacing` steps. Returns (scene, starts batched with leading axis replicas * starts,
