@@ -9,12 +9,15 @@
    moment after its file appears. Each time the file must open, hold every frame before its
    checkpoint's step, and `dipjax run --resume` must reproduce the uninterrupted run bit for bit.
 
-The issue asks for N = 1000 and 1e4 steps; on the shared 2-core machine of this project the
-defaults below are what fits (the JSON records the sizes used). The package is copied to a
+The issue asks for N = 1000 and 1e4 steps. A dense run goes in pieces: `--budget S` stops it at a
+chunk boundary after S seconds (a SIGINT to itself: the driver writes the checkpoint) and the same
+command resumes it from its checkpoint in `--work`; stress_dense.json records the steps done and
+every piece (the JSON records the sizes used). The package is copied to a
 temporary folder first and both this process and its subprocesses import that copy, so that edits to
 the checkout during the run cannot make the runs differ. Each part writes
 benchmarks/results/stress_<part>.json; when both exist they are merged into stress.json (+ stress.png).
-Run: python benchmarks/stress.py [--part dense|faults|all] [--n 1000 --steps 10000 --faults 20]
+Run: python benchmarks/stress.py [--part dense|faults|all|merge] [--n 1000 --steps 10000 --faults 20]
+     [--dtype float64|float32|both --budget 780]
 """
 import atexit
 import os
