@@ -12,7 +12,7 @@
 The issue asks for N = 1000 and 1e4 steps. A dense run goes in pieces: `--budget S` stops it at a
 chunk boundary after S seconds (a SIGINT to itself: the driver writes the checkpoint) and the same
 command resumes it from its checkpoint in `--work`; stress_dense.json records the steps done and
-every piece (the JSON records the sizes used). The package is copied to a
+every piece (the JSON records the sizes used). The committed package (HEAD) is copied to a
 temporary folder first and both this process and its subprocesses import that copy, so that edits to
 the checkout during the run cannot make the runs differ. Each part writes
 benchmarks/results/stress_<part>.json; when both exist they are merged into stress.json (+ stress.png).
@@ -22,14 +22,18 @@ Run: python benchmarks/stress.py [--part dense|faults|all|merge] [--n 1000 --ste
 import atexit
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SNAPSHOT = tempfile.mkdtemp(prefix="dipjax_stress_code_")
 atexit.register(shutil.rmtree, SNAPSHOT, True)
-shutil.copytree(os.path.join(_ROOT, "dipjax"), os.path.join(SNAPSHOT, "dipjax"),
-                ignore=shutil.ignore_patterns("__pycache__"))
+# the committed package (git archive of HEAD), not the working tree, which may hold others' edits
+_archive = subprocess.run(f"git -C '{_ROOT}' archive HEAD dipjax | tar -x -C '{SNAPSHOT}'", shell=True, check=False)
+if _archive.returncode or not os.path.isdir(os.path.join(SNAPSHOT, "dipjax")):
+    shutil.copytree(os.path.join(_ROOT, "dipjax"), os.path.join(SNAPSHOT, "dipjax"),
+                    ignore=shutil.ignore_patterns("__pycache__"))
 sys.path.insert(0, SNAPSHOT)
 
 import jax
@@ -41,7 +45,6 @@ import json
 import platform
 import random
 import signal
-import subprocess
 import threading
 import time
 
@@ -237,7 +240,7 @@ def main():
             before = recorded.get(dtype, {}) if d["resumed"] else {}
             d["seconds"] = before.get("seconds", 0.0) + d["piece_seconds"]
             d["pieces"] = before.get("pieces", []) + [{"seconds": d["piece_seconds"], "to_step": d["steps_done"],
-                                                       "load_average": list(os.getloadavg())}]
+                                                       "load_average": list(os.getloadavg()), "code": _code_version()}]
             recorded[dtype] = d
             print({k: v for k, v in d.items() if k != "per_chunk"}, flush=True)
         dense = [recorded[k] for k in ("float64", "float32") if k in recorded]
@@ -286,6 +289,12 @@ def main():
         merged = {k: v for k, v in merged.items() if v is not None}
         _dump(os.path.join(results, "stress.json"), merged)
         plot(merged["dense"], os.path.join(results, "stress.png"))
+
+
+def _code_version():
+    """The commit whose dipjax/ this piece ran (the snapshot is taken from HEAD at start)."""
+    return subprocess.run(["git", "-C", _ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          check=False).stdout.strip()
 
 
 def _dump(path, obj):
