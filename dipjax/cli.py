@@ -192,7 +192,19 @@ Observables of a run with 1-sigma errors from the integrated autocorrelation tim
 is too short to support is marked as a lower bound, with the run length it asks for. Several files:
 independent replicas of one scene, combined (error from the replica spread). Pressures: `pressure` is
 the paper's Pi = -tr(Sigma^ICEP + Sigma^H)/3, `pressure_contact` = -tr(Sigma^P)/3 (contact forces),
-`pressure_total` their sum."""
+`pressure_total` their sum. Runs made with `dipjax run --sample-every K` are analyzed from the
+stresses sampled every K steps in the scan (the summary says which series it used).
+
+How long to run (measured: N = 100, dt = 0.01, near field on, periodic; replicas from independent
+packings; tau from the in-scan series in save intervals of 50 steps; steps after the transient;
+"steps for 10%" = max(steps giving a 10% relative error of Pi from the replica spread, 50 tau);
+benchmarks/results/coverage.json):
+
+  phi   runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%
+  0.1    20 x 8000        500   410 [4.1]               0/20      4.06e-04          20512   390836
+
+Where few runs are converged, tau and the lengths above are lower bounds. Larger N averages over
+more pairs per frame; these lengths were not measured at other N."""
 
 
 def _analyze_targets(paths) -> list:

@@ -313,3 +313,14 @@ def test_error_bars_cover_the_replica_mean(tmp_path):
     for phi, r in json.loads(out.read_text())["phis"].items():
         assert 0.60 <= r["in_scan"]["all"]["fraction_1sigma"] <= 0.76, (phi, r["in_scan"]["all"])
         assert 0.90 <= r["in_scan"]["all"]["fraction_2sigma"] <= 0.98, (phi, r["in_scan"]["all"])
+
+
+def test_analyze_help_guidance_is_the_committed_measurement():
+    """The run-length table in `dipjax analyze --help` is benchmarks/results/coverage.json's, row by row
+    (no number in the help that a committed run did not produce)."""
+    import json
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "results", "coverage.json")
+    with open(path) as f:
+        table = json.load(f)["guidance_table"]
+    for row in table.splitlines():
+        assert row in cli._ANALYZE_DESCRIPTION, row
