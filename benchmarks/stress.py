@@ -73,7 +73,8 @@ def dense_run(n, steps, dtype, folder, budget=None, phi=0.64):
     out = os.path.join(folder, f"dense_{dtype}_n{n}.h5")
     log = out[:-3] + "_chunks.jsonl"
     resume = os.path.exists(out + ".ckpt")
-    x = None if resume else packing.pack(scene, seed=0)
+    # one float64 packing for both dtypes (a float32 box can round to phi a hair above 0.64, which packing refuses)
+    x = None if resume else packing.pack(Scene.from_phi(n, phi), seed=0)
     if not resume and os.path.exists(log):
         os.remove(log)
 
