@@ -69,29 +69,29 @@ def _far_invariants(mechanisms):
     return tuple(float(f) for f in nearfield.stresslet_invariants(far))
 
 
-def _far_sums(R, w, e, f):
-    """The far-field pair terms of a block, reduced along its last axis: sum w (f1 c^2 + f3) n_i n_j
-    (6, upper triangle), sum w (f2 c^2 + f4), sum w c n (3), sum w; w = (weight) R^-3 (0 off)."""
+def _pair_sums(R, w, e, f):
+    """Pair stresslets S = f1 c^2 nn + f2 c^2 I + f3 nn + f4 I + f5 c (en + ne) + f6 ee of a block,
+    weighted by w and reduced along its last axis, as 11 sums: w (f1 c^2 + f3) n_i n_j (6, upper
+    triangle), w (f2 c^2 + f4), w f5 c n (3), w f6 (`_assemble` makes the tensor). f: six scalars
+    (the far field, w = weight R^-3) or arrays like w (the near corrections, w = weight)."""
     x, y, z = R
     inv = jax.lax.rsqrt(jnp.where(w != 0, x * x + y * y + z * z, 1.0))
     h = (x * inv, y * inv, z * inv)
     c = e[0] * h[0] + e[1] * h[1] + e[2] * h[2]
     c2 = c * c
-    wnn = w * (f[0] * c2 + f[2])
+    wnn, wc = w * (f[0] * c2 + f[2]), w * f[4] * c
     return ([jnp.sum(wnn * h[i] * h[j], axis=-1) for i in range(3) for j in range(i, 3)]
-            + [jnp.sum(w * (f[1] * c2 + f[3]), axis=-1)] + [jnp.sum(w * c * h[i], axis=-1) for i in range(3)]
-            + [jnp.sum(w, axis=-1)])
+            + [jnp.sum(w * (f[1] * c2 + f[3]), axis=-1)] + [jnp.sum(wc * h[i], axis=-1) for i in range(3)]
+            + [jnp.sum(w * f[5], axis=-1)])
 
 
-def _far_tensor(sums, e, f):
-    """Assemble the (..., 3, 3) far-field stresslet sums from `_far_sums`."""
+def _assemble(sums, e):
+    """The (..., 3, 3) stresslet sums from the 11 `_pair_sums`."""
     upper = {(i, j): k for k, (i, j) in enumerate((i, j) for i in range(3) for j in range(i, 3))}
     nn = jnp.stack([jnp.stack([sums[upper[min(i, j), max(i, j)]] for j in range(3)], -1) for i in range(3)], -2)
-    v = jnp.stack(sums[7:10], -1)
-    ve = v[..., :, None] * e
-    eye = jnp.eye(3, dtype=e.dtype)
-    return (nn + sums[6][..., None, None] * eye + f[4] * (ve + jnp.swapaxes(ve, -1, -2))
-            + (f[5] * sums[10])[..., None, None] * jnp.outer(e, e))
+    ve = jnp.stack(sums[7:10], -1)[..., :, None] * e
+    return (nn + sums[6][..., None, None] * jnp.eye(3, dtype=e.dtype) + ve + jnp.swapaxes(ve, -1, -2)
+            + sums[10][..., None, None] * jnp.outer(e, e))
 
 
 #: Mask bits packed per word in `_compact`.
@@ -120,18 +120,16 @@ def _compact(mask, budget):
 
 
 def _near_corrections(R, near, budget, e, mechanisms):
-    """(exact - far field) stresslets of the near pairs of a block, compacted into `budget` slots.
-
-    Returns (S (budget, 3, 3), 0 in unused slots; flat (budget,) index of each slot's pair in the
-    block (`_compact`); the block's near count)."""
-    x, y, z = R
+    """(exact - far field) pair stresslets of the near pairs of a block, compacted into `budget`
+    slots. Returns (Rn: 3 arrays (budget,), the slots' separations; d (budget, 6) components, 0 in
+    unused slots; flat (budget,) index of each slot's pair in the block (`_compact`); used
+    (budget,); the block's near count)."""
     flat, used, count = _compact(near, budget)
-    Rn = jnp.stack([x.ravel()[flat], y.ravel()[flat], z.ravel()[flat]], -1)
-    Rn = jnp.where(used[:, None], Rn, 3.0 * e)                        # a safe separation when unused
-    rn = jnp.sqrt(jnp.sum(Rn * Rn, axis=-1))
+    Rn = tuple(jnp.where(used, c.ravel()[flat], 3.0 * ec) for c, ec in zip(R, e))  # safe when unused
+    rn = jnp.sqrt(Rn[0] * Rn[0] + Rn[1] * Rn[1] + Rn[2] * Rn[2])
     d = (nearfield.near_stresslet_components(rn, mechanisms)
          - nearfield.far_field_stresslet_components(rn, mechanisms))
-    return nearfield.stresslet_tensor(jnp.where(used[:, None], d, 0.0), Rn / rn[:, None], e), flat, count
+    return Rn, jnp.where(used[:, None], d, 0.0), flat, used, count
 
 
 @functools.partial(jax.jit, static_argnames=("chunk", "budget", "mechanisms"))
@@ -145,8 +143,10 @@ def _exact_core(positions, box, e, cutoff, chunk, budget, mechanisms):
         r2 = x * x + y * y + z * z
         ok = valid & (r2 < cutoff**2) & (r2 > 0)
         w = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, r2, 1.0)) ** 3, 0.0)   # R^-3
-        out = _far_tensor(_far_sums(R, w, e, f), e, f)                    # every pair: 11 reductions
-        S, flat, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
+        out = _assemble(_pair_sums(R, w, e, f), e)                        # every pair: 11 reductions
+        Rn, d, flat, _, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
+        Rn = jnp.stack(Rn, -1)
+        S = nearfield.stresslet_tensor(d, Rn / jnp.linalg.norm(Rn, axis=-1, keepdims=True), e)
         out = out + jax.ops.segment_sum(S, flat // n, num_segments=chunk)
         return overflow | (count > budget), out
 
@@ -165,23 +165,26 @@ def exact_pair_part(e, cutoff, dtype, mechanisms=PAPER_MECHANISMS, near_per_part
     near_cut2 = float(nearfield.CUTOFF) ** 2
 
     def body(carry, R, weight):
-        sums, corr, overflow = carry
+        sums, overflow = carry
         x, y, z = R
         budget = x.shape[0] * near_per_particle
         r2 = x * x + y * y + z * z
         ok = (weight > 0) & (r2 < cutoff**2) & (r2 > 0)
         w = jnp.where(ok, weight * jax.lax.rsqrt(jnp.where(ok, r2, 1.0)) ** 3, 0.0)
-        sums = sums + jnp.stack([jnp.sum(t) for t in _far_sums(R, w, e, f)])
-        S, flat, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
-        corr = corr + jnp.einsum("k,kij->ij", weight.ravel()[flat], S)
-        return sums, corr, overflow | (count > budget)
+        far = _pair_sums(R, w, e, f)
+        Rn, d, flat, used, count = _near_corrections(R, ok & (r2 < near_cut2), budget, e, mechanisms)
+        # the near corrections reduced in the same 11-sum form (no per-pair 3 x 3 tensors)
+        near = _pair_sums(Rn, jnp.where(used, weight.ravel()[flat], 0.0), e,
+                          nearfield.stresslet_invariants([d[:, k] for k in range(6)]))
+        sums = sums + jnp.stack([jnp.sum(a) + b for a, b in zip(far, near)])
+        return sums, overflow | (count > budget)
 
     def finish(carry):
-        sums, corr, overflow = carry
+        sums, overflow = carry
         # each unordered pair gives both spheres the same stresslet (nearfield.pair_stresslets)
-        return 2.0 * (_far_tensor(list(sums), e, f) + corr), overflow
+        return 2.0 * _assemble(list(sums), e), overflow
 
-    return PairPart((jnp.zeros(11, dtype), jnp.zeros((3, 3), dtype), jnp.asarray(False)), body, finish)
+    return PairPart((jnp.zeros(11, dtype), jnp.asarray(False)), body, finish)
 
 
 def relabelled(positions):
