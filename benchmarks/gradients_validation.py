@@ -260,8 +260,12 @@ def report(args):
                     point[key] = _pathwise_rows(pw, point["fd"]["value"], point["fd"]["error"], args)
         out["points"].append(point)
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
-    for key, value in out.items():
-        _save_section(key, value)
+    kept = {}
+    if os.path.exists(OUT):
+        with open(OUT) as f:
+            kept = {k: v for k, v in json.load(f).items() if k == "confinement"}
+    with open(OUT, "w") as f:
+        json.dump({**out, **kept}, f, indent=1)
     _plot(out)
     print(json.dumps(out["points"], indent=1)[:4000])
 
@@ -357,13 +361,20 @@ def _plot(out):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    rel = out["relaxation"]
+    t = (np.arange(len(rel["mean_pi"][0])) + 0.5) * rel["block_steps"] * out["dt"]
+    for c, trace in zip(rel["chis"], rel["mean_pi"]):
+        axes[3].plot(t, trace, label=f"chi={c}")
+    axes[3].set_xlabel("time from the packing (eta / eps E0^2)")
+    axes[3].set_ylabel("replica-mean Pi")
+    axes[3].legend(fontsize=7)
     p = out["pressure"]
     axes[0].errorbar([x["chi"] for x in p], [x["value"] for x in p], [x["error"] for x in p], fmt="o")
     axes[0].set_xlabel("chi")
     axes[0].set_ylabel("<Pi> (eps E0^2)")
-    axes[0].set_title(f"N={out['n']}, phi={out['phi']}, {out['replicas']} replicas x {out['averaged_steps']} steps",
-                      fontsize=8)
+    axes[0].set_title(f"N={out['n']}, phi={out['phi']}, {out['replicas']} replicas, steps {out['burn_in']}-"
+                      f"{out['steps_per_member']}", fontsize=8)
     for k, pt in enumerate(out["points"]):
         c = f"C{k}"
         axes[1].axhspan(pt["fd"]["value"] - 2 * pt["fd"]["error"], pt["fd"]["value"] + 2 * pt["fd"]["error"],
