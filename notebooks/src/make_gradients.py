@@ -110,5 +110,36 @@ a2.fill_between(t_window / lyap.lyapunov_time, per_replica.mean(0) - per_replica
 a2.axhspan(fd.value - fd.error, fd.value + fd.error, color="C1", alpha=0.3, label="fd")
 a2.set_xlabel("window (Lyapunov times)"); a2.set_ylabel("d<Pi>/dchi"); a2.legend(fontsize=8)
 fig.tight_layout()""")
+md("""## Which estimator, when (measured at N = 200)
+
+`benchmarks/gradients_validation.py` ran both estimators at the issue's size: N = 200, phi = 0.1,
+walls, tol 1e-3 (numbers in `benchmarks/results/gradients_validation.json`, figure
+`gradients_validation.png`).
+
+* **Lyapunov time** at chi = 0.1: T_L = 27 time units (lambda = 0.038 +- 0.008), about 5300 steps.
+* **Structural relaxation**: from a hard-sphere packing, <Pi> relaxes on tau_s = 2.4-6 time units and
+  is still rising after 5 (1000 steps) at every chi. The finite differences need burn-ins of several
+  tau_s; their error bars (from 8 replicas) cover only the statistical part.
+* **fd with common random numbers** (8 replicas, steps 500-1000 averaged): d<Pi>/dchi =
+  +3.0e-3 +- 0.4e-3 at chi = 0.1 (chi 0.05 / 0.15; still falling as the burn-in grows: 4.1e-3 with no
+  burn-in, 2.6e-3 with 750 steps) and -1.2e-3 +- 0.4e-3 at chi = 0.2 (chi 0.18 / 0.22; stable against
+  the burn-in). A small step keeps the replicas correlated: the error at chi = 0.2 with
+  delta = 0.02 is as small as at chi = 0.1 with delta = 0.05.
+* **pathwise** (4 starts, windows up to 0.19 T_L): the mean response R(t) = <dPi_t/dchi> starts at the
+  affine value -3.4e-3 +- 1.0e-3 (the box deformation alone) and moves *away* from the fd slope for
+  about 2.5 time units (-1.36e-2), then turns back only slowly (-1.24e-2 at t = 5). The window
+  gradient is -4.2e-3 at 20 steps and -1.16e-2 +- 0.05e-2 at 1000 steps: 7 to 23 combined standard
+  errors below fd. The two estimators do **not** agree, and the bias grows with the window over the
+  windows that are affordable, instead of shrinking.
+
+Why: a window starts from a stationary state carried to the new box at fixed box-scaled
+coordinates, so the gradient differentiates a relaxation that begins at the affinely deformed
+structure. Its mean over a window W is (1/W) int_0^W R dt; it reaches d<Pi>/dchi = R(inf) only once
+W is many times the time R takes to settle, while the gradient's variance grows like exp(2 W / T_L).
+
+**Use `method="fd"` for d<Pi>/dchi** (long burn-in, small delta, replicas for the error bar). The
+pathwise gradient is the short-time response to a change of the box; `solve_confinement` uses it
+only as a search direction (it stops where <Pi> = target, whatever the slope's size, provided its
+sign is right).""")
 nb = nbf.v4.new_notebook(cells=cells, metadata={"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"}})
 nbf.write(nb, pathlib.Path(__file__).resolve().parent.parent / "03_gradients.ipynb")
