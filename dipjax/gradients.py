@@ -568,14 +568,16 @@ class Confinement:
 
 def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, optimizer=None,
                       bracket=(0.05, 0.5), max_iter: int = 20, patience: int = 2, noise_sigmas: float = 2.0,
-                      replicas: int = 4, bracket_steps: int = 1000, burn_in: int = 500, seed: int = 0,
+                      replicas: int = 4, bracket_steps: int = 1000, burn_in: int = 2000, seed: int = 0,
                       **pathwise_kwargs) -> Confinement:
     """Stochastic root search for <Pi>(chi) = target at fixed N and phi (walls) with an optax optimiser
     on the loss (Pi - target)^2, whose gradient 2 (Pi - target) dPi/dchi comes from the pathwise
     estimator (pressure_derivative(method="pathwise"), fresh seeds each iteration).
 
     First the bracket is checked: <Pi> - target at its two ends (mean_pressure, common random
-    numbers) must differ in sign beyond noise_sigmas standard errors, else one ValueError line.
+    numbers, after burn_in steps) must differ in sign beyond noise_sigmas standard errors, else one
+    ValueError line. (A short burn-in can show a transient sign change: at N = 200, phi = 0.1 the
+    packing carried to chi = 0.05 has <Pi> < 0 for ~3.5 time units, while its steady <Pi> > 0.)
     Stops when |Pi - target| <= noise_sigmas x its error for `patience` iterations in a row (the
     residual is noise), or after max_iter (converged False). optimizer default optax.adam(0.01);
     chi is kept inside the bracket.
