@@ -94,6 +94,8 @@ def _assemble(sums, e):
             + sums[10][..., None, None] * jnp.outer(e, e))
 
 
+#: Near-pair slots per batch of the series evaluation in `_near_corrections`.
+_SLOT_BATCH = 1024
 #: Mask bits packed per word in `_compact`.
 _WORD = 32
 
@@ -127,8 +129,18 @@ def _near_corrections(R, near, budget, e, mechanisms):
     flat, used, count = _compact(near, budget)
     Rn = tuple(jnp.where(used, c.ravel()[flat], 3.0 * ec) for c, ec in zip(R, e))  # safe when unused
     rn = jnp.sqrt(Rn[0] * Rn[0] + Rn[1] * Rn[1] + Rn[2] * Rn[2])
-    d = (nearfield.near_stresslet_components(rn, mechanisms)
-         - nearfield.far_field_stresslet_components(rn, mechanisms))
+    # the series only on batches of slots that hold pairs: lax.cond skips the rest (the budget is
+    # sized for dense packings; under vmap both branches run, as without the batches)
+    batches = -(-budget // _SLOT_BATCH)
+    padded = jnp.pad(rn, (0, batches * _SLOT_BATCH - budget), constant_values=3.0).reshape(batches, _SLOT_BATCH)
+
+    def series(k, r):
+        return jax.lax.cond(k * _SLOT_BATCH < count,
+                            lambda r: (nearfield.near_stresslet_components(r, mechanisms)
+                                       - nearfield.far_field_stresslet_components(r, mechanisms)),
+                            lambda r: jnp.zeros(r.shape + (6,), r.dtype), r)
+
+    d = jax.lax.map(lambda a: series(*a), (jnp.arange(batches), padded)).reshape(-1, 6)[:budget]
     return Rn, jnp.where(used[:, None], d, 0.0), flat, used, count
 
 
