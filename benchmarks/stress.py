@@ -64,18 +64,19 @@ FAULT_RUN = ["run", "--n", "60", "--phi", "0.3", "--steps", "300", "--save-every
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
 
-def dense_run(n, steps, dtype, folder, budget=None, phi=0.64):
+def dense_run(n, steps, dtype, folder, budget=None, phi=0.64, run=True):
     """One dense run, resumable in pieces: the trajectory and its checkpoint live in `folder`; with
     `budget` (s) a SIGINT to this process stops the piece at the next chunk boundary (checkpoint
     written), and a rerun resumes it (driver.simulate, bit-identical by construction). The per-chunk
-    health goes to a JSON-lines file next to the trajectory. Returns the run's summary so far."""
+    health goes to a JSON-lines file next to the trajectory. Returns the run's summary so far (with
+    run=False, that of what is recorded, without running)."""
     scene = Scene.from_phi(n, phi, dtype=dtype)
     out = os.path.join(folder, f"dense_{dtype}_n{n}.h5")
     log = out[:-3] + "_chunks.jsonl"
     resume = os.path.exists(out + ".ckpt")
     # one float64 packing for both dtypes (a float32 box can round to phi a hair above 0.64, which packing refuses)
     x = None if resume else packing.pack(Scene.from_phi(n, phi), seed=0)
-    if not resume and os.path.exists(log):
+    if run and not resume and os.path.exists(log):
         os.remove(log)
 
     def record(step, health, positions):
@@ -85,20 +86,21 @@ def dense_run(n, steps, dtype, folder, budget=None, phi=0.64):
         with open(log, "a") as fh:
             fh.write(json.dumps(row) + "\n")
 
-    timer = threading.Timer(budget, os.kill, (os.getpid(), signal.SIGINT)) if budget else None
+    timer = threading.Timer(budget, os.kill, (os.getpid(), signal.SIGINT)) if budget and run else None
     t0 = time.perf_counter()
     interrupted = None
     try:
         if timer:
             timer.start()
-        driver.simulate(scene, x, steps, save_every=SAVE_EVERY, chunk_steps=CHUNK, out=out, resume=resume,
-                        overwrite=not resume, on_chunk=record)
+        if run:
+            driver.simulate(scene, x, steps, save_every=SAVE_EVERY, chunk_steps=CHUNK, out=out, resume=resume,
+                            overwrite=not resume, on_chunk=record)
     except driver.RunInterrupted as e:
         interrupted = e.step
     finally:
         if timer:
             timer.cancel()
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 if run else 0.0
     with open(log) as fh:
         chunks = {r["step"]: r for r in map(json.loads, fh)}  # a step recorded twice (a resumed chunk) counts once
     chunks = [chunks[k] for k in sorted(chunks)]
@@ -222,6 +224,7 @@ def main():
     p.add_argument("--dtype", choices=("float64", "float32", "both"), default="both", help="dense runs to advance")
     p.add_argument("--budget", type=float, default=None,
                    help="stop each dense run after this many s (checkpointed); rerun the same command to resume")
+    p.add_argument("--summarize", action="store_true", help="write stress_dense.json from the recorded pieces only")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "dipjax_stress_dense"),
                    help="folder of the dense runs' trajectories and checkpoints (kept between pieces)")
     args = p.parse_args()
@@ -237,7 +240,13 @@ def main():
             with open(path) as fh:
                 recorded = {d["dtype"]: d for d in json.load(fh)["dense"] if d.get("n") == args.n}
         for dtype in ("float64", "float32") if args.dtype == "both" else (args.dtype,):
-            d = dense_run(args.n, args.steps, dtype, args.work, args.budget)
+            if args.summarize and not os.path.exists(os.path.join(args.work, f"dense_{dtype}_n{args.n}_chunks.jsonl")):
+                continue
+            d = dense_run(args.n, args.steps, dtype, args.work, args.budget, run=not args.summarize)
+            if args.summarize:
+                recorded[dtype] = {**recorded.get(dtype, {}), **{k: v for k, v in d.items() if k not in (
+                    "resumed", "piece_seconds", "piece_interrupted_at")}}
+                continue
             before = recorded.get(dtype, {}) if d["resumed"] else {}
             d["seconds"] = before.get("seconds", 0.0) + d["piece_seconds"]
             d["pieces"] = before.get("pieces", []) + [{"seconds": d["piece_seconds"], "to_step": d["steps_done"],
