@@ -87,9 +87,16 @@ def main(argv=None):
 
     before = describe("float64")
     with tempfile.TemporaryDirectory() as tmp:
+        partial = args.results[:-5] + "_partial.json"  # what is measured so far, should the job be cut
         batched = _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, "sweep"), *common])
-        sequential = [_timed(exe + ["run", "--phi", str(phi), "--out", os.path.join(tmp, f"run{k}.h5"), *common])
-                      for k, phi in enumerate(phis)]
+        sequential = []
+        for k, phi in enumerate(phis):
+            with open(partial, "w") as fh:
+                json.dump(dict(n=args.n, steps=args.steps, phis=phis, environment=before, batched=batched,
+                               sequential=sequential), fh, indent=1)
+            sequential.append(_timed(exe + ["run", "--phi", str(phi), "--out", os.path.join(tmp, f"run{k}.h5"),
+                                            *common]))
+        os.remove(partial)
     member_steps = args.members * args.steps
     sequential_s = sum(r["seconds"] for r in sequential)
     result = dict(
@@ -177,8 +184,15 @@ def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
     ax.bar(1, result["batched_s"], color="tab:blue", edgecolor="k")
     ax.set_xticks([0, 1], [f"{result['members']} x dipjax run", "dipjax sweep"])
     ax.set_ylabel("wall time incl. compilation (s)")
+    target = 0.6 * result["sequential_s"]
+    ax.axhline(target, color="tab:green", ls="--", lw=1)
+    label = dict(ha="left", va="bottom", fontsize=7, bbox=dict(facecolor="white", edgecolor="none", pad=1))
+    ax.text(-0.4, target, "target 0.6 x sequential", color="tab:green", **label)
+    densest = result["members"] * max(result["sequential_each_s"])
+    ax.axhline(densest, color="tab:red", ls=":", lw=1)
+    ax.text(-0.4, densest, f"{result['members']} x the slowest single run", color="tab:red", **label)
     compiled = result.get("compilations", {}).get("batched_program", "?")
-    ax.set_title(f"N = {result['n']}, {result['steps']} steps: ratio {result['ratio_batched_over_sequential']:.2f}, "
+    ax.set_title(f"N = {result['n']}, {result['steps']} steps: ratio {result['ratio_batched_over_sequential']:.2f}\n"
                  f"{compiled} compilation(s) of the sweep's program",
                  fontsize=9)
     fig.tight_layout()
