@@ -158,7 +158,8 @@ def guidance(runs, length, skip, args):
     sd, mean = float(pi.std(ddof=1)), float(pi.mean())
     need = {f"{rel:g}": int(max(length * (sd / (rel * abs(mean))) ** 2, MIN_TAUS * float(np.median(tau))))
             for rel in (0.1, 0.01)}
-    return dict(replicas=len(runs), steps_used=int(length), skip_steps=int(skip), pressure_mean=mean,
+    return dict(replicas=len(runs), n=int(args.n_of_phi), steps_used=int(length), skip_steps=int(skip),
+                pressure_mean=mean,
                 pressure_sd_of_run_means=sd, relative_error_of_one_run=sd / abs(mean),
                 tau_pressure_steps_median=float(np.median(tau)),
                 tau_pressure_time_median=float(np.median(tau)) * args.dt,
@@ -171,12 +172,13 @@ def guidance(runs, length, skip, args):
 def guidance_table(result) -> str:
     """The run-length guidance of a coverage.json as a plain-text table (for the README and
     `dipjax analyze --help`), every number copied from the JSON."""
-    rows = ["phi   runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%"]
+    rows = ["phi   N    runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)"
+            "  steps for 10%  for 1%"]
     for phi, g in sorted(result["guidance"].items(), key=lambda kv: float(kv[0])):
         need = g["steps_after_transient_for_relative_error"]
         tau = f"{g['tau_pressure_steps_median']:.0f} [{g['tau_pressure_time_median']:.2g}]"
         total = g["steps_used"] + g["skip_steps"]
-        rows.append(f"{float(phi):<5g} {g['replicas']:>3d} x {total:<6d} {g['skip_steps']:>8d}"
+        rows.append(f"{float(phi):<5g} {g['n']:<4d} {g['replicas']:>3d} x {total:<6d} {g['skip_steps']:>8d}"
                     f"   {tau:<20s}  {g['converged_runs']:>3d}/{g['replicas']:<3d}   {g['pressure_mean']:>10.2e}"
                     f"   {need['0.1']:>12d}  {need['0.01']:>7d}")
     return "\n".join(rows)
@@ -191,10 +193,10 @@ def report(args):
                   environment=env, dipjax_version=dipjax.__version__, phis={}, guidance={})
     t0 = time.perf_counter()
     for phi in args.phis:
-        scene = dipjax.Scene.from_phi(args.n, phi, tol=args.tol, dt=args.dt)
         paths = [run_path(args.dir, phi, s) for s in range(args.replicas) if os.path.exists(run_path(args.dir, phi, s))]
         if len(paths) < 2:
             continue
+        scene = analysis.read_scene(paths[0])    # its own N (phi = 0.6 needs N > 100 for the near field)
         skip, profile = transient(paths, scene, args.transient_block)
         if args.skip is not None:
             skip = args.skip
@@ -222,8 +224,10 @@ def report(args):
                                 pressure_converged_runs=int(sum(r["converged"] for r in pressure)),
                                 symmetry_warnings=int(sum(r[o]["xx_minus_yy"]["significance"] > analysis.SYMMETRY_SIGMAS
                                                           for r in kept for o in ("stress_h", "stress_p"))))
-        result["phis"][str(phi)] = dict(replicas_done=len(paths), steps=io.last_step(paths[0]), skip_steps=skip,
+        result["phis"][str(phi)] = dict(replicas_done=len(paths), n=scene.n, steps=io.last_step(paths[0]),
+                                        skip_steps=skip,
                                         transient=profile, **rows)
+        args.n_of_phi = scene.n
         result["guidance"][str(phi)] = guidance(kept_scan, io.last_step(paths[0]) - skip, skip, args)
         # how much the in-scan series tighten the errors: one run's error from it over that from frames alone
         ratio = {q: float(np.median([a[q][1] / b[q][1] for a, b in zip(per_source["in_scan"], per_source["frames"])
