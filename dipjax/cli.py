@@ -195,13 +195,17 @@ the paper's Pi = -tr(Sigma^ICEP + Sigma^H)/3, `pressure_contact` = -tr(Sigma^P)/
 `pressure_total` their sum. Runs made with `dipjax run --sample-every K` are analyzed from the
 stresses sampled every K steps in the scan (the summary says which series it used).
 
-How long to run (measured: N = 100, dt = 0.01, near field on, periodic; replicas from independent
+How long to run (measured: N as listed, dt = 0.01, near field on, periodic; replicas from independent
 packings; tau from the in-scan series in save intervals of 50 steps; steps after the transient;
 "steps for 10%" = max(steps giving a 10% relative error of Pi from the replica spread, 50 tau);
 benchmarks/results/coverage.json):
 
-  phi   runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%
-  0.1    20 x 8000        500   410 [4.1]               0/20      4.06e-04          20512   390836
+  phi   N    runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%
+  0.1   100   20 x 8000        500   410 [4.1]               0/20      4.06e-04          20512   390836
+  0.2   100    4 x 3000        500   182 [1.8]               0/4       7.98e-04           9120   115379
+  0.3   100    4 x 3000        500   205 [2.1]               0/4      -7.71e-04          46255  4625549
+  0.4   100   20 x 6000       1000   386 [3.9]               0/20     -6.90e-03          19324  1522754
+  0.5   100    4 x 3000        500   168 [1.7]               0/4      -5.23e-03           8391   649436
 
 Where few runs are converged, tau and the lengths above are lower bounds. Larger N averages over
 more pairs per frame; these lengths were not measured at other N."""
