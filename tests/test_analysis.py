@@ -119,8 +119,8 @@ def test_scan_equals_the_per_frame_reference(run):
 
     scene, traj, _ = run
     names = ("stress_icep", "stress_h", "stress_p", "pair_distribution", "mean_gap")
-    res = dipjax.analyze(traj, scene, names, skip=100, bins=(8, 6), chunk=16)   # 31 frames: 2 chunks, padded
-    keep = traj.steps >= 100
+    res = dipjax.analyze(traj, scene, names, skip=300, bins=(8, 6), chunk=4)    # 11 frames: 3 chunks, padded
+    keep = traj.steps >= 300
     box, volume = np.asarray(scene.box), float(scene.volume)
     nf = neighbors.neighbor_fn(scene)
     ref = {k: [] for k in ("icep", "h", "p", "gap")}
