@@ -102,7 +102,8 @@ def make_frames(path, n, phi, frames, seed=0):
     x0 = np.asarray(packing.pack(scene, seed=seed))
     with io.TrajectoryWriter(path, scene, mode="w") as w:
         for i in range(frames):
-            w.append(i, i * float(scene.dt), x0 + 0.05 * rng.standard_normal(x0.shape), 0.01 * rng.standard_normal(x0.shape))
+            w.append(i, i * float(scene.dt), x0 + 0.05 * rng.standard_normal(x0.shape),
+                     0.01 * rng.standard_normal(x0.shape))
     return scene
 
 
