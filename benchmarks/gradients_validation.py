@@ -17,7 +17,6 @@ Run (under the CPU lock): python benchmarks/gradients_validation.py fd --budget 
                           python benchmarks/gradients_validation.py report
 """
 import argparse
-import dataclasses
 import json
 import math
 import operator
@@ -31,7 +30,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import gradients, integrate, neighbors, sweep
+from dipjax import gradients, integrate, sweep
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import environment
@@ -66,23 +65,9 @@ def _batch(chis=CHIS):
 
 
 def _init_batch(batch, positions, capacity=None):
-    """sweep.init_batch, with one cell capacity for every member: the neighbour list's static
-    cell_list_capacity depends on each member's allocation, and stacked lists must agree (the
-    largest serves all; each list is rebuilt with it)."""
-    scenes = batch.members
-    nf = neighbors.neighbor_fn(scenes[0], layout=batch.layout)
-    wrapped = [integrate.wrap(jnp.asarray(np.asarray(x, float)), s) for x, s in zip(positions, scenes)]
-    if capacity is None:
-        capacity = max(int(nf.allocate(w, box=s.box).max_occupancy) for w, s in zip(wrapped, scenes))
-    lists = [integrate.allocate(nf, w, capacity, s.box) for w, s in zip(wrapped, scenes)]
-    cells = [lst.cell_list_capacity for lst in lists]
-    cells = None if None in cells else max(cells)
-    lists = [integrate.rebuild(dataclasses.replace(lst, cell_list_capacity=cells), w, s.box)
-             for lst, w, s in zip(lists, wrapped, scenes)]
-    nbrs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
-    x = jnp.stack([jnp.asarray(np.asarray(p, float)) for p in positions])
-    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(len(x))])
-    return integrate.State(x, jnp.zeros_like(x), nbrs, jnp.zeros(len(x), jnp.int32), keys), capacity
+    """sweep.init_batch (one list layout and cell capacity for every member) -> (state, capacity)."""
+    state, _, capacity = sweep.init_batch(batch, positions, capacity=capacity)
+    return state, capacity
 
 
 def _state(batch, positions, velocity, step, capacity):

@@ -161,7 +161,8 @@ def batch_scene(n: int, boxes, *, tol: float = 1e-4, walls: bool = False, near_f
         scenes = [Scene.create(n, b, **common) for b in boxes]
     else:
         r_cut, grid, p, xis = _tune_batch(n, boxes, float(tol), c_s, c_t,
-                                          NEAR_FIELD_CUTOFF if near_field else CONTACT_CUTOFF, float(skin), order)
+                                          NEAR_FIELD_CUTOFF if near_field else CONTACT_CUTOFF, float(skin), order,
+                                          bool(walls))
         scenes = [Scene.create(n, b, xi=xi, r_cut=r_cut, grid=grid, order=p, **common) for b, xi in zip(boxes, xis)]
     errors = np.array([s.predicted_error for s in scenes])
     return BatchScene(stack_scenes(scenes), tuple(scenes), errors, neighbors.layout_box(boxes))
@@ -181,16 +182,22 @@ def _smallest_xi(r_cut, budget, density, c_s, c_t):
     return math.exp(hi)
 
 
-def _tune_batch(n, boxes, tol, c_s, c_t, short, skin, order):
+def _tune_batch(n, boxes, tol, c_s, c_t, short, skin, order, walls):
     densities = [n / float(np.prod(b)) for b in boxes]
     budgets = [tol * tuning._scale(d, c_s, c_t) / (tuning.SAFETY * math.sqrt(2.0)) for d in densities]
-    largest = float(np.min(boxes)) / 2.0 - skin  # the list cutoff must fit in half the smallest box
-    if largest < short:
-        raise ValueError(f"the smallest box length {float(np.min(boxes)):.3g} is too small for the neighbour list "
-                         f"(cutoff {short + skin:g} must be at most half of it): use more spheres or a lower phi")
+    # as tuning.choose_ewald: the real-space cutoff must fit in half of every box length, the list
+    # cutoff max(r_cut, short) + skin in half of every periodic one (with walls z is not periodic
+    # for the short-range physics)
+    periodic = boxes[:, :2] if walls else boxes
+    list_room = float(np.min(periodic)) / 2.0 - skin
+    if list_room < short:
+        raise ValueError(f"the smallest periodic box length {float(np.min(periodic)):.3g} is too small for the "
+                         f"neighbour list (cutoff {short + skin:g} must be at most half of it): use more spheres "
+                         "or a lower phi")
+    largest = min(float(np.min(boxes)) / 2.0, list_room)
     orders = (order,) if order is not None else (4, 6, 8)
     best = None
-    for r_cut in np.linspace(short, largest, R_CUT_CANDIDATES):
+    for r_cut in np.unique(np.linspace(min(short, largest), largest, R_CUT_CANDIDATES)):
         xis = [_smallest_xi(r_cut, bud, d, c_s, c_t) for bud, d in zip(budgets, densities)]
         if any(x is None for x in xis):
             continue
@@ -226,8 +233,9 @@ def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = N
     xs = [jnp.asarray(np.asarray(x, float), s.real_dtype) for x, s in zip(positions, scenes)]
     if capacity is None:
         capacity = max(int(nf.allocate(x, box=s.box).max_occupancy) for x, s in zip(xs, scenes))
-    lists = [integrate.allocate(nf, integrate.wrap(x, s), capacity, s.box) for x, s in zip(xs, scenes)]
-    nbrs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
+    wrapped = [integrate.wrap(x, s) for x, s in zip(xs, scenes)]
+    lists = [integrate.allocate(nf, w, capacity, s.box) for w, s in zip(wrapped, scenes)]
+    nbrs = integrate.stack_lists(lists, wrapped, [s.box for s in scenes])
     x = jnp.stack(xs)
     b = x.shape[0]
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)

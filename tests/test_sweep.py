@@ -104,6 +104,46 @@ def test_walls_members_hold_phi_through_lx_ly():
         assert 100 * 4.0 / 3.0 * np.pi / (lx * ly * lz) == pytest.approx(0.2, rel=1e-12)
 
 
+def test_batch_tuner_reaches_the_papers_strongest_confinement():
+    # With walls z is not periodic for the short-range physics, so (as for a single Scene) only Lx
+    # and Ly must hold the neighbour-list cutoff; Lz/2 bounds the Ewald real-space cutoff alone.
+    # chi = 0.25 (Lz = 8 < 2 (4 + skin)) was refused before. Each member's error is re-evaluated
+    # from its own parameters, as in the test above.
+    from dipjax import sweep, tensors, tuning
+
+    members = sweep.plan(200, [0.1], chis=[0.1, 0.25], walls=True)
+    batch = sweep.batch_scene(200, [m.box for m in members], tol=1e-4, walls=True, near_field=True)
+    c_s, c_t = tensors.kernel_coefficients(True, True)
+    for m, s, err in zip(members, batch.members, batch.errors):
+        assert 2 * s.r_cut <= min(m.box) and s.list_cutoff <= min(m.box[:2]) / 2
+        again = tuning.evaluate_choice(200, m.box, float(s.xi), s.r_cut, s.grid, s.order, c_s, c_t)
+        assert again.predicted_error == pytest.approx(err, rel=1e-12) and err <= 1e-4
+
+
+def test_members_with_different_cell_capacities_stack_into_one_list():
+    # Each member's allocation sets the list's static cell capacity (spheres per cell); stacked
+    # lists must share it, so the largest serves all. The pairs stay exactly the brute-force ones.
+    import dataclasses
+
+    from dipjax import integrate
+
+    box = np.array([20.0, 20.0, 20.0])                  # 6 cells a side: a cell-list build
+    config = SimpleNamespace(box=box, list_cutoff=3.1, skin=0.5)
+    nf = neighbors.neighbor_fn(config, layout=box)
+    xs = [np.random.default_rng(k).uniform(size=(400, 3)) * box for k in (2, 3)]
+    lists = [nf.allocate(jnp.asarray(x), box=jnp.asarray(box)) for x in xs]
+    capacity = max(nb.max_occupancy for nb in lists)
+    lists = [integrate.allocate(nf, jnp.asarray(x), capacity, box) for x in xs]
+    widest = lists[1].cell_list_capacity + 3
+    lists[1] = integrate.rebuild(dataclasses.replace(lists[1], cell_list_capacity=widest), jnp.asarray(xs[1]),
+                                 jnp.asarray(box))
+    stacked = integrate.stack_lists(lists, [jnp.asarray(x) for x in xs], [box, box])
+    assert stacked.cell_list_capacity == widest and stacked.idx.shape == (2, 400, capacity)
+    for k in range(2):
+        assert not stacked.did_buffer_overflow[k]
+        assert _listed_pairs(np.asarray(stacked.idx[k])) == _brute_force_pairs(xs[k], box, 3.1)
+
+
 @pytest.mark.parametrize("kwargs, fragment", [
     (dict(phis=[]), "empty"),
     (dict(phis=[0.1, 0.1]), "twice"),
