@@ -176,9 +176,12 @@ for p in gap_phis:
           f"share of the exact Pi from gaps < 0.1: {sum(g['exact'][:4]) / sum(g['exact']):.2f}, "
           f"from gaps < 1e-3 (held at R = 2.001): {g['exact'][0] / sum(g['exact']):.2f}")
 pr.save("pressure_by_gap", {f"phi{p:g}": dict(edges=gaps[p][0], **gaps[p][1]) for p in gap_phis}, fig6)"""),
-     ("md", ("The printed shares say which gaps carry each pressure: the paper's pair terms follow its R^-3 law at every\n"
-            "gap, the exact ones the two-sphere solutions (tests/test_stresslets.py checks them against the method of\n"
-            "reflections, the isolated-sphere limit and truncation convergence)."))])
+     ("md", ("The printed shares say which gaps carry each pressure: the paper's pair terms follow its R^-3 law at\n"
+            "every gap, the exact ones the two-sphere solutions (tests/test_stresslets.py checks them against the\n"
+            "method of reflections, the isolated-sphere limit and truncation convergence). Read the first bin with care:\n"
+            "pairs the contact projection holds at a gap below 1e-3 get the stresslets held at R = 2.001, where the\n"
+            "ICEP functions' contact limit is not resolved (twosphere.py). Where that bin is large and of the other\n"
+            "sign than the rest, the exact Pi rests on that approximation, and is not determined by these runs."))])
 
 CONFINE = notebook(
     "Confinement: walls at z = 0 and Lz = 2a/chi (paper Figs. 10-12)",
