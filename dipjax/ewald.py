@@ -212,7 +212,7 @@ def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
 def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t, mesh_dtype=None):
     """sum_b sum_p (c_S S + c_T T)(x_b - x_a + p):ee for every sphere a; positions (N, 3) -> (N, 3).
 
-    idx: jax-md Dense neighbour indices (N, M) covering every pair closer than r_cut; box (3,);
+    idx: Dense neighbour indices (N, M) covering every pair closer than r_cut; box (3,);
     xi splitting parameter; field (3,) unit; grid (3 ints) and order static mesh parameters;
     mesh_dtype: run the mesh part in this dtype, None: the positions'. A float32 mesh in a float64
     sum adds a relative round-off of ~4e-6 (benchmarks/spme_levers.py), so it suits tol >= 1e-4;
@@ -232,7 +232,7 @@ def ewald_sum(positions, idx, box, xi, field, r_cut, grid, order, c_s, c_t, mesh
 def velocity(positions, idx, scene: Scene):
     """Periodic far-field velocity of every sphere, units eps a E0^2 / eta; positions (N, 3) -> (N, 3).
 
-    idx: the scene's jax-md Dense neighbour indices (N, M), from neighbors.neighbor_fn(scene).
+    idx: the scene's Dense neighbour indices (N, M), from neighbors.neighbor_fn(scene).
     Returns zeros (and computes nothing) when DEP and ICEP are both off.
     """
     if not scene.far_field:

@@ -29,7 +29,7 @@ UNRESOLVED_OVERLAP = 1e-3
 @dataclasses.dataclass(frozen=True)
 class State:
     """Simulation state: positions (N, 3) unwrapped; velocity (N, 3) of the previous step (for AB2);
-    nbrs the jax-md neighbour list; step (int scalar); key a PRNG key (carried for stochastic
+    nbrs the neighbour list (neighbors.NeighborList); step (int scalar); key a PRNG key (carried for stochastic
     extensions; the dipolophoretic dynamics are deterministic)."""
 
     positions: jax.Array
@@ -104,7 +104,7 @@ def stack_lists(lists, wrapped, boxes):
 def rebuild(nbrs, wrapped, box):
     """Rebuild the list from `wrapped` positions now, keeping its capacity (jitted once per layout):
     the list becomes a pure function of the positions, whatever its history. (The reference is
-    moved half a box away, beyond any skin, so jax-md's update takes its rebuild branch.)"""
+    moved half a box away, beyond any skin, so the update takes its rebuild branch.)"""
     return nbrs.update(wrapped, box=box, rebuild=True)
 
 

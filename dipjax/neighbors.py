@@ -255,7 +255,7 @@ def minimum_image(dR, box):
 def pair_displacements(positions, idx, box):
     """R_ab = x_b - x_a (minimum image) for every listed neighbour b of every a.
 
-    positions (N, 3); idx (N, M) jax-md Dense indices (N marks an empty slot); box (3,).
+    positions (N, 3); idx (N, M) Dense indices (N marks an empty slot); box (3,).
     Returns R (N, M, 3) and valid (N, M) bool (a real neighbour, not a padding slot).
     """
     n = positions.shape[0]

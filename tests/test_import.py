@@ -28,7 +28,7 @@ def test_import_leaves_global_state_alone_and_compiles_nothing():
 
 
 def test_neighbour_lists_install_no_warning_filter():
-    """Building and updating a list (jax-md's int64 -> int32 scatter warning is silenced locally)."""
+    """Building and updating a list leaves the process's warning filters as they were."""
     probe = """
 import warnings
 import jax
