@@ -215,9 +215,10 @@ class TrajectoryWriter:
         except KeyError:
             self._file.close()
             raise ValueError(f"{self.path!r} is not a dipjax H5MD trajectory; mode='a' needs one") from None
-        if value.shape[1:] != (self.n, 3):
+        shape = value.shape  # read before closing: a closed file's datasets cannot be read
+        if shape[1:] != (self.n, 3):
             self._file.close()
-            raise ValueError(f"{self.path!r} holds {value.shape[1]} particles, the scene has n={self.n}")
+            raise ValueError(f"{self.path!r} holds {shape[1]} particles, the scene has n={self.n}")
         mine = scene_to_dict(self.scene)
         differing = [f"{k} is {stored.get(k)!r} there and {v!r} here" for k, v in mine.items()
                      if not np.array_equal(np.asarray(stored.get(k)), np.asarray(v))]

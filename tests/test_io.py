@@ -124,6 +124,9 @@ def test_bad_arguments(tmp_path, scene):
     other = Scene.create(16, (12.0, 12.0, 12.0), tol=1e-3, dt=0.001)
     with pytest.raises(ValueError, match="different scene: dt"):
         io.TrajectoryWriter(tmp_path / "x.h5", other, mode="a")
+    more = Scene.create(17, (12.0, 12.0, 12.0), tol=1e-3)
+    with pytest.raises(ValueError, match="holds 16 particles, the scene has n=17"):  # not a closed-file error
+        io.TrajectoryWriter(tmp_path / "x.h5", more, mode="a")
 
 
 def test_append_mode_continues(tmp_path, scene):
