@@ -343,7 +343,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     `resume=True` continues bit-identically (save_every, chunk_steps and `parameters` other than
     steps and command must then match the original run; steps may grow). An existing `out` is
     refused unless `overwrite=True`. With `handle_signals`, SIGINT/SIGTERM stop the run after the
-    current chunk (checkpoint written) by raising RunInterrupted. `on_chunk(step, health, positions)`,
+    current chunk (checkpoint written) by raising RunInterrupted; one that arrives during the last
+    chunk is raised again once the complete run is saved. `on_chunk(step, health, positions)`,
     if given, is called after every chunk with the step reached, that chunk's health (see
     integrate.advance_frames; host scalars) and the frames' positions (F, N, 3). Returns a Trajectory of
     the frames of this call (all frames of the file when resuming).
@@ -465,8 +466,15 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
             writer.close()
     if resume:
         data = io.read_trajectory(out)
-        return Trajectory(data["positions"], data["velocities"], data["steps"], data["times"], scene, state, health)
-    return _trajectory(frames_pos, frames_vel, frames_step, dt, scene, state, health)
+        result = Trajectory(data["positions"], data["velocities"], data["steps"], data["times"], scene, state, health)
+    else:
+        result = _trajectory(frames_pos, frames_vel, frames_step, dt, scene, state, health)
+    if handle_signals and _active_flag is None and flag.stop_requested():
+        # The stop came during the last chunk: the run is complete and saved, and the signal goes
+        # to the handlers that were there before, as if it had come just after (a loop of runs
+        # under `timeout` must still stop). Nested in an outer driver, that driver sees the flag.
+        signal.raise_signal(flag.signum)
+    return result
 
 
 def _accumulate(health: dict, chunk: dict) -> None:

@@ -174,6 +174,23 @@ def test_on_chunk_sees_every_chunk_with_its_health_and_frames(scene, start, full
     np.testing.assert_array_equal(traj.positions, full.positions)  # a file or none: the same bits
 
 
+def test_a_signal_during_the_last_chunk_is_raised_again_after_the_run_is_saved(scene, start, full, tmp_path):
+    # A stop request that lands in the last chunk cannot stop the run early (it is done), but it
+    # must not be lost: simulate saves the complete run, then re-raises the signal to the handlers
+    # it found (here Python's default SIGINT handler: KeyboardInterrupt).
+    path = tmp_path / "last.h5"
+
+    def request_stop(step, health, pos):
+        if step == STEPS:
+            driver._active_flag.signum = signal.SIGINT
+    with pytest.raises(KeyboardInterrupt):
+        driver.simulate(scene, start, STEPS, save_every=SAVE, chunk_steps=CHUNK, out=path, on_chunk=request_stop,
+                        parameters=dict(seed=5))
+    data = io.read_trajectory(path)
+    np.testing.assert_array_equal(data["steps"], full.steps)
+    np.testing.assert_array_equal(data["positions"], full.positions)
+
+
 def test_resume_of_a_corrupted_run_file_is_one_clear_error(scene, start, tmp_path, monkeypatch):
     path = tmp_path / "torn.h5"
     _interrupted_run(scene, start, path, 40, monkeypatch)
