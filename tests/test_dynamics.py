@@ -194,8 +194,10 @@ def test_near_field_cost_is_zero_when_off():
 
 def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch):
     """A list allocated too small overflows on the first step; simulate must grow it and recompute the
-    chunk, giving the same trajectory as a run whose list was large enough (no pair dropped)."""
-    scene = Scene.from_phi(80, 0.3, tol=1e-4)
+    chunk, giving the same trajectory as a run whose list was large enough (no pair dropped). The
+    far field alone at a loose tol keeps the compilations (one per capacity) cheap: the list and
+    its regrowth are the same with the near field."""
+    scene = Scene.from_phi(80, 0.3, tol=1e-3, near_field=False)
     x = packing.pack(scene, seed=4)
     good = dipjax.simulate(scene, x, 40, save_every=10)
     original = neighbors.neighbor_fn

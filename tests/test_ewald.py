@@ -185,6 +185,7 @@ def test_gradients_match_finite_differences():
         np.testing.assert_allclose(gb[d], fd, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow  # CI time; the sweep tests run vmapped Ewald over boxes end to end (batch == single runs)
 def test_vmap_over_boxes():
     x = jnp.asarray(configuration(0.05))
     scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)

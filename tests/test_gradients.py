@@ -36,7 +36,8 @@ def _field(theta):
     return jnp.stack([jnp.sin(theta), jnp.zeros_like(theta), jnp.cos(theta)])
 
 
-@pytest.mark.parametrize("walls", [False, True])
+# the periodic case runs under -m slow (CI time): the walled one exercises the same rollout plus walls
+@pytest.mark.parametrize("walls", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_rollout_gradient_matches_finite_differences(walls):
     """d/d(Lz, positions, field angle) of sum(w * x_final) after 20 AB2 steps with contact.
 

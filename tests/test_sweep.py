@@ -438,6 +438,7 @@ def test_summary_rows_and_replica_errors_on_synthetic_data(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ d/d box
+@pytest.mark.slow  # CI time; tests/test_gradients.py checks d/dLz (box-scaled) against finite differences
 def test_box_derivative_is_an_affine_deformation():
     # x0 = box * s0 with a traced box, through integrate.rollout with scene.replace(box=...): the
     # list built once (layout = the concrete box) serves every nearby box, so jax.grad in Lz equals
