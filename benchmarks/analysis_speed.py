@@ -153,9 +153,7 @@ def main(argv=None):
                 note="new path timed through analysis.analyze on the file, writing its results (what the CLI does)")
             print(label, json.dumps(result["sets"][label], indent=1), flush=True)
     result["environment_after"] = environment.describe("float64")["load_average"]
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    environment.write_json(args.out, result, indent=1)
 
 
 if __name__ == "__main__":

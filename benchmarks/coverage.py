@@ -239,9 +239,7 @@ def report(args):
     print(result["guidance_table"])
     result["wall_s"] = time.perf_counter() - t0
     result["load_average_after"] = environment.describe("float64")["load_average"]
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    environment.write_json(args.out, result, indent=1)
     return result
 
 

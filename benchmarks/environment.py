@@ -1,4 +1,5 @@
 """What every benchmark records with its figures: device, dtype, jax version and machine load."""
+import json
 import os
 import platform
 
@@ -36,3 +37,10 @@ def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
         jax.block_until_ready(round_trip(mesh))
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def write_json(path, result, indent=1):
+    """Write a benchmark's results to `path` (its folder made if missing)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(result, f, indent=indent)

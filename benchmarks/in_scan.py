@@ -68,9 +68,7 @@ def main(argv=None):
         result["cases"].append(row)
         print(json.dumps(row), flush=True)
     result["load_average_after"] = environment.describe("float64")["load_average"]
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    environment.write_json(args.out, result, indent=1)
 
 
 if __name__ == "__main__":

@@ -91,9 +91,7 @@ def main(argv=None):
                   sample_every=coverage.DEFAULTS["sample_every"], phis={}, environment=environment.describe("float64"))
     for phi in args.phis:
         result["phis"][str(phi)] = table(phi, args)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=1)
+    environment.write_json(args.out, result, indent=1)
 
 
 if __name__ == "__main__":
