@@ -64,11 +64,16 @@ def velocity(positions, idx, scene: Scene):
 
     idx: Dense neighbour indices (N, M) from neighbors.neighbor_fn(scene).
     """
+    return _combined(positions, idx, scene, ewald.velocity, near_field_velocity)
+
+
+def _combined(positions, idx, scene: Scene, far, near):
+    """The far field, plus the near-field correction where the scene has it (zero without a far field)."""
     u = jnp.zeros_like(positions)
     if scene.far_field:
-        u = u + ewald.velocity(positions, idx, scene)
+        u = u + far(positions, idx, scene)
         if scene.near_field:
-            u = u + near_field_velocity(positions, idx, scene)
+            u = u + near(positions, idx, scene)
     return u
 
 
@@ -78,7 +83,4 @@ _near_field_jit = jax.jit(near_field_velocity)
 def evaluate(positions, idx, scene: Scene):
     """`velocity` on the host as two compiled programs, the far field (ewald's, which the driver's
     start-of-run check compiles anyway) and the near field; (N, 3)."""
-    if not scene.far_field:
-        return jnp.zeros_like(positions)
-    u = ewald.jit_velocity(positions, idx, scene)
-    return u + _near_field_jit(positions, idx, scene) if scene.near_field else u
+    return _combined(positions, idx, scene, ewald.jit_velocity, _near_field_jit)
