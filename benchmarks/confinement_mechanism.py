@@ -55,7 +55,7 @@ PROFILE_BIN = 0.25
 def _frame_quantities(scene):
     volume = float(jnp.prod(scene.box))
     box = scene.box
-    far_z = box.at[2].set(3.0 * box[2])       # minimum image never wraps z: no pair across a wall
+    far_z = obs.slab_box(box)                 # minimum image never wraps z: no pair across a wall
 
     def pressures(x):
         def pi(b, cutoff):
@@ -69,13 +69,12 @@ def _frame_quantities(scene):
         moved = x + scene.dt * u
         x_new, disp, _ = contact.project(moved, nbrs.idx, scene, with_displacements=True)
         sigma_p = obs.particle_stress(obs.contact_stresslet(moved, nbrs.idx, disp, scene), volume)
+        sigma_w = obs.wall_contact_stress(moved, x_new, disp, scene)
         wall_disp = (x_new - moved)[:, 2] - jnp.sum(disp[..., 2], axis=1)      # what the walls moved
         force = contact.DRAG * wall_disp / scene.dt                               # F^W_z on each sphere
-        contact_z = jnp.where(force > 0, 0.0, box[2])                             # the wall it touches
-        lever = x_new[:, 2] - contact_z
-        sigma_w_zz = -jnp.sum(jnp.where(force != 0, lever * force, 0.0)) / volume
         per_area = jnp.sum(jnp.abs(force)) / (2.0 * box[0] * box[1])
-        return obs.particle_pressure(sigma_p), -sigma_w_zz / 3.0, per_area, jnp.sum(force != 0)
+        return (obs.particle_pressure(sigma_p), obs.particle_pressure(sigma_w), per_area,
+                jnp.sum(force != 0))
 
     return pressures, contacts
 

@@ -248,7 +248,7 @@ def report(args):
     kept = {}
     if os.path.exists(OUT):
         with open(OUT) as f:
-            kept = {k: v for k, v in json.load(f).items() if k == "confinement"}
+            kept = {k: v for k, v in json.load(f).items() if k.startswith("confinement")}
     with open(OUT, "w") as f:
         json.dump({**out, **kept}, f, indent=1)
     _plot(out)
@@ -298,6 +298,10 @@ def _zero_of_fit(chis, means, errors):
     return float(root), float(np.sqrt(jac @ cov @ jac)), float(slope)
 
 
+def _confinement_section(args):
+    return "confinement" if args.observable == "pressure" else f"confinement_{args.observable}"
+
+
 def confinement(args):
     """<Pi>(chi) on the admissible chi grid (Lx = Ly >= 9 and Lz >= 9 for the batched neighbour list)
     at each phi; where the ends differ in sign beyond 2 standard errors, the zero of the fitted
@@ -309,17 +313,18 @@ def confinement(args):
         lo = max(0.05, math.ceil(chi_min * 100 + 0.5) / 100)
         grid = np.round(np.linspace(lo, 0.22, args.grid), 3)
         t = time.perf_counter()
-        m, e, per = gradients.mean_pressure(n, phi, grid, replicas=args.replicas, steps=args.steps,
-                                            burn_in=args.steps // 3, tol=TOL)
+        m, e, per = gradients.mean_pressure(n, phi, grid, observable=args.observable, replicas=args.replicas,
+                                            steps=args.steps, burn_in=args.steps // 3, tol=TOL)
         row = dict(phi=phi, chis=grid.tolist(), pressure=m.tolist(), error=e.tolist(), per_replica=per.tolist(),
                    wall_seconds=time.perf_counter() - t)
         row["sign_change"] = bool(m[0] * m[-1] < 0 and min(abs(m[0]) / e[0], abs(m[-1]) / e[-1]) > 2)
         if row["sign_change"]:
             row["fit_zero"], row["fit_zero_error"], row["fit_slope"] = _zero_of_fit(grid, m, e)
-        print(f"confinement phi={phi}: <Pi> = {np.round(m, 6)} +- {np.round(e, 6)}; sign change: {row['sign_change']}",
+        print(f"confinement phi={phi}: <{args.observable}> = {np.round(m, 6)} +- {np.round(e, 6)}; sign change: {row['sign_change']}",
               flush=True)
         rows.append(row)
-        _save_section("confinement", dict(n=n, tol=TOL, replicas=args.replicas, steps=args.steps,
+        _save_section(_confinement_section(args), dict(n=n, tol=TOL, replicas=args.replicas, steps=args.steps,
+                                                        observable=args.observable,
                                           environment=environment.describe("float64"), rows=rows))
     for row in rows:
         if not (row["sign_change"] and args.solve):
@@ -328,6 +333,7 @@ def confinement(args):
         lo, hi = row["chis"][0], row["chis"][-1]
         try:
             sol = gradients.solve_confinement(n, row["phi"], chi0=0.5 * (lo + hi), bracket=(lo, hi), replicas=4,
+                                              observable=args.observable,
                                               bracket_steps=args.steps, burn_in=args.steps // 3, max_iter=args.max_iter,
                                               steps=400, starts=2, window=100, lyapunov_steps=600, tol=TOL)
             row["solve_confinement"] = dict(chi=sol.chi, error=sol.error, converged=sol.converged,
@@ -338,7 +344,8 @@ def confinement(args):
         except ValueError as exc:  # one line from the solver: recorded, not hidden
             row["solve_confinement"] = dict(error_message=str(exc), wall_seconds=time.perf_counter() - t)
         print("solve_confinement:", row["solve_confinement"], flush=True)
-        _save_section("confinement", dict(n=n, tol=TOL, replicas=args.replicas, steps=args.steps,
+        _save_section(_confinement_section(args), dict(n=n, tol=TOL, replicas=args.replicas, steps=args.steps,
+                                                        observable=args.observable,
                                           environment=environment.describe("float64"), rows=rows))
 
 
@@ -400,6 +407,7 @@ def main():
     ap.add_argument("--grid", type=int, default=4, help="confinement: chi values")
     ap.add_argument("--replicas", type=int, default=3, help="confinement: replicas")
     ap.add_argument("--steps", type=int, default=1200, help="confinement: averaged steps (burn-in a third)")
+    ap.add_argument("--observable", default="pressure", help="confinement: the pressure (gradients.PRESSURES)")
     ap.add_argument("--solve", action="store_true", help="confinement: run solve_confinement where Pi changes sign")
     ap.add_argument("--max-iter", type=int, default=10)
     args = ap.parse_args()

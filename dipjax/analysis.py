@@ -63,6 +63,7 @@ class Observable(NamedTuple):
     units: str
     description: str
     series: Callable[[dict], Any] | None = None
+    walls_only: bool = False   # part of the default set only for scenes with walls
 
 
 def _trace_pressure(*sigmas):
@@ -80,6 +81,14 @@ REGISTRY: dict[str, Observable] = {
     "pressure_total": Observable(frozenset({"stress", "contact"}), STRESS_UNITS,
                                  "pressure + pressure_contact = -tr(Sigma^ICEP + Sigma^H + Sigma^P)/3",
                                  _trace_pressure("icep", "h", "p")),
+    "pressure_in_slab": Observable(frozenset({"stress_slab"}), STRESS_UNITS,
+                                   "Pi = -tr(Sigma^ICEP + Sigma^H)/3 without the pairs across the walls (minimum "
+                                   "image in x and y only, cutoff min(Lx, Ly)/2); equals pressure without walls",
+                                   _trace_pressure("icep_slab", "h_slab"), walls_only=True),
+    "pressure_wall": Observable(frozenset({"wall"}), STRESS_UNITS,
+                                "sphere-wall contact pressure -Sigma^W_zz/3, Sigma^W_zz = -(1/V) sum_i (z_i - z_wall) "
+                                "F^W_i of the contact projection (forces at their wall contact points); 0 without walls",
+                                _trace_pressure("w"), walls_only=True),
     "stress_icep": Observable(frozenset({"stress"}), STRESS_UNITS,
                               "ICEP particle stress Sigma^ICEP = n<S^ICEP> (paper eq. 11), 3x3", lambda q: q["icep"]),
     "stress_h": Observable(frozenset({"stress"}), STRESS_UNITS,
@@ -107,6 +116,12 @@ REGISTRY: dict[str, Observable] = {
                                   "time of the first global minimum of C_uu, (x, z) components"),
 }
 OBSERVABLES = tuple(REGISTRY)
+
+
+def default_observables(scene: Scene) -> tuple:
+    """The observables analyze reports by default for `scene`: every one, less those about walls
+    when it has none (there pressure_in_slab would repeat pressure and pressure_wall be 0)."""
+    return tuple(name for name, o in REGISTRY.items() if scene.walls or not o.walls_only)
 DEFAULT_SKIP = 100  # steps discarded as transient (the paper drops the first 100)
 #: |xx - yy| / error above this is reported as a broken x-y symmetry (3 sigma: 0.3% false alarms
 #: per stress for a Gaussian error).
@@ -186,9 +201,18 @@ def _stress_quantities(scene, volume, x, u, idx):
     return {"icep": s.icep / volume, "h": s.h / volume}
 
 
+def _slab_stress_quantities(scene, volume, x, u, idx):
+    box = obs.slab_box(scene.box) if scene.walls else scene.box
+    s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field)
+    return {"icep_slab": s.icep / volume, "h_slab": s.h / volume}
+
+
 def _contact_quantities(scene, volume, x, u, idx):
-    disp = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)[1]
-    return {"p": obs.particle_stress(obs.contact_stresslet(x, idx, disp, scene), volume)}
+    """Sigma^P of the sphere-sphere contacts and Sigma^W of the sphere-wall ones, from one projection."""
+    moved = x + scene.dt * u
+    projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)
+    return {"p": obs.particle_stress(obs.contact_stresslet(x, idx, disp, scene), volume),
+            "w": obs.wall_contact_stress(moved, projected, disp, scene)}
 
 
 def _gap_quantities(scene, volume, x, u, idx):
@@ -204,21 +228,26 @@ def _exact_stress_quantities(scene, volume, x, u, idx):
 
 #: per-frame quantity -> f(scene, volume, x (N, 3), u (N, 3), neighbour idx or None) -> {key: array},
 #: pure and traceable (analyze scans it over chunks of frames)
-FRAME_QUANTITIES = {"stress": _stress_quantities, "contact": _contact_quantities, "gap": _gap_quantities,
+#: ("wall" shares "contact"'s projection: one function computes both once)
+FRAME_QUANTITIES = {"stress": _stress_quantities, "stress_slab": _slab_stress_quantities,
+                    "contact": _contact_quantities, "wall": _contact_quantities, "gap": _gap_quantities,
                     "stress_exact": _exact_stress_quantities}
 
 
 def frame_quantities(scene: Scene, needs, x, u, idx=None) -> dict:
     """The per-frame quantities `needs` (FRAME_QUANTITIES keys) of one frame: positions x and
-    velocities u (N, 3); idx the scene's Dense neighbour list (needed for "contact"). Traceable."""
+    velocities u (N, 3); idx the scene's Dense neighbour list (needed for LIST_NEEDS). Traceable."""
     volume = scene.volume
-    q = {}
-    for k in FRAME_QUANTITIES:
-        if k in needs:
-            q.update(FRAME_QUANTITIES[k](scene, volume, x, u, idx))
+    q, done = {}, set()
+    for k, fn in FRAME_QUANTITIES.items():
+        if k in needs and fn not in done:
+            q.update(fn(scene, volume, x, u, idx))
+            done.add(fn)
     return q
 
 
+#: the per-frame quantities that need the scene's neighbour list (the contact projection)
+LIST_NEEDS = frozenset({"contact", "wall"})
 #: per-frame quantity -> the keys of it that the in-scan sampler stores
 IN_SCAN_KEYS = {"stress": ("icep", "h"), "contact": ("p",)}
 
@@ -250,7 +279,8 @@ class InScanSampler(NamedTuple):
     needs: frozenset = frozenset({"stress", "contact"})
 
     def __call__(self, scene, x, u, idx):
-        return frame_quantities(scene, self.needs, x, u, idx)
+        q = frame_quantities(scene, self.needs, x, u, idx)
+        return {key: q[key] for need in self.needs for key in IN_SCAN_KEYS[need]}
 
 
 class _Streams(NamedTuple):
@@ -318,7 +348,7 @@ def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames
     frames, final stream states, frames used, bad frames dropped)."""
     acc = streams.build()
     states = {k: a.init() for k, a in acc.items()}
-    nf = neighbors.neighbor_fn(scene) if "contact" in needs else None
+    nf = neighbors.neighbor_fn(scene) if needs & LIST_NEEDS else None
     nbrs = None
     out, bad_frames, first_bad, seen = [], 0, None, 0
     for pos, vel, stp in _frames(trajectory, chunk):
@@ -365,14 +395,14 @@ def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames
 
 
 # ---------------------------------------------------------------------------------------- analyze
-def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, skip: int = DEFAULT_SKIP,
+def analyze(trajectory, scene: Scene | None = None, observables=None, *, skip: int = DEFAULT_SKIP,
             out=None, r_max: float | None = None, bins=(40, 40), max_lag: int | None = DEFAULT_MAX_LAG,
             chunk: int = 64, skip_bad_frames: bool = False, in_scan: bool = True):
     """Observables of a run with error bars, written to `out` (default: the run's file, if a path).
 
     trajectory: a dipjax Trajectory, the path of a dipjax H5MD file, or a list of paths of
     independent replicas of one scene (then see `combine`); scene: the run's Scene (read from the
-    file when omitted); observables: names from OBSERVABLES; skip: steps discarded as transient;
+    file when omitted); observables: names from OBSERVABLES (default: default_observables(scene)); skip: steps discarded as transient;
     r_max (default min(box)/2) and bins: the g grid (at most observables.MAX_HISTOGRAM_BINS bins);
     max_lag: frames of MSD/C_uu (default DEFAULT_MAX_LAG; None: all); skip_bad_frames: drop frames
     with non-finite positions or velocities (time correlators then stop at the first one) instead
@@ -386,7 +416,7 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
     if isinstance(trajectory, (list, tuple)):
         return combine(trajectory, observables, skip=skip, out=out, r_max=r_max, bins=bins, max_lag=max_lag,
                        chunk=chunk, skip_bad_frames=skip_bad_frames, in_scan=in_scan)
-    unknown = [o for o in observables if o not in REGISTRY]
+    unknown = [o for o in (observables or ()) if o not in REGISTRY]
     if unknown:
         raise ValueError(f"unknown observables {unknown}: choose from {OBSERVABLES}")
     if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or skip < 0:
@@ -396,6 +426,7 @@ def analyze(trajectory, scene: Scene | None = None, observables=OBSERVABLES, *, 
         check_run_file(trajectory)
     if scene is None:
         scene = read_scene(trajectory) if is_path else trajectory.scene
+    observables = default_observables(scene) if observables is None else tuple(observables)
     steps_all = _steps(trajectory)
     if len(steps_all) == 0:
         raise ValueError("the run holds no frames (it stopped before its first save): nothing to analyze")
@@ -507,7 +538,7 @@ def _series_result(est, save_every, dt_frame, meta):
 
 
 # --------------------------------------------------------------------------------------- replicas
-def combine(paths, observables=OBSERVABLES, *, out=None, **kwargs):
+def combine(paths, observables=None, *, out=None, **kwargs):
     """Analyze independent replicas of one scene (each into its own file) and combine them.
 
     paths: >= 2 run files whose Scenes are identical (else a ValueError naming the field). Time

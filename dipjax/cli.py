@@ -222,7 +222,7 @@ def analyze(args) -> int:
     if len(args.paths) == 1 and os.path.isdir(args.paths[0]):  # a sweep directory: every member, then the summary
         return _analyze_sweep(args)
     paths = _analyze_targets(args.paths)
-    names = tuple(args.observables) if args.observables else analysis.OBSERVABLES
+    names = tuple(args.observables) if args.observables else None    # None: analysis.default_observables
     if args.out is not None and len(paths) < 2:
         raise ValueError("--out is for the combined results of several replicas; one run is written into its file")
     with warnings.catch_warnings():

@@ -54,7 +54,8 @@ from dipjax.analysis import REGISTRY
 from dipjax.scene import SPHERE_VOLUME, Scene
 
 #: Stress parts of each pressure `dipjax analyze` reports (Pi = -tr(sum of parts) / 3).
-PRESSURES = {"pressure": ("icep", "h"), "pressure_contact": ("p",), "pressure_total": ("icep", "h", "p")}
+PRESSURES = {"pressure": ("icep", "h"), "pressure_contact": ("p",), "pressure_total": ("icep", "h", "p"),
+             "pressure_in_slab": ("icep_slab", "h_slab"), "pressure_wall": ("w",)}
 #: Longest pathwise window, in Lyapunov times: the gradient's variance grows like exp(2 t / T_L).
 MAX_WINDOW_LYAPUNOV = 3.0
 WRT = ("chi", "phi")
@@ -90,12 +91,16 @@ def _stress_parts(x, u, idx, scene: Scene, parts):
     """{part: Sigma (3, 3)} at positions x (velocity u evaluated there, for the contact part)."""
     volume = scene.box[0] * scene.box[1] * scene.box[2]
     out = {}
-    if "icep" in parts or "h" in parts:
-        s = observables.stresslets(x, scene.box, scene.field)
-        out["icep"], out["h"] = (observables.particle_stress(s.icep, volume), observables.particle_stress(s.h, volume))
-    if "p" in parts:  # as dipjax analyze: the projection of an Euler move from (x, u)
-        _, disp, _ = contact.project(x + scene.dt * u, idx, scene, with_displacements=True)
+    for suffix, box in (("", scene.box), ("_slab", observables.slab_box(scene.box) if scene.walls else scene.box)):
+        if "icep" + suffix in parts or "h" + suffix in parts:
+            s = observables.stresslets(jnp.mod(x, box) if suffix else x, box, scene.field)
+            out["icep" + suffix] = observables.particle_stress(s.icep, volume)
+            out["h" + suffix] = observables.particle_stress(s.h, volume)
+    if "p" in parts or "w" in parts:  # as dipjax analyze: the projection of an Euler move from (x, u)
+        moved = x + scene.dt * u
+        projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)
         out["p"] = observables.particle_stress(observables.contact_stresslet(x, idx, disp, scene), volume)
+        out["w"] = observables.wall_contact_stress(moved, projected, disp, scene)
     return out
 
 
@@ -569,7 +574,7 @@ class Confinement:
 def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, optimizer=None,
                       bracket=(0.05, 0.5), max_iter: int = 20, patience: int = 2, noise_sigmas: float = 2.0,
                       replicas: int = 4, bracket_steps: int = 1000, burn_in: int = 2000, seed: int = 0,
-                      **pathwise_kwargs) -> Confinement:
+                      observable: str = "pressure", **pathwise_kwargs) -> Confinement:
     """Stochastic root search for <Pi>(chi) = target at fixed N and phi (walls) with an optax optimiser
     on the loss (Pi - target)^2, whose gradient 2 (Pi - target) dPi/dchi comes from the pathwise
     estimator (pressure_derivative(method="pathwise"), fresh seeds each iteration).
@@ -580,18 +585,22 @@ def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, o
     packing carried to chi = 0.05 has <Pi> < 0 for ~3.5 time units, while its steady <Pi> > 0.)
     Stops when |Pi - target| <= noise_sigmas x its error for `patience` iterations in a row (the
     residual is noise), or after max_iter (converged False). optimizer default optax.adam(0.01);
-    chi is kept inside the bracket.
+    chi is kept inside the bracket. observable: the pressure to bring to target (PRESSURES; e.g.
+    "pressure_in_slab", without the pairs across the walls).
     """
     import optax
+
+    _check_args(n, phi, float(chi0), "chi", "pathwise", observable, replicas)
 
     lo, hi = (float(b) for b in bracket)
     if not (0 < lo < float(chi0) < hi < 1):
         _fail("chi0", chi0, f"the start must lie inside the bracket ({lo:g}, {hi:g}) within (0, 1)")
-    ends, errs, _ = mean_pressure(n, phi, [lo, hi], replicas=replicas, steps=bracket_steps, burn_in=burn_in,
-                                  seed=seed, **{k: v for k, v in pathwise_kwargs.items() if k in ("tol", "dt")})
+    ends, errs, _ = mean_pressure(n, phi, [lo, hi], observable=observable, replicas=replicas, steps=bracket_steps,
+                                  burn_in=burn_in, seed=seed,
+                                  **{k: v for k, v in pathwise_kwargs.items() if k in ("tol", "dt")})
     res = ends - target
     if not (res[0] * res[1] < 0 and min(abs(res[0]) / errs[0], abs(res[1]) / errs[1]) > noise_sigmas):
-        raise ValueError(f"no sign change of <Pi> - target in chi in [{lo:g}, {hi:g}]: <Pi> = {ends[0]:.3g} +- "
+        raise ValueError(f"no sign change of <{observable}> - target in chi in [{lo:g}, {hi:g}]: {ends[0]:.3g} +- "
                          f"{errs[0]:.2g} and {ends[1]:.3g} +- {errs[1]:.2g} against target {target:g}")
     opt = optimizer or optax.adam(0.01)
     chi = jnp.asarray(float(chi0))
@@ -599,7 +608,7 @@ def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, o
     history, calm = [], 0
     for it in range(int(max_iter)):
         est = pressure_derivative(n, phi, float(chi), method="pathwise", replicas=replicas, seed=seed + 1000 * (it + 1),
-                                  **pathwise_kwargs)
+                                  observable=observable, **pathwise_kwargs)
         resid = est.pressure - target
         history.append(dict(chi=float(chi), pressure=est.pressure, pressure_error=est.pressure_error,
                             slope=est.value, slope_error=est.error))

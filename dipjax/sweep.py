@@ -627,7 +627,7 @@ def _existing_sweep(out_dir, config, names, resume, force):
 
 # ---------------------------------------------------------------------------------------------- summary
 #: Scalar observables reported in the summary, and the 3x3 ones whose diagonal is reported.
-SUMMARY_SCALARS = ("pressure", "pressure_contact", "pressure_total")
+SUMMARY_SCALARS = ("pressure", "pressure_contact", "pressure_total", "pressure_in_slab", "pressure_wall")
 SUMMARY_TENSORS = ("stress_icep", "stress_h", "stress_p")
 
 
@@ -749,7 +749,7 @@ def plot_summary(points, path, walls: bool = False):
     points = sorted(points, key=lambda p: p[against])
     x = [p[against] for p in points]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for q in SUMMARY_SCALARS:
+    for q in (q for q in SUMMARY_SCALARS if not all(np.isnan(p[q]) for p in points)):   # wall ones: walls only
         axes[0].errorbar(x, [p[q] for p in points], yerr=[p[q + "_error"] for p in points], marker="o", capsize=3,
                          label=q)
     for q in SUMMARY_TENSORS:

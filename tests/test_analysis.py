@@ -34,7 +34,8 @@ def analyzed(run):
 def test_analyze_all_observables(run, analyzed):
     scene, traj, path = run
     res, _ = analyzed
-    assert set(res) == set(analysis.OBSERVABLES)
+    assert set(res) == set(analysis.default_observables(scene))
+    assert not {"pressure_in_slab", "pressure_wall"} & set(res)      # about walls: this run has none
     for name in ("stress_icep", "stress_h", "stress_p"):
         assert res[name]["value"].shape == (3, 3) and np.all(np.isfinite(res[name]["error"]))
     # S^H is traceless frame by frame, so its mean is too (to round-off)
@@ -45,7 +46,7 @@ def test_analyze_all_observables(run, analyzed):
     assert res["msd"]["value"].shape[1] == 3 and res["vacf"]["value"][0, 0] == pytest.approx(1.0)
     assert res["mean_gap"]["value"] > 0
     with h5py.File(path, "r") as f:
-        for name in analysis.OBSERVABLES:
+        for name in analysis.default_observables(scene):
             assert "value" in f[f"observables/{name}"]
         assert f["observables/pressure/step"][()] == 400
 
@@ -67,10 +68,10 @@ def test_pressures_are_the_papers_and_the_contact_part(analyzed):
 
 
 def test_every_observable_explains_itself_in_the_file(run, analyzed):
-    _, _, path = run
+    scene, _, path = run
     res, _ = analyzed
     with h5py.File(path, "r") as f:
-        for name in analysis.OBSERVABLES:
+        for name in analysis.default_observables(scene):
             g = f[f"observables/{name}"]
             assert g.attrs["units"] == analysis.REGISTRY[name].units
             assert g.attrs["description"] == analysis.REGISTRY[name].description
@@ -147,6 +148,43 @@ def test_scan_equals_the_per_frame_reference(run):
     vol, valid = _bin_volumes_and_valid("cylindrical", _edges("cylindrical", r_max, (8, 6)), 2.0)
     g = counts / (keep.sum() * scene.n * (scene.n - 1) / volume * vol)
     np.testing.assert_allclose(res["pair_distribution"]["value"][valid], g[valid], rtol=1e-13)
+
+
+def test_wall_observables_of_a_confined_run(run, tmp_path):
+    """With walls: pressure_in_slab and pressure_wall are in the default set and are the frame means
+    of the slab stresslet sums and the wall virial (one projection shared with Sigma^P); without
+    walls, asked for, pressure_in_slab is pressure and pressure_wall is 0."""
+    import jax.numpy as jnp
+
+    from dipjax import contact, neighbors
+    from dipjax import observables as obs
+
+    scene = Scene.create(50, (12.0, 12.0, 6.0), walls=True, tol=1e-3, dt=0.01)
+    traj = dipjax.simulate(scene, packing.pack(scene, seed=0), 100, save_every=25, out=tmp_path / "slab.h5")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)      # 5 frames: x-y symmetry is not resolved
+        res = dipjax.analyze(tmp_path / "slab.h5", skip=0, observables=("pressure", "pressure_in_slab",
+                                                                          "pressure_contact", "pressure_wall"))
+    assert {"pressure_in_slab", "pressure_wall"} <= set(res)
+    box, volume = scene.box, float(scene.volume)
+    nf = neighbors.neighbor_fn(scene)
+    slab, wall = [], []
+    for x, u in zip(traj.positions, traj.velocities):
+        s = obs.stresslets(jnp.asarray(x), obs.slab_box(box), scene.field)     # per sphere, all ordered pairs
+        slab.append(-np.trace(np.sum(s.icep + s.h, 0)) / 3 / volume)
+        idx = nf.allocate(jnp.mod(jnp.asarray(x), box)).idx
+        moved = jnp.asarray(x + scene.dt * u)
+        projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)
+        wall.append(-float(obs.wall_contact_stress(moved, projected, disp, scene)[2, 2]) / 3)
+    np.testing.assert_allclose(res["pressure_in_slab"]["value"], np.mean(slab), rtol=1e-11)
+    np.testing.assert_allclose(res["pressure_wall"]["value"], np.mean(wall), rtol=1e-11)
+    assert res["pressure_wall"]["value"] > 0              # the walls hold the spheres in
+    assert abs(res["pressure_in_slab"]["value"] - res["pressure"]["value"]) > 1e-3 * abs(res["pressure"]["value"])
+    assert {"pressure_in_slab", "pressure_wall"} <= set(analysis.default_observables(scene))
+    scene_p, traj_p, _ = run
+    both = dipjax.analyze(traj_p, scene_p, ("pressure", "pressure_in_slab", "pressure_wall"), skip=100)
+    np.testing.assert_allclose(both["pressure_in_slab"]["value"], both["pressure"]["value"], rtol=1e-12)
+    assert both["pressure_wall"]["value"] == 0
 
 
 def test_in_scan_samples_are_the_frames_stresses_and_resume_bit_identically(run, tmp_path):

@@ -162,6 +162,25 @@ def test_lyapunov_tangent_matches_twin_trajectory():
     assert np.max(np.abs(still.rates)) < 1e-6
 
 
+def test_wall_pressures_are_analyzes_and_differentiable():
+    """pressure_of's wall observables equal analyze's frame quantities (the same definitions, other
+    code: per-sphere stresslets against unordered pair sums), and d pressure_in_slab / d positions
+    matches central differences (h = 1e-6; a smooth pair sum, no pair within 1e-5 of its cutoff)."""
+    from dipjax import analysis
+    scene, state = _dilute_state(walls=True, steps=10)
+    x, idx = state.positions, state.nbrs.idx
+    u = state.velocity
+    q = analysis.frame_quantities(scene, frozenset({"stress_slab", "wall"}), x, u, idx)
+    for name, parts in (("pressure_in_slab", ("icep_slab", "h_slab")), ("pressure_wall", ("w",))):
+        expected = -sum(np.trace(np.asarray(q[k])) for k in parts) / 3
+        assert float(gradients.pressure_of(x, u, idx, scene, name)) == pytest.approx(expected, rel=1e-12, abs=1e-18)
+    direction = jnp.asarray(np.random.default_rng(2).normal(size=x.shape))
+    f = lambda y: gradients.pressure_of(y, u, idx, scene, "pressure_in_slab")  # noqa: E731
+    g = float(jnp.sum(jax.grad(f)(x) * direction))
+    h = 1e-6
+    assert g == pytest.approx(float((f(x + h * direction) - f(x - h * direction)) / (2 * h)), rel=1e-6)
+
+
 @pytest.mark.slow  # ~110 s on 2 cores; the rollout gradients above check the same machinery against FD
 def test_pathwise_window_gradient_matches_finite_differences():
     """The pathwise estimator's core (value_and_grad of the window-averaged Pi w.r.t. chi, starts
@@ -210,11 +229,12 @@ def test_solve_confinement_bad_start():
         gradients.solve_confinement(20, 0.05, chi0=0.9, bracket=(0.1, 0.3))
 
 
-def test_solve_confinement_without_sign_change_is_one_line():
+@pytest.mark.parametrize("observable", ["pressure", "pressure_in_slab"])
+def test_solve_confinement_without_sign_change_is_one_line(observable):
     # |<Pi>| ~ 1e-3 here: a target of 10 cannot be crossed in any bracket
-    with pytest.raises(ValueError, match="no sign change of <Pi> - target in chi in"):
+    with pytest.raises(ValueError, match=f"no sign change of <{observable}> - target in chi in"):
         gradients.solve_confinement(20, 0.05, 10.0, chi0=0.15, bracket=(0.12, 0.18), replicas=2, bracket_steps=20,
-                                    burn_in=10, tol=1e-2)
+                                    burn_in=10, tol=1e-2, observable=observable)
 
 
 @pytest.mark.parametrize("phi, bracket, fragment", [

@@ -47,9 +47,11 @@ def dimers(n_pairs, phi, rng, axis, gap=0.05):
     return np.concatenate([centres - half, centres + half]) % box, box
 
 
-def direct_stresslets(pos, box, e, cutoff):
-    """Paper eqs. (11) and (12) written out with full tensors, one pair at a time (numpy)."""
+def direct_stresslets(pos, box, e, cutoff, periodic=(True, True, True)):
+    """Paper eqs. (11) and (12) written out with full tensors, one pair at a time (numpy); the
+    minimum image only along the `periodic` axes."""
     n = len(pos)
+    wrap = np.asarray(periodic, float)
     e = e / np.linalg.norm(e)
     s_icep = np.zeros((n, 3, 3))
     s_h = np.zeros((n, 3, 3))
@@ -59,7 +61,7 @@ def direct_stresslets(pos, box, e, cutoff):
             if a == b:
                 continue
             R = pos[b] - pos[a]
-            R -= box * np.round(R / box)
+            R -= wrap * box * np.round(R / box)
             r = np.linalg.norm(R)
             if r >= cutoff:
                 continue
@@ -324,6 +326,41 @@ def test_contact_stresslet_of_a_projection():
     # the projection's pushes are antisymmetric per pair, so even per sphere the two agree (round-off)
     np.testing.assert_allclose(s, direct, rtol=0, atol=1e-12 * np.abs(direct).max())
     assert float(np.trace(np.sum(direct, 0))) < 0           # repulsive contacts: compressive
+
+
+def test_slab_sums_leave_out_the_pairs_across_the_walls():
+    """stresslet_sums over slab_box(box) against the direct sum with the minimum image in x and y
+    only and the cutoff min(Lx, Ly)/2 (random spheres in a slab 1 <= z <= Lz - 1, Lz = 8)."""
+    rng = np.random.default_rng(5)
+    box = np.array([18.0, 18.0, 8.0])
+    pos = np.column_stack([rng.uniform(0, 18, (80, 2)), rng.uniform(1, 7, 80)])
+    e = np.array([0.0, 0.0, 1.0])
+    ref = direct_stresslets(pos, box, e, 9.0, periodic=(True, True, False))
+    got = ob.stresslet_sums(jnp.asarray(pos), ob.slab_box(jnp.asarray(box)), e)
+    scale = np.abs(ref[1].sum(0)).max()
+    for mine, theirs in zip(got, ref):    # O(N^2) sums of O(1) terms: round-off ~1e-13 of the largest
+        np.testing.assert_allclose(mine, theirs.sum(0), rtol=0, atol=1e-11 * scale)
+    # the check can fail: at one cutoff (4 = Lz/2), wrapping z adds the pairs across the walls, and
+    # they change the sums by far more than the tolerance above
+    across = (direct_stresslets(pos, box, e, 4.0)[1] - direct_stresslets(pos, box, e, 4.0, (True, True, False))[1])
+    assert np.abs(across.sum(0)).max() > 1e-4 * scale
+
+
+def test_wall_contact_stress_by_hand():
+    """Two spheres pushed into the walls (0.1 below z = 1, 0.2 above z = Lz - 1): forces
+    DRAG w / dt at levers +1 and -1, so Sigma^W_zz = -(DRAG / dt)(0.1 + 0.2) / V; 0 without walls."""
+    from dipjax import Scene, contact, neighbors
+    scene = Scene.create(3, (12.0, 12.0, 6.0), dep=False, icep=False, walls=True)
+    x = jnp.asarray([[2.0, 2.0, 0.9], [8.0, 8.0, 6.0 - 0.8], [5.0, 2.0, 3.0]])
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    projected, disp, _ = contact.project(x, idx, scene, with_displacements=True)
+    np.testing.assert_allclose(np.asarray(projected)[:2, 2], [1.0, 5.0], atol=1e-12)
+    sigma = np.asarray(ob.wall_contact_stress(x, projected, disp, scene))
+    expected = -contact.DRAG / float(scene.dt) * (0.1 + 0.2) / (12.0 * 12.0 * 6.0)
+    np.testing.assert_allclose(sigma[2, 2], expected, rtol=1e-10)
+    assert np.count_nonzero(sigma) == 1 and -np.trace(sigma) / 3 > 0    # the walls push in: positive
+    periodic = Scene.create(3, (12.0, 12.0, 12.0), dep=False, icep=False)
+    assert np.all(np.asarray(ob.wall_contact_stress(x, x, jnp.zeros_like(disp), periodic)) == 0)
 
 
 def test_isolated_stresslet_and_flag():

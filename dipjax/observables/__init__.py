@@ -2,7 +2,8 @@
 
     stress      stresslet_icep, stresslet_h, stresslets (both in one pass), stresslet_sums (their totals
                 over unordered pairs), interparticle_stresslet,
-                contact_stresslet, isolated_stresslet, particle_stress, particle_pressure, pressure_shares
+                contact_stresslet, isolated_stresslet, particle_stress, particle_pressure, pressure_shares,
+                slab_box (pair sums without pairs across walls), wall_contact_stress (sphere-wall virial)
     structure   pair_distribution (sgn(x) r, z), radial_distribution, angular_distribution,
                 shannon_entropy, normalized_entropy_deviation; histogram_accumulator
     dynamics    msd, velocity_autocorrelation, relaxation_time, nearest_neighbor_distance, mean_gap;
@@ -20,7 +21,8 @@ particles (`lax.scan`), so memory stays O(chunk N), never O(N^2 * 9).
 
 Periodic images: every pair sum uses the minimum image in all three directions and keeps pairs
 with |R| < cutoff <= min(box) / 2, so each pair is counted once, over a sphere of images around the
-target. With walls this is the same periodic treatment the paper gives long-range hydrodynamics.
+target. With walls this is the same periodic treatment the paper gives long-range hydrodynamics;
+sums over `slab_box(box)` instead leave out the pairs across the walls.
 
 Fused pair passes: `stress.stresslet_pair_part` and `structure.histogram_pair_part` are PairParts
 (init, body, finish) that `run_pair_parts` runs in one pass over the unordered pairs.
@@ -42,8 +44,8 @@ from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS,
                                            combine_replicas, mean_error)
 from dipjax.observables.stress import (H_PREFACTOR, ICEP_PREFACTOR, ISOLATED_PREFACTOR, Stresslets,
                                        contact_stresslet, interparticle_stresslet, isolated_stresslet,
-                                       particle_pressure, particle_stress, pressure_shares, stresslet_h,
-                                       stresslet_icep, stresslet_sums, stresslets)
+                                       particle_pressure, particle_stress, pressure_shares, slab_box, stresslet_h,
+                                       stresslet_icep, stresslet_sums, stresslets, wall_contact_stress)
 from dipjax.observables.structure import (GEOMETRIES, HISTOGRAM_LEVELS, MAX_HISTOGRAM_BINS, Distribution, Histogram,
                                           angular_distribution, histogram_accumulator, normalized_entropy_deviation,
                                           pair_distribution, radial_distribution, shannon_entropy)

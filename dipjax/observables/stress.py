@@ -226,6 +226,36 @@ def contact_stresslet(positions, idx, pair_displacement, scene):
                                    mask=valid.reshape(-1), listed_twice=True)
 
 
+def slab_box(box):
+    """The box (3,) over which pair sums leave out every pair across the walls of a slab 0 < z < Lz:
+    its z length 3 Lz + Lx + Ly exceeds 2 Lz, so the minimum image never wraps z, and min(Lx, Ly),
+    so the default cutoff min(box)/2 is the periodic directions' min(Lx, Ly)/2."""
+    box = jnp.asarray(box)
+    return box.at[2].set(3.0 * box[2] + box[0] + box[1])
+
+
+def wall_contact_stress(moved, projected, pair_displacement, scene):
+    """Virial of the sphere-wall contact forces of one contact projection, Sigma^W (3, 3) in eps E0^2.
+
+    moved (N, 3): positions handed to contact.project; projected (N, 3) and pair_displacement
+    (N, M, 3): what it returned (with_displacements=True). The walls moved sphere i by w_i = the
+    z displacement not caused by its pairs, a force F^W_i = contact.DRAG w_i / dt applied at its
+    contact point on the wall (z = 0 for a push up, Lz for a push down): Sigma^W_zz =
+    -(1/V) sum_i (z_i - z_contact) F^W_i, independent of the origin as the pair virial is; z_i is
+    the projected (touching) position. Positive pressure -tr/3 when the walls push the spheres in.
+    Zero (exactly) without walls."""
+    dtype = projected.dtype
+    if not scene.walls:
+        return jnp.zeros((3, 3), dtype)
+    box = scene.box
+    wall_move = (projected - moved)[:, 2] - jnp.sum(pair_displacement[..., 2], axis=1)
+    force = contact.DRAG * wall_move / scene.dt
+    contact_z = jnp.where(force > 0, 0.0, box[2])
+    lever = projected[:, 2] - contact_z
+    zz = -jnp.sum(jnp.where(force != 0, lever * force, 0.0)) / (box[0] * box[1] * box[2])
+    return jnp.zeros((3, 3), dtype).at[2, 2].set(zz)
+
+
 def particle_stress(stresslets_, volume, *, field=None, include_isolated=False):
     """Particle stress Sigma^p = n <S> = sum_a S_a / V.
 
