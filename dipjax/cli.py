@@ -57,7 +57,8 @@ def _parser() -> argparse.ArgumentParser:
                          description=_ANALYZE_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     ana.add_argument("paths", nargs="+", metavar="RUN.h5",
                      help="the run's H5MD file; several files: independent replicas of one scene, combined")
-    ana.add_argument("--observables", nargs="+", default=None, help="names (default: all)")
+    ana.add_argument("--observables", nargs="+", default=None,
+                     help="names (default: all; pressure_in_slab and pressure_wall only with walls)")
     ana.add_argument("--skip", type=int, default=100, help="transient steps to discard")
     ana.add_argument("--bins", type=int, nargs=2, default=(40, 40), help="g grid (s, z), at most 2^20 bins in all")
     ana.add_argument("--skip-bad-frames", action="store_true",
