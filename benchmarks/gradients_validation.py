@@ -15,6 +15,8 @@ chi = 0.1 and 0.2), run in resumable pieces so each locked job stays under ~15 m
 Run (under the CPU lock): python benchmarks/gradients_validation.py fd --budget 800
                           python benchmarks/gradients_validation.py pathwise --chi 0.1 --budget 800
                           python benchmarks/gradients_validation.py report
+Without fd.npz (a new work folder): `fd --chis 0.2 --budget 400` makes the starts at chi = 0.2 alone,
+then `pathwise --chi 0.2` and `report`, which recomputes the recorded points' pathwise rows.
 """
 import argparse
 import json
@@ -89,10 +91,18 @@ def _chunk_fn():
     return jax.jit(jax.vmap(run))
 
 
-def fd(args):
+def _fd_file(args, chis):
+    """The fd ensemble's file: fd.npz for CHIS, fd_small.npz for SMALL_CHIS, fd_<chis>.npz otherwise."""
     path, _ = _work(args)
-    chis = SMALL_CHIS if args.small else CHIS
-    path = path.replace("fd.npz", "fd_small.npz") if args.small else path
+    if tuple(chis) == CHIS:
+        return path
+    return path.replace("fd.npz", "fd_small.npz" if tuple(chis) == SMALL_CHIS else
+                        "fd_" + "_".join(f"{c:.2f}" for c in chis) + ".npz")
+
+
+def fd(args):
+    chis = SMALL_CHIS if args.small else (tuple(args.chis) if args.chis else CHIS)
+    path = _fd_file(args, chis)
     t0 = time.perf_counter()
     batch = _batch(chis)
     if os.path.exists(path):
@@ -135,11 +145,14 @@ def fd(args):
 
 
 def _starts(chi, args):
-    """Start states at chi: each replica's latest fd state there (fresh neighbour lists)."""
-    saved = np.load(_work(args)[0])
-    k = CHIS.index(chi)
-    members = [r * len(CHIS) + k for r in range(REPLICAS)]
-    scene = _batch().members[k]  # the fd run's Ewald parameters at chi
+    """Start states at chi: each replica's latest state there (fresh neighbour lists), from the fd
+    ensemble over CHIS if it is at hand, else from an ensemble at chi alone (`fd --chis chi`: the
+    same packings carried to chi, the same burn-in)."""
+    chis = CHIS if os.path.exists(_fd_file(args, CHIS)) else (chi,)
+    saved = np.load(_fd_file(args, chis))
+    k = chis.index(chi)
+    members = [r * len(chis) + k for r in range(REPLICAS)]
+    scene = _batch(chis).members[k]  # the fd run's Ewald parameters at chi
     same = sweep.BatchScene(sweep.stack_scenes([scene] * REPLICAS), (scene,) * REPLICAS, np.zeros(REPLICAS),
                             np.asarray(scene.box))
     stacked, _ = _init_batch(same, saved["positions"][members], int(saved["capacity"]))
@@ -152,6 +165,8 @@ def pathwise(args):
     path = pattern.format(chi).replace(".npz", f"{args.tag}.npz")
     t0 = time.perf_counter()
     scene, starts, start_step = _starts(chi, args)
+    starts_from = ("fd ensemble over CHIS" if os.path.exists(_fd_file(args, CHIS))
+                   else f"an ensemble at chi = {chi} alone, {start_step} steps from the packings")
     saved = dict(np.load(path)) if os.path.exists(path) else {}
     if "lyapunov_exponent" not in saved:
         t = time.perf_counter()
@@ -178,6 +193,7 @@ def pathwise(args):
             saved[key] = np.concatenate([saved[key], val]) if key in saved else val
         saved["seconds"] = np.append(saved.get("seconds", np.zeros(0)), [sec] * len(idx))
         saved["start_step"] = start_step
+        saved["starts_from"] = starts_from
         done = saved["dpi"].shape[0]
         np.savez(path, **saved)
         print(f"pathwise chi={chi}: {done} starts x {args.window} steps ({sec:.0f} s for {len(idx)}), "
@@ -214,8 +230,30 @@ def _fd_slope(saved, chis, a, b, burn_in):
                                for k in range(0, steps_done - 199, 250)])
 
 
+def _report_pathwise_only(args):
+    """Without the fd ensemble's file: the recorded points' pathwise rows are (re)computed from the
+    pathwise files at hand, against each point's recorded fd slope."""
+    _, pattern = _work(args)
+    with open(OUT) as f:
+        out = json.load(f)
+    for point in out["points"]:
+        for key, tag in (("pathwise", ""), ("pathwise_long", "_long")):
+            ppath = pattern.format(point["chi"]).replace(".npz", f"{tag}.npz")
+            if os.path.exists(ppath):
+                pw = np.load(ppath)
+                if "dpi" in pw and pw["dpi"].shape[0] >= 2:
+                    point[key] = _pathwise_rows(pw, point["fd"]["value"], point["fd"]["error"], args)
+                    point[key]["starts_from"] = str(pw["starts_from"]) if "starts_from" in pw else "fd ensemble"
+    with open(OUT, "w") as f:
+        json.dump(out, f, indent=1)
+    _plot(out)
+    print(json.dumps(out["points"], indent=1)[:4000])
+
+
 def report(args):
     fd_path, pattern = _work(args)
+    if not os.path.exists(fd_path):
+        return _report_pathwise_only(args)
     saved = np.load(fd_path)
     small_path = fd_path.replace("fd.npz", "fd_small.npz")
     small = np.load(small_path) if os.path.exists(small_path) else None
@@ -396,6 +434,8 @@ def main():
     ap.add_argument("--budget", type=float, default=800.0, help="seconds of stepping in this call")
     ap.add_argument("--chi", type=float, default=0.1)
     ap.add_argument("--small", action="store_true", help="fd: the small-step ensemble SMALL_CHIS")
+    ap.add_argument("--chis", type=float, nargs="+", default=None,
+                    help="fd: an ensemble at these chi only (e.g. the starts of a pathwise point)")
     ap.add_argument("--tag", default="", help="pathwise: a second curve file (e.g. _long windows)")
     ap.add_argument("--window", type=int, default=2000, help="pathwise curve length (steps)")
     ap.add_argument("--per-call", type=int, default=2, help="pathwise starts per compiled call")
