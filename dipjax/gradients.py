@@ -55,7 +55,7 @@ from dipjax.scene import SPHERE_VOLUME, Scene
 
 #: Stress parts of each pressure `dipjax analyze` reports (Pi = -tr(sum of parts) / 3).
 PRESSURES = {"pressure": ("icep", "h"), "pressure_contact": ("p",), "pressure_total": ("icep", "h", "p"),
-             "pressure_in_slab": ("icep_slab", "h_slab"), "pressure_wall": ("w",)}
+             "pressure_in_slab": ("icep_slab", "h_slab"), "pressure_wall": ("w",), "pressure_exact": ("exact",)}
 #: Longest pathwise window, in Lyapunov times: the gradient's variance grows like exp(2 t / T_L).
 MAX_WINDOW_LYAPUNOV = 3.0
 WRT = ("chi", "phi")
@@ -96,6 +96,10 @@ def _stress_parts(x, u, idx, scene: Scene, parts):
             s = observables.stresslets(jnp.mod(x, box) if suffix else x, box, scene.field)
             out["icep" + suffix] = observables.particle_stress(s.icep, volume)
             out["h" + suffix] = observables.particle_stress(s.h, volume)
+    if "exact" in parts:  # NaN when the near-pair budget overflowed, as analyze reports it: never silent
+        from dipjax.observables import exact
+        st = exact.stress_exact(x, scene.box, scene.field)
+        out["exact"] = jnp.where(st.overflow, jnp.nan, st.sigma)
     if "p" in parts or "w" in parts:  # as dipjax analyze: the projection of an Euler move from (x, u)
         moved = x + scene.dt * u
         projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)

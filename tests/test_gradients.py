@@ -162,23 +162,33 @@ def test_lyapunov_tangent_matches_twin_trajectory():
     assert np.max(np.abs(still.rates)) < 1e-6
 
 
-def test_wall_pressures_are_analyzes_and_differentiable():
-    """pressure_of's wall observables equal analyze's frame quantities (the same definitions, other
-    code: per-sphere stresslets against unordered pair sums), and d pressure_in_slab / d positions
-    matches central differences (h = 1e-6; a smooth pair sum, no pair within 1e-5 of its cutoff)."""
+def _pressure_of_checks(names, needs):
+    """pressure_of(name) equals analyze's frame quantities (the same definitions, other code:
+    per-sphere stresslets against unordered pair sums), and d/d positions matches central
+    differences (h = 1e-6; smooth pair sums, no pair within 1e-5 of a cutoff: FD error ~h^2)."""
     from dipjax import analysis
     scene, state = _dilute_state(walls=True, steps=10)
-    x, idx = state.positions, state.nbrs.idx
-    u = state.velocity
-    q = analysis.frame_quantities(scene, frozenset({"stress_slab", "wall"}), x, u, idx)
-    for name, parts in (("pressure_in_slab", ("icep_slab", "h_slab")), ("pressure_wall", ("w",))):
-        expected = -sum(np.trace(np.asarray(q[k])) for k in parts) / 3
-        assert float(gradients.pressure_of(x, u, idx, scene, name)) == pytest.approx(expected, rel=1e-12, abs=1e-18)
+    x, idx, u = state.positions, state.nbrs.idx, state.velocity
+    q = analysis.frame_quantities(scene, frozenset(needs), x, u, idx)
     direction = jnp.asarray(np.random.default_rng(2).normal(size=x.shape))
-    f = lambda y: gradients.pressure_of(y, u, idx, scene, "pressure_in_slab")  # noqa: E731
-    g = float(jnp.sum(jax.grad(f)(x) * direction))
     h = 1e-6
-    assert g == pytest.approx(float((f(x + h * direction) - f(x - h * direction)) / (2 * h)), rel=1e-6)
+    for name, smooth in names:
+        expected = -sum(np.trace(np.asarray(q[k])) for k in gradients.PRESSURES[name]) / 3
+        f = lambda y: gradients.pressure_of(y, u, idx, scene, name)  # noqa: E731
+        assert float(f(x)) == pytest.approx(expected, rel=1e-12, abs=1e-18), name
+        if smooth:
+            g = float(jnp.sum(jax.grad(f)(x) * direction))
+            assert g == pytest.approx(float((f(x + h * direction) - f(x - h * direction)) / (2 * h)), rel=1e-6), name
+            assert abs(g) > 1e-8
+
+
+def test_wall_pressures_are_analyzes_and_differentiable():
+    _pressure_of_checks((("pressure_in_slab", True), ("pressure_wall", False)), {"stress_slab", "wall"})
+
+
+@pytest.mark.slow  # ~30 s on 2 cores (stress_exact compiled for analyze, pressure_of and its gradient)
+def test_exact_pressure_is_analyzes_and_differentiable():
+    _pressure_of_checks((("pressure_exact", True),), {"stress_exact"})
 
 
 @pytest.mark.slow  # ~110 s on 2 cores; the rollout gradients above check the same machinery against FD
