@@ -82,8 +82,8 @@ REGISTRY: dict[str, Observable] = {
                                  "pressure + pressure_contact = -tr(Sigma^ICEP + Sigma^H + Sigma^P)/3",
                                  _trace_pressure("icep", "h", "p")),
     "pressure_in_slab": Observable(frozenset({"stress_slab"}), STRESS_UNITS,
-                                   "Pi = -tr(Sigma^ICEP + Sigma^H)/3 without the pairs across the walls (minimum "
-                                   "image in x and y only, cutoff min(Lx, Ly)/2); equals pressure without walls",
+                                   "Pi = -tr(Sigma^ICEP + Sigma^H)/3 over the pairs of pressure (cutoff min(box)/2) "
+                                   "less those across the walls (minimum image in x, y only); pressure if no walls",
                                    _trace_pressure("icep_slab", "h_slab"), walls_only=True),
     "pressure_wall": Observable(frozenset({"wall"}), STRESS_UNITS,
                                 "sphere-wall contact pressure -Sigma^W_zz/3, Sigma^W_zz = -(1/V) sum_i (z_i - z_wall) "
@@ -202,8 +202,9 @@ def _stress_quantities(scene, volume, x, u, idx):
 
 
 def _slab_stress_quantities(scene, volume, x, u, idx):
+    """The sums of "stress" over the same sphere of pairs (cutoff min(box)/2), less those across walls."""
     box = obs.slab_box(scene.box) if scene.walls else scene.box
-    s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field)
+    s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field, jnp.min(scene.box) / 2)
     return {"icep_slab": s.icep / volume, "h_slab": s.h / volume}
 
 

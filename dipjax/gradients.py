@@ -93,7 +93,8 @@ def _stress_parts(x, u, idx, scene: Scene, parts):
     out = {}
     for suffix, box in (("", scene.box), ("_slab", observables.slab_box(scene.box) if scene.walls else scene.box)):
         if "icep" + suffix in parts or "h" + suffix in parts:
-            s = observables.stresslets(jnp.mod(x, box) if suffix else x, box, scene.field)
+            # one sphere of pairs (cutoff min(box)/2) for both; "_slab" leaves out those across the walls
+            s = observables.stresslets(jnp.mod(x, box) if suffix else x, box, scene.field, jnp.min(scene.box) / 2)
             out["icep" + suffix] = observables.particle_stress(s.icep, volume)
             out["h" + suffix] = observables.particle_stress(s.h, volume)
     if "exact" in parts:  # NaN when the near-pair budget overflowed, as analyze reports it: never silent

@@ -170,7 +170,8 @@ def test_wall_observables_of_a_confined_run(run, tmp_path):
     nf = neighbors.neighbor_fn(scene)
     slab, wall = [], []
     for x, u in zip(traj.positions, traj.velocities):
-        s = obs.stresslets(jnp.asarray(x), obs.slab_box(box), scene.field)     # per sphere, all ordered pairs
+        # per sphere over all ordered pairs, in the sphere of pairs of `pressure` (cutoff min(box)/2)
+        s = obs.stresslets(jnp.asarray(x), obs.slab_box(box), scene.field, float(min(box)) / 2)
         slab.append(-np.trace(np.sum(s.icep + s.h, 0)) / 3 / volume)
         idx = nf.allocate(jnp.mod(jnp.asarray(x), box)).idx
         moved = jnp.asarray(x + scene.dt * u)

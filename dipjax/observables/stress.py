@@ -228,8 +228,9 @@ def contact_stresslet(positions, idx, pair_displacement, scene):
 
 def slab_box(box):
     """The box (3,) over which pair sums leave out every pair across the walls of a slab 0 < z < Lz:
-    its z length 3 Lz + Lx + Ly exceeds 2 Lz, so the minimum image never wraps z, and min(Lx, Ly),
-    so the default cutoff min(box)/2 is the periodic directions' min(Lx, Ly)/2."""
+    its z length 3 Lz + Lx + Ly exceeds 2 Lz, so the minimum image never wraps z. Give the cutoff
+    explicitly (the default would be min(Lx, Ly)/2): these R^-3 sums over a slab depend on it, since
+    beyond ~Lz the pairs lie side by side across the field (docs/confinement.md)."""
     box = jnp.asarray(box)
     return box.at[2].set(3.0 * box[2] + box[0] + box[1])
 
