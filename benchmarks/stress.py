@@ -35,6 +35,8 @@ if _archive.returncode or not os.path.isdir(os.path.join(SNAPSHOT, "dipjax")):
     shutil.copytree(os.path.join(_ROOT, "dipjax"), os.path.join(SNAPSHOT, "dipjax"),
                     ignore=shutil.ignore_patterns("__pycache__"))
 sys.path.insert(0, SNAPSHOT)
+SNAPSHOT_COMMIT = subprocess.run(["git", "-C", _ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                 check=False).stdout.strip()
 
 import jax
 
@@ -302,9 +304,8 @@ def main():
 
 
 def _code_version():
-    """The commit whose dipjax/ this piece ran (the snapshot is taken from HEAD at start)."""
-    return subprocess.run(["git", "-C", _ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                          check=False).stdout.strip()
+    """The commit whose dipjax/ this piece ran: HEAD when the snapshot was taken, at start."""
+    return SNAPSHOT_COMMIT
 
 
 def _dump(path, obj):
