@@ -151,22 +151,41 @@ def _wait_for(path, proc, timeout=600):
     return True
 
 
-def fault_injection(count, seed, folder, on_row=None, max_delay=10.0):
+def _start(path, env, folder):
+    # cwd=folder: `python -m` puts the working directory first on sys.path, which must not be the
+    # checkout (its code may have changed since this process imported the snapshot)
+    proc = subprocess.Popen([sys.executable, "-m", "dipjax.cli", *FAULT_RUN, "--out", path],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=folder)
+    return proc, _wait_for(path, proc)
+
+
+def run_life(env, folder):
+    """Seconds from the file's appearance to the exit of an uninterrupted FAULT_RUN subprocess
+    (the same environment and warm compilation cache as the faults): the span a fault can hit."""
+    proc, _ = _start(os.path.join(folder, "timing.h5"), env, folder)
+    t0 = time.monotonic()
+    proc.communicate(timeout=600)
+    return time.monotonic() - t0
+
+
+def fault_injection(count, seed, folder, on_row=None, max_delay=None):
+    """`count` faults at random moments 0..max_delay s after the file appears (default: the measured
+    life of the run after that, so that the moments cover the run itself). Returns the rows."""
     env = dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=SNAPSHOT, JAX_COMPILATION_CACHE_DIR=os.path.join(folder, "jax_cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     reference = os.path.join(folder, "reference.h5")
     assert cli.main(FAULT_RUN + ["--out", reference]) == 0
     ref = io.read_trajectory(reference)
+    if max_delay is None:
+        run_life(env, folder)                    # fills the compilation cache
+        max_delay = run_life(env, folder)
+        print(f"the run lives {max_delay:.2f} s after its file appears: faults land within that", flush=True)
     rng = random.Random(seed)
     rows = []
     for i in range(count):
         signum, delay = rng.choice(SIGNALS), rng.uniform(0.0, max_delay)
         path = os.path.join(folder, f"fault_{i}.h5")
-        # cwd=folder: `python -m` puts the working directory first on sys.path, which must not be the
-        # checkout (its code may have changed since this process imported the snapshot)
-        proc = subprocess.Popen([sys.executable, "-m", "dipjax.cli", *FAULT_RUN, "--out", path],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=folder)
-        started = _wait_for(path, proc)
+        proc, started = _start(path, env, folder)
         time.sleep(delay)
         proc.send_signal(signum)
         _, err = proc.communicate(timeout=600)
@@ -191,7 +210,7 @@ def fault_injection(count, seed, folder, on_row=None, max_delay=10.0):
         rows.append(row)
         print(json.dumps(row), flush=True)
         if on_row is not None:
-            on_row(rows)
+            on_row(rows, max_delay)
     return rows
 
 
@@ -221,7 +240,8 @@ def main():
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--faults", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-delay", type=float, default=10.0, help="faults land 0..this many s after the file appears")
+    p.add_argument("--max-delay", type=float, default=None,
+                   help="faults land 0..this many s after the file appears (default: the run's measured life)")
     p.add_argument("--tag", default="", help="suffix of the faults part's file name")
     p.add_argument("--dtype", choices=("float64", "float32", "both"), default="both", help="dense runs to advance")
     p.add_argument("--budget", type=float, default=None,
@@ -263,11 +283,13 @@ def main():
                              "continue bit-identically from the checkpoint"},
             "dense": dense, **common, "environment": environment.describe(",".join(d["dtype"] for d in dense))})
     if args.part in ("faults", "all"):
-        def save(faults):  # after every fault, so that a cut-short run still records what it did
+        def save(faults, max_delay):  # after every fault, so that a cut-short run still records what it did
             _dump(os.path.join(results, f"stress_faults{args.tag}.json"), dict(
                 requested=dict(faults=20), used=dict(faults=args.faults, done=len(faults), run=" ".join(FAULT_RUN),
-                                                     max_delay_s=args.max_delay, seed=args.seed),
+                                                     max_delay_s=max_delay, seed=args.seed,
+                                                     delays="given" if args.max_delay else "the run's measured life"),
                 faults=faults, faults_passed=sum(r["passed"] for r in faults), faults_total=len(faults),
+                faults_during_the_run=sum(not r["run_complete_before_signal"] for r in faults),
                 fault_scheme="frames appended and flushed before the checkpoint is atomically replaced (os.replace); "
                              "resume truncates the file to the checkpoint; SIGINT/SIGTERM stop at a chunk boundary",
                 **common))
