@@ -32,6 +32,7 @@ import math
 import os
 import sys
 import time as _time
+import warnings
 
 import numpy as np
 
@@ -216,6 +217,33 @@ def _tune_batch(n, boxes, tol, c_s, c_t, short, skin, order, walls):
     return best[1:]
 
 
+def checked_batch_tol(batch: BatchScene, positions, idx, tol: float) -> tuple[float | None, str | None]:
+    """The start-of-run Ewald check of dipjax.simulate (ewald.checked_for_run), for every member of a
+    batch: one far-field evaluation per member on its positions (B, N, 3) and list idx (B, N, M)
+    measures its RMS velocity. Where the error predicted at it exceeds tol by more than the
+    estimates' safety factor in any member, returns (a tighter tolerance for batch_scene, under
+    which every member meets tol at its measured RMS; a one-line note naming the members), else
+    (None, None). The batch shares one grid and cutoff, so one tolerance serves all."""
+    from dipjax import ewald
+
+    if not batch.scene.far_field:
+        return None, None
+    ratios, flagged = [], []
+    for k, s in enumerate(batch.members):
+        u = np.asarray(ewald.jit_velocity(positions[k], idx[k], s))
+        measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
+        at_measured = ewald._error_at(s, measured)
+        ratios.append(s.predicted_error / at_measured)          # the measured RMS over the assumed one
+        if at_measured > tuning.SAFETY * tol:
+            flagged.append(f"{k} ({at_measured:.1e})")
+    if not flagged:
+        return None, None
+    tighter = tol * min(ratios)
+    return tighter, (f"Ewald parameters retuned for the members' configurations: member(s) {', '.join(flagged)} "
+                     f"would miss tol {tol:g} at their measured far-field velocities; the batch is tuned to "
+                     f"{tighter:.2g} instead")
+
+
 # ---------------------------------------------------------------------------------------------- batch state
 def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = None):
     """A batched integrate.State for the batch: one list layout (batch.layout, one capacity, the
@@ -241,6 +269,9 @@ def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = N
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)
     return integrate.State(x, jnp.zeros_like(x), nbrs, jnp.zeros(b, jnp.int32), keys), nf, capacity
 
+
+#: Retunes the start-of-run Ewald check may make (each from the velocities on the last tuning).
+EWALD_CHECK_ROUNDS = 3
 
 #: The name of the 1-D device mesh's axis that the batch is split over.
 DEVICE_AXIS = "devices"
@@ -348,7 +379,10 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     may grow), and the members it lacks run as one new group. Without resume an existing sweep is
     refused, unless `force` (which replaces it). A NaN/Inf or an unstable step in any member stops
     its group with an error naming the member and the step; every member's frames up to the last
-    good state stay on disk and the checkpoint holds the group at the chunk before.
+    good state stay on disk and the checkpoint holds the group at the chunk before. A fresh group
+    gets dipjax.simulate's start-of-run Ewald check for every member (checked_batch_tol): where a
+    member's packing would miss tol, the group is retuned in one warning line and its tolerance is
+    kept in sweep.json (`ewald_tol`), so that a resumed group runs with the same parameters.
     """
     from dipjax import driver
 
@@ -422,9 +456,12 @@ def _run_group(out_dir, description, group, members, steps, config, bar, shard_d
 
     n, save_every, chunk_steps = config["n"], config["save_every"], group["chunk_steps"]
     checkpoint = os.path.join(out_dir, group["checkpoint"])
-    batch = batch_scene(n, [m.box for m in members], tol=config["tol"], walls=config["walls"],
-                        near_field=config["near_field"], dep=config["dep"], icep=config["icep"], dt=config["dt"],
-                        dtype=config["dtype"])
+
+    def tuned(tol):
+        return batch_scene(n, [m.box for m in members], tol=tol, walls=config["walls"], near_field=config["near_field"],
+                           dep=config["dep"], icep=config["icep"], dt=config["dt"], dtype=config["dtype"])
+
+    batch = tuned(group.get("ewald_tol", config["tol"]))   # a resumed group: the tolerance its check chose
     paths = [os.path.join(out_dir, m.name + ".h5") for m in members]
     fresh = bool(group.get("fresh"))
     if not fresh:
@@ -438,6 +475,17 @@ def _run_group(out_dir, description, group, members, steps, config, bar, shard_d
             driver.check_dt(s)
             positions.append(driver.check_positions(s, packing.pack(s, seed=m.seed)))
         state, _, capacity = init_batch(batch, positions)
+        for rounds in range(EWALD_CHECK_ROUNDS + 1):
+            tighter, note = checked_batch_tol(batch, state.positions, state.nbrs.idx, config["tol"])
+            if tighter is None:
+                break
+            if rounds == EWALD_CHECK_ROUNDS:
+                warnings.warn(f"{note}, but {EWALD_CHECK_ROUNDS} retunes did not reach it", stacklevel=3)
+                break
+            warnings.warn(note, stacklevel=3)
+            group["ewald_tol"] = tighter = min(tighter, group.get("ewald_tol", config["tol"]))
+            batch = tuned(tighter)
+            state, _, capacity = init_batch(batch, positions)
         sweep_id, run_ids = description["sweep_id"], [driver.new_run_id() for _ in members]
         os.makedirs(out_dir, exist_ok=True)
         if os.path.exists(checkpoint):

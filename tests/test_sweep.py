@@ -120,6 +120,34 @@ def test_batch_tuner_reaches_the_papers_strongest_confinement():
         assert again.predicted_error == pytest.approx(err, rel=1e-12) and err <= 1e-4
 
 
+@pytest.mark.slow  # ~20 s (four far-field programs); every fast sweep run takes the check's no-retune path
+def test_start_of_run_ewald_check_retunes_a_batch_with_a_lattice_member():
+    """A perturbed fcc member (108 spheres, L = 10: RMS velocity 0.27 of a random suspension's) beside
+    a random packing: the check (as dipjax.simulate's, for each member) flags the lattice member
+    alone, and under the tighter tolerance it returns every member meets tol at its measured
+    velocities; the single-run check agrees on the lattice member."""
+    from ewald_reference import perturbed_fcc
+
+    from dipjax import Scene, ewald, packing, sweep, tuning
+
+    x_fcc, box_fcc, _ = perturbed_fcc(cells=3, length=10.0)
+    n = x_fcc.shape[0]
+    box_random = np.full(3, (n * 4.0 / 3.0 * np.pi / 0.3) ** (1 / 3))
+    batch = sweep.batch_scene(n, [box_fcc, box_random], tol=1e-4, near_field=False)
+    positions = [x_fcc, packing.pack(batch.members[1], seed=0)]
+    state, _, _ = sweep.init_batch(batch, positions)
+    tighter, note = sweep.checked_batch_tol(batch, state.positions, state.nbrs.idx, 1e-4)
+    assert tighter is not None and tighter < 1e-4 / 2 and "member(s) 0 (" in note and "1 (" not in note
+    single = Scene.create(n, box_fcc, tol=1e-4, near_field=False)
+    assert ewald.checked_for_run(x_fcc, single, state.nbrs.idx[0])[1] is not None
+    retuned = sweep.batch_scene(n, [box_fcc, box_random], tol=tighter, near_field=False)
+    state, _, _ = sweep.init_batch(retuned, positions)
+    assert sweep.checked_batch_tol(retuned, state.positions, state.nbrs.idx, 1e-4) == (None, None)
+    for k, s in enumerate(retuned.members):
+        u = np.asarray(ewald.jit_velocity(state.positions[k], state.nbrs.idx[k], s))
+        assert ewald._error_at(s, float(np.sqrt(np.mean(np.sum(u**2, axis=1))))) <= tuning.SAFETY * 1e-4
+
+
 def test_members_with_different_cell_capacities_stack_into_one_list():
     # Each member's allocation sets the list's static cell capacity (spheres per cell); stacked
     # lists must share it, so the largest serves all. The pairs stay exactly the brute-force ones.
