@@ -346,7 +346,10 @@ def confinement(args):
     line against gradients.solve_confinement's chi* (optax, pathwise slopes)."""
     from dipjax.scene import SPHERE_VOLUME
     n, rows = args.n, []
-    for phi in args.phis:
+    if args.solve_only:   # the recorded grid of this observable, solve_confinement only
+        with open(OUT) as f:
+            rows = [r for r in json.load(f)[_confinement_section(args)]["rows"] if r["phi"] in args.phis]
+    for phi in ([] if args.solve_only else args.phis):
         chi_min = 2 * 9.0**2 / (n * SPHERE_VOLUME / phi)  # Lx = Ly = sqrt(V chi / 2) >= 9
         lo = max(0.05, math.ceil(chi_min * 100 + 0.5) / 100)
         grid = np.round(np.linspace(lo, 0.22, args.grid), 3)
@@ -365,7 +368,7 @@ def confinement(args):
                                                         observable=args.observable,
                                           environment=environment.describe("float64"), rows=rows))
     for row in rows:
-        if not (row["sign_change"] and args.solve):
+        if not (row["sign_change"] and (args.solve or args.solve_only)):
             continue
         t = time.perf_counter()
         lo, hi = row["chis"][0], row["chis"][-1]
@@ -373,7 +376,7 @@ def confinement(args):
             sol = gradients.solve_confinement(n, row["phi"], chi0=0.5 * (lo + hi), bracket=(lo, hi), replicas=4,
                                               observable=args.observable,
                                               bracket_steps=args.steps, burn_in=args.steps // 3, max_iter=args.max_iter,
-                                              steps=400, starts=2, window=100, lyapunov_steps=600, tol=TOL)
+                                              steps=400, starts=2, window=100, lyapunov_steps=1000, tol=TOL)
             row["solve_confinement"] = dict(chi=sol.chi, error=sol.error, converged=sol.converged,
                                             iterations=len(sol.history), history=sol.history,
                                             wall_seconds=time.perf_counter() - t,
@@ -448,6 +451,7 @@ def main():
     ap.add_argument("--replicas", type=int, default=3, help="confinement: replicas")
     ap.add_argument("--steps", type=int, default=1200, help="confinement: averaged steps (burn-in a third)")
     ap.add_argument("--observable", default="pressure", help="confinement: the pressure (gradients.PRESSURES)")
+    ap.add_argument("--solve-only", action="store_true", help="confinement: solve on the recorded grid rows")
     ap.add_argument("--solve", action="store_true", help="confinement: run solve_confinement where Pi changes sign")
     ap.add_argument("--max-iter", type=int, default=10)
     args = ap.parse_args()

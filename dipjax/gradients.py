@@ -576,6 +576,26 @@ class Confinement:
     history: list
 
 
+#: Times solve_confinement doubles lyapunov_steps when an iteration's exponent is not resolved from zero.
+LYAPUNOV_RETRIES = 2
+
+
+def _pathwise_with_resolved_lyapunov(n, phi, chi, replicas, seed, observable, history, kwargs):
+    """One iteration's pathwise estimate; where the Lyapunov exponent is not resolved from zero (a
+    noisy measurement over lyapunov_steps), it is measured again over twice the steps, up to
+    LYAPUNOV_RETRIES times; then the one-line error names the iterations done so far."""
+    kwargs = dict(kwargs)
+    for attempt in range(LYAPUNOV_RETRIES + 1):
+        try:
+            return pressure_derivative(n, phi, chi, method="pathwise", replicas=replicas, seed=seed,
+                                       observable=observable, **kwargs)
+        except ValueError as exc:
+            if "not resolved from zero" not in str(exc) or attempt == LYAPUNOV_RETRIES:
+                done = "; ".join(f"chi {h['chi']:.4g}: {h['pressure']:.3g} +- {h['pressure_error']:.2g}" for h in history)
+                raise ValueError(f"{exc} (after {len(history)} iterations{': ' + done if done else ''})") from None
+            kwargs["lyapunov_steps"] = 2 * kwargs.get("lyapunov_steps", 400)
+
+
 def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, optimizer=None,
                       bracket=(0.05, 0.5), max_iter: int = 20, patience: int = 2, noise_sigmas: float = 2.0,
                       replicas: int = 4, bracket_steps: int = 1000, burn_in: int = 2000, seed: int = 0,
@@ -612,8 +632,8 @@ def solve_confinement(n: int, phi: float, target: float = 0.0, *, chi0: float, o
     opt_state = opt.init(chi)
     history, calm = [], 0
     for it in range(int(max_iter)):
-        est = pressure_derivative(n, phi, float(chi), method="pathwise", replicas=replicas, seed=seed + 1000 * (it + 1),
-                                  observable=observable, **pathwise_kwargs)
+        est = _pathwise_with_resolved_lyapunov(n, phi, float(chi), replicas, seed + 1000 * (it + 1), observable,
+                                               history, pathwise_kwargs)
         resid = est.pressure - target
         history.append(dict(chi=float(chi), pressure=est.pressure, pressure_error=est.pressure_error,
                             slope=est.value, slope_error=est.error))

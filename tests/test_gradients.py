@@ -247,6 +247,24 @@ def test_solve_confinement_without_sign_change_is_one_line(observable):
                                     burn_in=10, tol=1e-2, observable=observable)
 
 
+def test_solve_confinement_remeasures_an_unresolved_lyapunov_exponent(monkeypatch):
+    """An iteration whose Lyapunov exponent is not resolved from zero is measured again over twice the
+    steps (the search goes on); when it never is, the one-line error names the iterations done."""
+    calls = []
+
+    def estimate(n, phi, chi, *, lyapunov_steps=400, **kwargs):
+        calls.append(lyapunov_steps)
+        if lyapunov_steps < 1600 or len(calls) > 4:
+            raise ValueError("the Lyapunov exponent 0.02 +- 0.02 is not resolved from zero here: raise lyapunov_steps")
+        return gradients.Derivative(-1e-2, 1e-3, 1e-3 * (1 - 100 * (chi - 0.15)), 1e-4, {})
+
+    monkeypatch.setattr(gradients, "mean_pressure", lambda *a, **k: (np.array([1e-3, -1e-3]), np.array([1e-4] * 2), None))
+    monkeypatch.setattr(gradients, "pressure_derivative", estimate)
+    with pytest.raises(ValueError, match=r"not resolved from zero .*\(after 1 iterations: chi 0.15: 0.001") as info:
+        gradients.solve_confinement(20, 0.1, chi0=0.15, bracket=(0.1, 0.2), lyapunov_steps=400, max_iter=5)
+    assert calls == [400, 800, 1600, 400, 800, 1600] and "\n" not in str(info.value)
+
+
 @pytest.mark.parametrize("phi, bracket, fragment", [
     (0.6, (0.4, 0.6), "cannot be packed"),  # at chi = 0.4 (Lz = 5) 20 spheres at phi = 0.6 do not fit
     (0.1, (0.1, 0.2), "too small for the neighbour list"),  # Lx = Ly = 6.5 < 9 at chi = 0.1, N = 20
