@@ -183,9 +183,16 @@ def test_a_signal_during_the_last_chunk_is_raised_again_after_the_run_is_saved(s
     def request_stop(step, health, pos):
         if step == STEPS:
             driver._active_flag.signum = signal.SIGINT
-    with pytest.raises(KeyboardInterrupt):
-        driver.simulate(scene, start, STEPS, save_every=SAVE, chunk_steps=CHUNK, out=path, on_chunk=request_stop,
-                        parameters=dict(seed=5))
+    # the handler simulate finds is the one in place: make it Python's default whatever ran before
+    # (in the full suite something left another one, and no KeyboardInterrupt came)
+    assert driver._active_flag is None, "a driver's signal guard was left open"
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            driver.simulate(scene, start, STEPS, save_every=SAVE, chunk_steps=CHUNK, out=path, on_chunk=request_stop,
+                            parameters=dict(seed=5))
+    finally:
+        signal.signal(signal.SIGINT, previous)
     data = io.read_trajectory(path)
     np.testing.assert_array_equal(data["steps"], full.steps)
     np.testing.assert_array_equal(data["positions"], full.positions)

@@ -391,6 +391,7 @@ print(json.dumps(dict(devices=len(jax.devices()), used=a.devices, plain=b.device
 """
 
 
+@pytest.mark.slow  # ~25-50 s (a subprocess with 2 host devices); test_batch_equals_single_runs is its fast sibling
 def test_sharded_batch_equals_unsharded(tmp_path):
     import json
     import os

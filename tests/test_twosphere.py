@@ -323,7 +323,8 @@ def test_table_metadata():
     tab, meta = _tables()
     assert meta["generator_version"] == ts.GENERATOR_VERSION
     R = tab["R"]
-    np.testing.assert_allclose(R, ts.table_nodes(meta["n_nodes"], meta["R_min"], meta["R_max"]), rtol=0, atol=0)
+    # the same formula; NumPy's SIMD exp/cos may round an element differently by alignment (1 ulp seen)
+    np.testing.assert_allclose(R, ts.table_nodes(meta["n_nodes"], meta["R_min"], meta["R_max"]), rtol=4.5e-16, atol=0)
     for m in ts.MECHANISMS:
         err = tab[f"{m}_error"]
         assert np.all(err[R >= 2.1] < 1e-8) and np.all(err < 1e-5)
