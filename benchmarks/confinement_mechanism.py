@@ -70,8 +70,7 @@ def _frame_quantities(scene):
         x_new, disp, _ = contact.project(moved, nbrs.idx, scene, with_displacements=True)
         sigma_p = obs.particle_stress(obs.contact_stresslet(moved, nbrs.idx, disp, scene), volume)
         sigma_w = obs.wall_contact_stress(moved, x_new, disp, scene)
-        wall_disp = (x_new - moved)[:, 2] - jnp.sum(disp[..., 2], axis=1)      # what the walls moved
-        force = contact.DRAG * wall_disp / scene.dt                               # F^W_z on each sphere
+        force = obs.wall_contact_forces(moved, x_new, disp, scene)
         per_area = jnp.sum(jnp.abs(force)) / (2.0 * box[0] * box[1])
         return (obs.particle_pressure(sigma_p), obs.particle_pressure(sigma_w), per_area,
                 jnp.sum(force != 0))

@@ -49,11 +49,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import contact, integrate, observables, packing
-from dipjax.analysis import REGISTRY
+from dipjax import integrate, observables, packing
+from dipjax.analysis import REGISTRY, frame_quantities
 from dipjax.scene import SPHERE_VOLUME, Scene
 
-#: Stress parts of each pressure `dipjax analyze` reports (Pi = -tr(sum of parts) / 3).
+#: Stress parts (analysis.frame_quantities keys) of each pressure `dipjax analyze` reports
+#: (Pi = -tr(sum of parts) / 3).
 PRESSURES = {"pressure": ("icep", "h"), "pressure_contact": ("p",), "pressure_total": ("icep", "h", "p"),
              "pressure_in_slab": ("icep_slab", "h_slab"), "pressure_wall": ("w",), "pressure_exact": ("exact",)}
 #: Longest pathwise window, in Lyapunov times: the gradient's variance grows like exp(2 t / T_L).
@@ -87,33 +88,14 @@ def rescale(positions, old_box, new_box, walls: bool):
 
 
 # ------------------------------------------------------------------------------------- pressure
-def _stress_parts(x, u, idx, scene: Scene, parts):
-    """{part: Sigma (3, 3)} at positions x (velocity u evaluated there, for the contact part)."""
-    volume = scene.box[0] * scene.box[1] * scene.box[2]
-    out = {}
-    for suffix, box in (("", scene.box), ("_slab", observables.slab_box(scene.box) if scene.walls else scene.box)):
-        if "icep" + suffix in parts or "h" + suffix in parts:
-            # one sphere of pairs (cutoff min(box)/2) for both; "_slab" leaves out those across the walls
-            s = observables.stresslets(jnp.mod(x, box) if suffix else x, box, scene.field, jnp.min(scene.box) / 2)
-            out["icep" + suffix] = observables.particle_stress(s.icep, volume)
-            out["h" + suffix] = observables.particle_stress(s.h, volume)
-    if "exact" in parts:  # NaN when the near-pair budget overflowed, as analyze reports it: never silent
-        from dipjax.observables import exact
-        st = exact.stress_exact(x, scene.box, scene.field)
-        out["exact"] = jnp.where(st.overflow, jnp.nan, st.sigma)
-    if "p" in parts or "w" in parts:  # as dipjax analyze: the projection of an Euler move from (x, u)
-        moved = x + scene.dt * u
-        projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)
-        out["p"] = observables.particle_stress(observables.contact_stresslet(x, idx, disp, scene), volume)
-        out["w"] = observables.wall_contact_stress(moved, projected, disp, scene)
-    return out
-
-
 def pressure_of(x, u, idx, scene: Scene, observable: str = "pressure"):
-    """The pressure `observable` (a PRESSURES name, as `dipjax analyze` reports it) of one frame."""
-    parts = PRESSURES[observable]
-    sigma = _stress_parts(x, u, idx, scene, parts)
-    return observables.particle_pressure(sum(sigma[p] for p in parts))
+    """The pressure `observable` (a PRESSURES name) of one frame, from analyze's own per-frame
+    quantities (analysis.frame_quantities): positions x and velocities u (N, 3), idx the Dense
+    neighbour list. NaN for pressure_exact when its near-pair budget overflowed. Traceable."""
+    q = frame_quantities(scene, REGISTRY[observable].needs, x, u, idx)
+    if "exact" in q:
+        q["exact"] = jnp.where(q["exact_overflow"], jnp.nan, q["exact"])
+    return observables.particle_pressure(sum(q[p] for p in PRESSURES[observable]))
 
 
 REMAT = ("nested", "step", "none")

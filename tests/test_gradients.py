@@ -163,27 +163,33 @@ def test_lyapunov_tangent_matches_twin_trajectory():
 
 
 def _pressure_of_checks(names, needs):
-    """pressure_of(name) equals analyze's frame quantities (the same definitions, other code:
-    per-sphere stresslets against unordered pair sums), and d/d positions matches central
+    """pressure_of(name) equals analyze's reported value (the registry's NumPy series of the frame
+    quantities) and, where an independent sum exists, the per-sphere stresslets summed (other
+    code: per-sphere sums against analyze's unordered pair sums); d/d positions matches central
     differences (h = 1e-6; smooth pair sums, no pair within 1e-5 of a cutoff: FD error ~h^2)."""
-    from dipjax import analysis
+    from dipjax import analysis, observables
     scene, state = _dilute_state(walls=True, steps=10)
     x, idx, u = state.positions, state.nbrs.idx, state.velocity
-    q = analysis.frame_quantities(scene, frozenset(needs), x, u, idx)
+    q = {k: np.asarray(v) for k, v in analysis.frame_quantities(scene, frozenset(needs), x, u, idx).items()}
     direction = jnp.asarray(np.random.default_rng(2).normal(size=x.shape))
     h = 1e-6
     for name, smooth in names:
-        expected = -sum(np.trace(np.asarray(q[k])) for k in gradients.PRESSURES[name]) / 3
         f = lambda y: gradients.pressure_of(y, u, idx, scene, name)  # noqa: E731
-        assert float(f(x)) == pytest.approx(expected, rel=1e-12, abs=1e-18), name
+        assert float(f(x)) == pytest.approx(float(analysis.REGISTRY[name].series(q)), rel=1e-12, abs=1e-18), name
+        if name in ("pressure", "pressure_in_slab"):
+            box = observables.slab_box(scene.box) if name == "pressure_in_slab" else scene.box
+            s = observables.stresslets(jnp.mod(x, box), box, scene.field, jnp.min(scene.box) / 2)
+            sigma = observables.particle_stress(s.icep + s.h, scene.volume)
+            assert float(f(x)) == pytest.approx(float(observables.particle_pressure(sigma)), rel=1e-12), name
         if smooth:
             g = float(jnp.sum(jax.grad(f)(x) * direction))
             assert g == pytest.approx(float((f(x + h * direction) - f(x - h * direction)) / (2 * h)), rel=1e-6), name
             assert abs(g) > 1e-8
 
 
-def test_wall_pressures_are_analyzes_and_differentiable():
-    _pressure_of_checks((("pressure_in_slab", True), ("pressure_wall", False)), {"stress_slab", "wall"})
+def test_pressures_are_analyzes_and_differentiable():
+    _pressure_of_checks((("pressure", False), ("pressure_in_slab", True), ("pressure_wall", False)),
+                        {"stress", "stress_slab", "wall"})
 
 
 @pytest.mark.slow  # ~30 s on 2 cores (stress_exact compiled for analyze, pressure_of and its gradient)

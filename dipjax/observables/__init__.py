@@ -3,7 +3,7 @@
     stress      stresslet_icep, stresslet_h, stresslets (both in one pass), stresslet_sums (their totals
                 over unordered pairs), interparticle_stresslet,
                 contact_stresslet, isolated_stresslet, particle_stress, particle_pressure, pressure_shares,
-                slab_box (pair sums without pairs across walls), wall_contact_stress (sphere-wall virial)
+                slab_box (pair sums without pairs across walls), wall_contact_forces and wall_contact_stress (sphere-wall forces and their virial)
     structure   pair_distribution (sgn(x) r, z), radial_distribution, angular_distribution,
                 shannon_entropy, normalized_entropy_deviation; histogram_accumulator
     dynamics    msd, velocity_autocorrelation, relaxation_time, nearest_neighbor_distance, mean_gap;
@@ -45,7 +45,8 @@ from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS,
 from dipjax.observables.stress import (H_PREFACTOR, ICEP_PREFACTOR, ISOLATED_PREFACTOR, Stresslets,
                                        contact_stresslet, interparticle_stresslet, isolated_stresslet,
                                        particle_pressure, particle_stress, pressure_shares, slab_box, stresslet_h,
-                                       stresslet_icep, stresslet_sums, stresslets, wall_contact_stress)
+                                       stresslet_icep, stresslet_sums, stresslets, wall_contact_forces,
+                                       wall_contact_stress)
 from dipjax.observables.structure import (GEOMETRIES, HISTOGRAM_LEVELS, MAX_HISTOGRAM_BINS, Distribution, Histogram,
                                           angular_distribution, histogram_accumulator, normalized_entropy_deviation,
                                           pair_distribution, radial_distribution, shannon_entropy)

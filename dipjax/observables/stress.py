@@ -235,22 +235,31 @@ def slab_box(box):
     return box.at[2].set(3.0 * box[2] + box[0] + box[1])
 
 
-def wall_contact_stress(moved, projected, pair_displacement, scene):
-    """Virial of the sphere-wall contact forces of one contact projection, Sigma^W (3, 3) in eps E0^2.
+def wall_contact_forces(moved, projected, pair_displacement, scene):
+    """The sphere-wall contact forces F^W_z (N,) in eps E0^2 a^2 of one contact projection.
 
     moved (N, 3): positions handed to contact.project; projected (N, 3) and pair_displacement
     (N, M, 3): what it returned (with_displacements=True). The walls moved sphere i by w_i = the
-    z displacement not caused by its pairs, a force F^W_i = contact.DRAG w_i / dt applied at its
-    contact point on the wall (z = 0 for a push up, Lz for a push down): Sigma^W_zz =
-    -(1/V) sum_i (z_i - z_contact) F^W_i, independent of the origin as the pair virial is; z_i is
-    the projected (touching) position. Positive pressure -tr/3 when the walls push the spheres in.
-    Zero (exactly) without walls."""
+    z displacement not caused by its pairs: F^W_i = contact.DRAG w_i / dt (positive: pushed up by
+    the wall at z = 0). Zero without walls."""
+    if not scene.walls:
+        return jnp.zeros(projected.shape[:1], projected.dtype)
+    wall_move = (projected - moved)[:, 2] - jnp.sum(pair_displacement[..., 2], axis=1)
+    return contact.DRAG * wall_move / scene.dt
+
+
+def wall_contact_stress(moved, projected, pair_displacement, scene):
+    """Virial of the sphere-wall contact forces of one contact projection, Sigma^W (3, 3) in eps E0^2.
+
+    Arguments as wall_contact_forces. Each force F^W_i acts at sphere i's contact point on the wall
+    (z = 0 for a push up, Lz for a push down): Sigma^W_zz = -(1/V) sum_i (z_i - z_contact) F^W_i,
+    independent of the origin as the pair virial is; z_i is the projected (touching) position.
+    Positive pressure -tr/3 when the walls push the spheres in. Zero (exactly) without walls."""
     dtype = projected.dtype
     if not scene.walls:
         return jnp.zeros((3, 3), dtype)
     box = scene.box
-    wall_move = (projected - moved)[:, 2] - jnp.sum(pair_displacement[..., 2], axis=1)
-    force = contact.DRAG * wall_move / scene.dt
+    force = wall_contact_forces(moved, projected, pair_displacement, scene)
     contact_z = jnp.where(force > 0, 0.0, box[2])
     lever = projected[:, 2] - contact_z
     zz = -jnp.sum(jnp.where(force != 0, lever * force, 0.0)) / (box[0] * box[1] * box[2])
