@@ -82,8 +82,9 @@ REGISTRY: dict[str, Observable] = {
                                  "pressure + pressure_contact = -tr(Sigma^ICEP + Sigma^H + Sigma^P)/3",
                                  _trace_pressure("icep", "h", "p")),
     "pressure_in_slab": Observable(frozenset({"stress_slab"}), STRESS_UNITS,
-                                   "Pi = -tr(Sigma^ICEP + Sigma^H)/3 over the pairs of pressure (cutoff min(box)/2) "
-                                   "less those across the walls (minimum image in x, y only); pressure if no walls",
+                                   "Pi = -tr(Sigma^ICEP + Sigma^H)/3 over the pairs inside the slab (none across a "
+                                   "wall; minimum image in x, y) to min(Lx, Ly)/2, plus the mean-field tail beyond "
+                                   "(observables.slab_tail_sums): cutoff-independent; pressure if no walls",
                                    _trace_pressure("icep_slab", "h_slab"), walls_only=True),
     "pressure_wall": Observable(frozenset({"wall"}), STRESS_UNITS,
                                 "sphere-wall contact pressure -Sigma^W_zz/3, Sigma^W_zz = -(1/V) sum_i (z_i - z_wall) "
@@ -202,10 +203,23 @@ def _stress_quantities(scene, volume, x, u, idx):
 
 
 def _slab_stress_quantities(scene, volume, x, u, idx):
-    """The sums of "stress" over the same sphere of pairs (cutoff min(box)/2), less those across walls."""
-    box = obs.slab_box(scene.box) if scene.walls else scene.box
-    s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field, jnp.min(scene.box) / 2)
-    return {"icep_slab": s.icep / volume, "h_slab": s.h / volume}
+    """With walls: the stresslet sums over the pairs in the slab (none across a wall) within
+    slab_cutoff, plus the mean-field tail beyond it (obs.slab_tail_sums), so the sums do not depend
+    on the cutoff; without walls, the sums of "stress"."""
+    if not scene.walls:
+        s = obs.stresslet_sums(jnp.mod(x, scene.box), scene.box, scene.field, jnp.min(scene.box) / 2)
+        return {"icep_slab": s.icep / volume, "h_slab": s.h / volume}
+    box = obs.slab_box(scene.box)
+    cutoff = slab_cutoff(scene.box)
+    s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field, cutoff)
+    t = obs.slab_tail_sums(x, scene.box, scene.field, cutoff)
+    return {"icep_slab": (s.icep + t.icep) / volume, "h_slab": (s.h + t.h) / volume}
+
+
+def slab_cutoff(box):
+    """The cutoff of the explicit in-slab pair sum: min(Lx, Ly)/2, the largest the lateral minimum
+    image allows (the mean-field tail beyond it is the smaller, the larger the cutoff)."""
+    return jnp.minimum(box[0], box[1]) / 2
 
 
 def _contact_quantities(scene, volume, x, u, idx):

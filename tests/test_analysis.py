@@ -170,9 +170,11 @@ def test_wall_observables_of_a_confined_run(run, tmp_path):
     nf = neighbors.neighbor_fn(scene)
     slab, wall = [], []
     for x, u in zip(traj.positions, traj.velocities):
-        # per sphere over all ordered pairs, in the sphere of pairs of `pressure` (cutoff min(box)/2)
-        s = obs.stresslets(jnp.asarray(x), obs.slab_box(box), scene.field, float(min(box)) / 2)
-        slab.append(-np.trace(np.sum(s.icep + s.h, 0)) / 3 / volume)
+        # per sphere over all ordered pairs in the slab to min(Lx, Ly)/2, plus the tail beyond
+        cut = float(min(box[0], box[1])) / 2
+        s = obs.stresslets(jnp.asarray(x), obs.slab_box(box), scene.field, cut)
+        t = obs.slab_tail_sums(jnp.asarray(x), box, scene.field, cut)
+        slab.append(-np.trace(np.sum(s.icep + s.h, 0) + t.icep + t.h) / 3 / volume)
         idx = nf.allocate(jnp.mod(jnp.asarray(x), box)).idx
         moved = jnp.asarray(x + scene.dt * u)
         projected, disp, _ = contact.project(moved, idx, scene, with_displacements=True)

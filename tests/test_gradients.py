@@ -176,10 +176,15 @@ def _pressure_of_checks(names, needs):
     for name, smooth in names:
         f = lambda y: gradients.pressure_of(y, u, idx, scene, name)  # noqa: E731
         assert float(f(x)) == pytest.approx(float(analysis.REGISTRY[name].series(q)), rel=1e-12, abs=1e-18), name
-        if name in ("pressure", "pressure_in_slab"):
-            box = observables.slab_box(scene.box) if name == "pressure_in_slab" else scene.box
-            s = observables.stresslets(jnp.mod(x, box), box, scene.field, jnp.min(scene.box) / 2)
+        if name == "pressure":
+            s = observables.stresslets(x, scene.box, scene.field, jnp.min(scene.box) / 2)
             sigma = observables.particle_stress(s.icep + s.h, scene.volume)
+            assert float(f(x)) == pytest.approx(float(observables.particle_pressure(sigma)), rel=1e-12), name
+        if name == "pressure_in_slab":  # the pairs in the slab to min(Lx, Ly)/2 and the tail beyond
+            cut = jnp.minimum(scene.box[0], scene.box[1]) / 2
+            s = observables.stresslets(x, observables.slab_box(scene.box), scene.field, cut)
+            t = observables.slab_tail_sums(x, scene.box, scene.field, cut)
+            sigma = observables.particle_stress(s.icep + s.h, scene.volume) + (t.icep + t.h) / scene.volume
             assert float(f(x)) == pytest.approx(float(observables.particle_pressure(sigma)), rel=1e-12), name
         if smooth:
             g = float(jnp.sum(jax.grad(f)(x) * direction))

@@ -662,3 +662,54 @@ def test_streaming_blocker_matches_batch():
         np.testing.assert_allclose(fa, fb, rtol=1e-9, atol=1e-15)
     constant = ob.block_analysis(np.ones(100))
     assert constant.error == 0 and constant.converged
+
+
+def _pair_stresslets_by_formula(R, e):
+    """sum over rows of R (K, 3) of S^ICEP and S^H written out from eqs. (11)-(12) in NumPy."""
+    r = np.linalg.norm(R, axis=-1)
+    h = R / r[:, None]
+    c = h @ e
+    a = e[None, :] - 3 * h * c[:, None]
+    icep = 9 / 16 * r[:, None, None] ** -3 * (a[:, :, None] * e[None, None, :] + e[None, :, None] * a[:, None, :])
+    eye, hh = np.eye(3)[None], h[:, :, None] * h[:, None, :]
+    eh = e[None, :, None] * h[:, None, :] + h[:, :, None] * e[None, None, :]
+    hyd = 45 / 32 * r[:, None, None] ** -3 * ((eye - 3 * hh) - 3 * c[:, None, None] * eh
+                                               - 3 * (c ** 2)[:, None, None] * (eye - 5 * hh))
+    return icep.sum(0), hyd.sum(0)
+
+
+@pytest.mark.parametrize("field", [(0.0, 0.0, 1.0), (0.6, 0.0, 0.8)])
+def test_slab_tail_makes_the_in_slab_sums_cutoff_independent(field):
+    """The in-slab sums to r_c plus slab_tail_sums beyond it against an independent sum over the
+    explicit lateral images of every sphere (itself included) to |R| = 60 (what lies beyond 60 is
+    below 1e-4 of the largest component: the same sum to 120 changes by 6e-5). For 40 spheres in a
+    10 x 10 x 6 slab the truncated trace is wrong by 9-20 (its 1/r_c tail); with the tail it is within
+    1% of the largest component at r_c = 5 (what remains is the discreteness of the lateral images
+    beyond r_c), and it improves with r_c."""
+    rng = np.random.default_rng(0)
+    box, n, e = np.array([10.0, 10.0, 6.0]), 40, np.asarray(field)
+    x = np.column_stack([rng.uniform(0, 10, n), rng.uniform(0, 10, n), rng.uniform(1, 5, n)])
+    r_max = 60.0
+    m = np.arange(-7, 8)
+    images = np.stack(np.meshgrid(m * box[0], m * box[1], indexing="ij"), -1).reshape(-1, 2)
+    ref_i, ref_h = np.zeros((3, 3)), np.zeros((3, 3))
+    for a in range(n):
+        d = x - x[a]
+        d[:, :2] -= box[:2] * np.round(d[:, :2] / box[:2])
+        R = np.column_stack([(d[:, None, :2] + images[None]).reshape(-1, 2), np.repeat(d[:, 2], len(images))])
+        r = np.linalg.norm(R, axis=1)
+        i, h = _pair_stresslets_by_formula(R[(r > 1e-9) & (r < r_max)], e)
+        ref_i, ref_h = ref_i + i, ref_h + h
+    beyond = ob.slab_tail_sums(jnp.asarray(x), box, e, r_max)
+    ref_i, ref_h = ref_i + np.asarray(beyond.icep), ref_h + np.asarray(beyond.h)
+    scale = max(np.abs(ref_i).max(), np.abs(ref_h).max())
+    errors, truncated = [], []
+    for r_c in (3.0, 5.0):
+        s = ob.stresslet_sums(jnp.asarray(x), ob.slab_box(box), e, r_c)
+        t = ob.slab_tail_sums(jnp.asarray(x), box, e, r_c)
+        truncated.append(abs(np.trace(np.asarray(s.icep)) - np.trace(ref_i)))
+        errors.append(max(np.abs(np.asarray(s.icep + t.icep) - ref_i).max(), np.abs(np.asarray(s.h + t.h) - ref_h).max()))
+    assert errors[1] < 0.01 * scale and errors[1] < errors[0]
+    assert min(truncated) > 20 * errors[1]          # the truncated trace misses a tail 75-110x larger
+    g = jax.grad(lambda y: jnp.trace(ob.slab_tail_sums(y, box, e, 5.0).icep))(jnp.asarray(x))
+    assert np.all(np.isfinite(g)) and np.allclose(g[:, :2], 0.0)  # depends on the heights only

@@ -44,8 +44,8 @@ from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS,
                                            combine_replicas, mean_error)
 from dipjax.observables.stress import (H_PREFACTOR, ICEP_PREFACTOR, ISOLATED_PREFACTOR, Stresslets,
                                        contact_stresslet, interparticle_stresslet, isolated_stresslet,
-                                       particle_pressure, particle_stress, pressure_shares, slab_box, stresslet_h,
-                                       stresslet_icep, stresslet_sums, stresslets, wall_contact_forces,
+                                       particle_pressure, particle_stress, pressure_shares, slab_box, slab_tail_sums,
+                                       stresslet_h, stresslet_icep, stresslet_sums, stresslets, wall_contact_forces,
                                        wall_contact_stress)
 from dipjax.observables.structure import (GEOMETRIES, HISTOGRAM_LEVELS, MAX_HISTOGRAM_BINS, Distribution, Histogram,
                                           angular_distribution, histogram_accumulator, normalized_entropy_deviation,

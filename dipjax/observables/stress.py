@@ -229,10 +229,72 @@ def contact_stresslet(positions, idx, pair_displacement, scene):
 def slab_box(box):
     """The box (3,) over which pair sums leave out every pair across the walls of a slab 0 < z < Lz:
     its z length 3 Lz + Lx + Ly exceeds 2 Lz, so the minimum image never wraps z. Give the cutoff
-    explicitly (the default would be min(Lx, Ly)/2): these R^-3 sums over a slab depend on it, since
-    beyond ~Lz the pairs lie side by side across the field (docs/confinement.md)."""
+    explicitly (the default would be min(Lx, Ly)/2): these R^-3 sums over a slab converge only like
+    1/cutoff, since beyond ~Lz the pairs lie side by side across the field; slab_tail_sums adds
+    what lies beyond it (docs/confinement.md)."""
     box = jnp.asarray(box)
     return box.at[2].set(3.0 * box[2] + box[0] + box[1])
+
+
+#: Azimuths of the lateral average in slab_tail_sums: the pair stresslets are polynomials of degree
+#: <= 4 in R_hat, which an equally spaced rule of more than 4 points averages exactly.
+_TAIL_AZIMUTHS = 8
+#: Rows of the (N, N) height-difference sums per block (memory O(block N)).
+_TAIL_BLOCK = 256
+
+
+def _tail_coefficients(e, dtype):
+    """a_0, a_2, a_4 (each a (S^ICEP, S^H) pair of (3, 3)): the azimuthal mean of the pair
+    stresslets at unit separation R_hat = (s cos p, s sin p, t) is a_0 + a_2 t^2 + a_4 t^4 (only
+    even powers of the lateral components survive the mean, hence even powers of t)."""
+    part = stresslet_pair_part(e, 2.0, dtype)     # cutoff 2: every unit vector counts
+    p = 2.0 * math.pi * jnp.arange(_TAIL_AZIMUTHS, dtype=dtype) / _TAIL_AZIMUTHS
+    weight = jnp.full(_TAIL_AZIMUTHS, 0.5 / _TAIL_AZIMUTHS, dtype)   # finish counts unordered pairs twice
+
+    def mean_at(t2):
+        t, s = math.sqrt(t2), math.sqrt(1.0 - t2)
+        R = (s * jnp.cos(p), s * jnp.sin(p), jnp.full(_TAIL_AZIMUTHS, t, dtype))
+        return jnp.stack(part.finish(part.body(part.init, R, weight)))      # (2, 3, 3)
+
+    v0, v_half, v1 = mean_at(0.0), mean_at(0.5), mean_at(1.0)
+    d1, d2 = v_half - v0, v1 - v0
+    return v0, 4.0 * d1 - d2, 2.0 * d2 - 4.0 * d1
+
+
+def slab_tail_sums(positions, box, field, cutoff) -> Stresslets:
+    """sum_a of the pair stresslets S^ICEP, S^H (eqs. 11-12) from every sphere b (itself and its
+    lateral images included) beyond |R| = cutoff in a slab 0 < z < Lz laterally periodic in x, y,
+    with each b smeared uniformly over the area Lx Ly at its own height z_b (the mean field beyond
+    the cutoff; exact for uncorrelated lateral positions). Added to `stresslet_sums` over
+    `slab_box(box)` with the same cutoff (<= min(Lx, Ly)/2) it gives the in-slab sums without the
+    1/cutoff dependence of the truncated R^-3 sum. Each (3, 3) in eps E0^2 a^3.
+
+    Closed form: the lateral integral of R^-3 f(R_hat) over |R| > r_c at height difference dz is
+    (2 pi / r0) (a_0 + a_2 t0^2 / 3 + a_4 t0^4 / 5) with r0 = max(r_c, |dz|), t0 = |dz| / r0 and
+    a_k the azimuthal-mean coefficients of the pair stresslet. positions (N, 3); box (3,)."""
+    positions = _check_positions(positions)
+    box = _check_box(box, positions.dtype)
+    e = _check_field(field, positions.dtype)
+    dtype = positions.dtype
+    cutoff = jnp.asarray(cutoff, dtype)
+    z = positions[:, 2]
+    n = z.shape[0]
+    nb = -(-n // _TAIL_BLOCK)
+    rows = jnp.zeros(nb * _TAIL_BLOCK, dtype).at[:n].set(z).reshape(nb, _TAIL_BLOCK)
+    real = (jnp.arange(nb * _TAIL_BLOCK) < n).astype(dtype).reshape(nb, _TAIL_BLOCK)
+
+    def block(args):
+        zb, mb = args
+        dz = jnp.abs(z[None, :] - zb[:, None])
+        r0 = jnp.maximum(cutoff, dz)
+        t2 = (dz / r0) ** 2
+        inv = mb[:, None] / r0
+        return jnp.stack([jnp.sum(inv), jnp.sum(inv * t2), jnp.sum(inv * t2 * t2)])
+
+    g0, g2, g4 = jnp.sum(lax.map(block, (rows, real)), axis=0)
+    a0, a2, a4 = _tail_coefficients(e, dtype)
+    tail = 2.0 * math.pi / (box[0] * box[1]) * (a0 * g0 + a2 * g2 / 3.0 + a4 * g4 / 5.0)
+    return Stresslets(tail[0], tail[1])
 
 
 def wall_contact_forces(moved, projected, pair_displacement, scene):
