@@ -53,6 +53,8 @@ def main(argv=None):
     p.add_argument("--tol", type=float, default=1e-4)
     p.add_argument("--no-near-field", action="store_true")
     p.add_argument("--note", default="")
+    p.add_argument("--layout-ratios", type=float, nargs="*", default=[2.0, 1.5],
+                   help="also time the sweep split into batches of box volumes within each factor")
     p.add_argument("--results", default=os.path.join(HERE, "results", "sweep.json"),
                    help="the JSON to write (its plot beside it, .png)")
     p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
@@ -78,6 +80,8 @@ def main(argv=None):
     import jax
     import numpy as np
 
+    from dipjax import sweep
+
     phis = [round(float(x), 4) for x in np.linspace(args.phi_min, args.phi_max, args.members)]
     common = ["--n", str(args.n), "--steps", str(args.steps), "--save-every", "50", "--tol", str(args.tol), "--quiet"]
     if args.no_near_field:
@@ -89,6 +93,8 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         partial = args.results[:-5] + "_partial.json"  # what is measured so far, should the job be cut
         batched = _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, "sweep"), *common])
+        grouped = {str(r): _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep{r}"),
+                                         "--layout-ratio", str(r), *common]) for r in args.layout_ratios}
         sequential = []
         for k, phi in enumerate(phis):
             with open(partial, "w") as fh:
@@ -109,6 +115,11 @@ def main(argv=None):
         batched_s=batched["seconds"], sequential_s=sequential_s,
         sequential_each_s=[r["seconds"] for r in sequential],
         ratio_batched_over_sequential=batched["seconds"] / sequential_s,
+        layout_groups={r: dict(seconds=g["seconds"], ratio_over_sequential=g["seconds"] / sequential_s,
+                               batches=len(sweep.layout_groups(sweep.plan(args.n, phis), float(r))),
+                               program_compilations=g["program_compilations"],
+                               program_compile_s=g["program_compile_s"])
+                       for r, g in grouped.items()},
         member_steps_per_s_batched=member_steps / batched["seconds"],
         member_steps_per_s_sequential=member_steps / sequential_s,
         compilations=dict(
@@ -175,14 +186,18 @@ def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 4))
     bottom = 0.0
     for phi, t in zip(result["phis"], result["sequential_each_s"]):
         ax.bar(0, t, bottom=bottom, color="0.75", edgecolor="k")
         ax.text(0, bottom + t / 2, f"phi {phi:g}", ha="center", va="center", fontsize=7)
         bottom += t
     ax.bar(1, result["batched_s"], color="tab:blue", edgecolor="k")
-    ax.set_xticks([0, 1], [f"{result['members']} x dipjax run", "dipjax sweep"])
+    groups = result.get("layout_groups", {})
+    for k, (r, g) in enumerate(groups.items()):
+        ax.bar(2 + k, g["seconds"], color="tab:cyan", edgecolor="k")
+    ax.set_xticks(range(2 + len(groups)), [f"{result['members']} x dipjax run", "dipjax sweep"]
+                  + [f"--layout-ratio {r}\n({g['batches']} batches)" for r, g in groups.items()], fontsize=7)
     ax.set_ylabel("wall time incl. compilation (s)")
     target = 0.6 * result["sequential_s"]
     ax.axhline(target, color="tab:green", ls="--", lw=1)

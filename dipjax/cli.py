@@ -103,6 +103,10 @@ def _add_sweep_parser(sub, common):
     sw.add_argument("--seed", type=int, default=0, help="seed of the first replica's packing")
     sw.add_argument("--out", required=True, help="output directory")
     sw.add_argument("--force", action="store_true", help="replace an existing sweep in --out")
+    sw.add_argument("--layout-ratio", type=float, default=None,
+                    help="run the members as several batches of similar boxes: each batch's union box (per-axis "
+                         "largest lengths) within this factor (>= 1) of its smallest member's volume; one "
+                         "compilation each, and a wide phi or chi sweep runs faster. Default: one batch")
 
 
 def sweep(args) -> int:
@@ -114,7 +118,7 @@ def sweep(args) -> int:
                      chunk_steps=args.checkpoint_every, tol=args.tol, walls=args.walls, near_field=args.near_field,
                      dep=not args.no_dep, icep=not args.no_icep, dt=args.dt,
                      dtype="float32" if args.float32 else "float64", resume=args.resume, force=args.force,
-                     progress=not args.quiet, command=" ".join(sys.argv))
+                     progress=not args.quiet, command=" ".join(sys.argv), layout_ratio=args.layout_ratio)
     print(sweeps.format_result(res, time.perf_counter() - t0, args.out))
     return 0
 

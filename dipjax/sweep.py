@@ -342,6 +342,38 @@ def shard(tree, devices=None):
 STATIC_PARAMETERS = ("n", "save_every", "tol", "walls", "near_field", "dep", "icep", "dt", "dtype")
 
 
+def _check_layout_ratio(ratio):
+    if ratio is not None and (isinstance(ratio, bool) or not isinstance(ratio, (int, float))
+                              or not math.isfinite(ratio) or ratio < 1):
+        raise ValueError(f"layout_ratio={ratio!r} is not allowed: give a number >= 1 (a batch's union box volume "
+                         "over its smallest member's), or None for one batch")
+
+
+def layout_groups(members, ratio: float | None = None) -> list[list]:
+    """Split members into batches of similar boxes (None: one batch of all). A batch's layout is its
+    union box (the per-axis largest lengths, which size the mesh) and its densest member (which sizes
+    the list): members are taken by volume, then by aspect Lz / Lx, and each joins the current batch
+    while the union box's volume stays within `ratio` times the batch's smallest volume. A wide phi
+    or chi sweep then runs faster as several batches, at one compilation each. Batches and their
+    members keep the order of `members`."""
+    members = list(members)
+    _check_layout_ratio(ratio)
+    if ratio is None or not members:
+        return [members] if members else []
+    boxes = [np.asarray(m.box, dtype=float) for m in members]
+    batches, union, smallest = [], None, None
+    for i in sorted(range(len(members)), key=lambda i: (float(np.prod(boxes[i])), boxes[i][2] / boxes[i][0])):
+        joined = boxes[i] if union is None else np.maximum(union, boxes[i])
+        low = float(np.prod(boxes[i])) if smallest is None else min(smallest, float(np.prod(boxes[i])))
+        if union is None or float(np.prod(joined)) > ratio * low:
+            batches.append([])
+            joined, low = boxes[i], float(np.prod(boxes[i]))
+        batches[-1].append(i)
+        union, smallest = joined, low
+    batches.sort(key=min)
+    return [[members[i] for i in sorted(b)] for b in batches]
+
+
 @dataclasses.dataclass
 class SweepResult:
     """What `run` did. members, paths, errors: every member of the sweep in out_dir (sweep.json
@@ -364,13 +396,15 @@ class SweepResult:
 def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_steps: int | None = None,
         tol: float = 1e-4, walls: bool = False, near_field: bool = True, dep: bool = True, icep: bool = True,
         dt: float = 0.005, dtype: str = "float64", resume: bool = False, force: bool = False, progress: bool = False,
-        shard_devices: bool = True, handle_signals: bool = True, command: str | None = None) -> SweepResult:
+        shard_devices: bool = True, handle_signals: bool = True, command: str | None = None,
+        layout_ratio: float | None = None) -> SweepResult:
     """Run every member of `members` (from `plan`) for `steps` steps into out_dir, as batches.
 
     Writes out_dir/<member>.h5 (the `dipjax run` layout: each file is analysed as a single run),
     out_dir/sweep.json (parameters, members, groups; replaced atomically) and each group's batch
     checkpoint after every chunk (frames first). A group is a batch run as one program with its own
-    tuning (batch_scene), list layout and checkpoint; a new sweep is one group.
+    tuning (batch_scene), list layout and checkpoint; the new members are one group, or with
+    layout_ratio several (layout_groups: box volumes within that factor), each its own program.
 
     resume=True brings the sweep in out_dir up to `members` and `steps`, so a sweep grows by new
     members without rerunning the old ones: its STATIC_PARAMETERS must be the same (ValueError
@@ -386,6 +420,7 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     """
     from dipjax import driver
 
+    _check_layout_ratio(layout_ratio)
     steps = driver._check_int("steps", steps, 0)
     save_every = driver._check_int("save_every", save_every, 1)
     if steps % save_every:
@@ -405,14 +440,16 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         description = dict(config, sweep_id=driver.new_run_id(), command=command, members=[], groups=[])
     known = {e["name"] for e in description["members"]}
     new = [m for m in members if m.name not in known]
-    if new:
+    group_of = {}
+    for batch in layout_groups(new, layout_ratio):
         k = len(description["groups"])
-        group_chunk = chunk_steps or driver.default_checkpoint_every(n * len(new), save_every)
+        group_chunk = chunk_steps or driver.default_checkpoint_every(n * len(batch), save_every)
         description["groups"].append(dict(checkpoint=CHECKPOINT_FILE if k == 0 else f"sweep.{k}.ckpt",
-                                          members=[m.name for m in new], steps_done=0, fresh=True,
+                                          members=[m.name for m in batch], steps_done=0, fresh=True,
                                           chunk_steps=max(save_every, group_chunk // save_every * save_every)))
-        description["members"] += [dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
-                                        file=m.name + ".h5", group=k, predicted_error=None) for m in new]
+        group_of.update((m.name, k) for m in batch)
+    description["members"] += [dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
+                                    file=m.name + ".h5", group=group_of[m.name], predicted_error=None) for m in new]
     done = max(g["steps_done"] for g in description["groups"])
     if done > steps:
         raise ValueError(f"steps={steps} is not allowed: members of {out_dir} have already run {done} steps "

@@ -1,4 +1,5 @@
 """Sweeps: box-scaled neighbour lists, the batch tuner, batched runs (dipjax.sweep)."""
+import json
 from types import SimpleNamespace
 
 import jax
@@ -228,6 +229,39 @@ def test_batch_equals_single_runs(batch_run):
         # its 1e-10 tolerance one sweep apart turns round-off into ~1e-10 steps, then amplified.)
         assert np.max(np.abs(data["positions"] - np.stack([f[0] for f in frames]))) < 1e-12
         assert np.max(np.abs(data["velocities"] - np.stack([f[1] for f in frames]))) < 1e-12
+
+
+def test_layout_groups_split_by_box_volume_and_keep_the_order():
+    from dipjax import sweep
+
+    members = sweep.plan(N, (0.05, 0.3, 0.1, 0.15, 0.32), seeds=1)
+    assert sweep.layout_groups(members) == [members]
+    # volumes ~1/phi: 0.3 and 0.32 within 1.5, 0.1 and 0.15 within 1.5, 0.05 alone
+    groups = sweep.layout_groups(members, 1.6)
+    assert [[m.phi for m in g] for g in groups] == [[0.05], [0.3, 0.32], [0.1, 0.15]]
+    assert sweep.layout_groups(members, 1e9) == [members]
+    # equal volumes (phi fixed) but different shapes: the chi members split by aspect
+    confined = sweep.plan(200, (0.1,), chis=(0.2, 0.05, 0.22, 0.06), walls=True)
+    assert [[m.chi for m in g] for g in sweep.layout_groups(confined, 1.6)] == [[0.2, 0.22], [0.05, 0.06]]
+    for bad in (0.5, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="give a number >= 1"):
+            sweep.layout_groups(members, bad)
+
+
+def test_layout_groups_run_as_their_own_batches(batch_run, tmp_path):
+    """With layout_ratio the fixture's three members run as two batches ([0.05], [0.1, 0.15]), each
+    bit for bit the sweep of its members alone (its own tuning, layout and program)."""
+    from dipjax import io, sweep
+
+    _, members, _ = batch_run
+    res = sweep.run(tmp_path / "grouped", members, 20, chunk_steps=20, layout_ratio=1.6, **RUN)
+    description = json.loads((tmp_path / "grouped" / "sweep.json").read_text())
+    assert [g["members"] for g in description["groups"]] == [[members[0].name], [m.name for m in members[1:]]]
+    assert [m.name for m in res.members] == [m.name for m in members]
+    alone = sweep.run(tmp_path / "alone", members[1:], 20, chunk_steps=20, **RUN)
+    for m, path in zip(members[1:], alone.paths):
+        a, b = io.read_trajectory(tmp_path / "grouped" / f"{m.name}.h5"), io.read_trajectory(path)
+        assert np.array_equal(a["positions"], b["positions"]) and np.array_equal(a["velocities"], b["velocities"])
 
 
 def test_member_files_are_single_run_files(batch_run):
@@ -500,6 +534,8 @@ def test_box_derivative_is_an_affine_deformation():
     (["--phi", "0.1", "0.1"], "given twice"),
     (["--phi", "0.6", "--walls", "--chi", "0.5"], "cannot be packed"),
     (["--phi", "0.1", "--chi", "0.1"], "only meaningful with walls"),
+    (["--phi", "0.1", "0.2", "--layout-ratio", "0.5"], "give a number >= 1"),
+    (["--phi", "0.1", "0.2", "--layout-ratio", "nan"], "give a number >= 1"),
 ])
 def test_sweep_command_refuses_bad_input_in_one_line(argv, fragment, tmp_path, capsys):
     from dipjax import cli
