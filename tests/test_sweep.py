@@ -248,6 +248,8 @@ def test_layout_groups_split_by_box_volume_and_keep_the_order():
             sweep.layout_groups(members, bad)
 
 
+@pytest.mark.slow  # ~30-57 s on 2 cores (two more batches compiled); test_layout_groups_split_by_box_volume_and_keep_the_order
+# is its fast sibling, and the growing test runs two groups in one call
 def test_layout_groups_run_as_their_own_batches(batch_run, tmp_path):
     """With layout_ratio the fixture's three members run as two batches ([0.05], [0.1, 0.15]), each
     bit for bit the sweep of its members alone (its own tuning, layout and program)."""
