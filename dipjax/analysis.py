@@ -207,8 +207,8 @@ def _slab_stress_quantities(scene, volume, x, u, idx):
     slab_cutoff, plus the mean-field tail beyond it (obs.slab_tail_sums), so the sums do not depend
     on the cutoff; without walls, the sums of "stress"."""
     if not scene.walls:
-        s = obs.stresslet_sums(jnp.mod(x, scene.box), scene.box, scene.field, jnp.min(scene.box) / 2)
-        return {"icep_slab": s.icep / volume, "h_slab": s.h / volume}
+        q = _stress_quantities(scene, volume, x, u, idx)
+        return {"icep_slab": q["icep"], "h_slab": q["h"]}
     box = obs.slab_box(scene.box)
     cutoff = slab_cutoff(scene.box)
     s = obs.stresslet_sums(jnp.mod(x, box), box, scene.field, cutoff)

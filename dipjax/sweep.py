@@ -361,15 +361,15 @@ def layout_groups(members, ratio: float | None = None) -> list[list]:
     if ratio is None or not members:
         return [members] if members else []
     boxes = [np.asarray(m.box, dtype=float) for m in members]
+    volume = [float(np.prod(b)) for b in boxes]
     batches, union, smallest = [], None, None
-    for i in sorted(range(len(members)), key=lambda i: (float(np.prod(boxes[i])), boxes[i][2] / boxes[i][0])):
-        joined = boxes[i] if union is None else np.maximum(union, boxes[i])
-        low = float(np.prod(boxes[i])) if smallest is None else min(smallest, float(np.prod(boxes[i])))
-        if union is None or float(np.prod(joined)) > ratio * low:
-            batches.append([])
-            joined, low = boxes[i], float(np.prod(boxes[i]))
-        batches[-1].append(i)
-        union, smallest = joined, low
+    for i in sorted(range(len(members)), key=lambda i: (volume[i], boxes[i][2] / boxes[i][0])):
+        if union is not None and float(np.prod(np.maximum(union, boxes[i]))) <= ratio * min(smallest, volume[i]):
+            batches[-1].append(i)
+            union, smallest = np.maximum(union, boxes[i]), min(smallest, volume[i])
+        else:
+            batches.append([i])
+            union, smallest = boxes[i], volume[i]
     batches.sort(key=min)
     return [[members[i] for i in sorted(b)] for b in batches]
 
@@ -404,7 +404,7 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     out_dir/sweep.json (parameters, members, groups; replaced atomically) and each group's batch
     checkpoint after every chunk (frames first). A group is a batch run as one program with its own
     tuning (batch_scene), list layout and checkpoint; the new members are one group, or with
-    layout_ratio several (layout_groups: box volumes within that factor), each its own program.
+    layout_ratio several (layout_groups: union boxes within that factor), each its own program.
 
     resume=True brings the sweep in out_dir up to `members` and `steps`, so a sweep grows by new
     members without rerunning the old ones: its STATIC_PARAMETERS must be the same (ValueError

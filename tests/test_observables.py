@@ -55,7 +55,6 @@ def direct_stresslets(pos, box, e, cutoff, periodic=(True, True, True)):
     e = e / np.linalg.norm(e)
     s_icep = np.zeros((n, 3, 3))
     s_h = np.zeros((n, 3, 3))
-    eye = np.eye(3)
     for a in range(n):
         for b in range(n):
             if a == b:
@@ -65,13 +64,24 @@ def direct_stresslets(pos, box, e, cutoff, periodic=(True, True, True)):
             r = np.linalg.norm(R)
             if r >= cutoff:
                 continue
-            rh = R / r
-            A = (eye - 3 * np.outer(rh, rh)) @ e
-            s_icep[a] += 9 / 16 / r**3 * (np.outer(A, e) + np.outer(e, A))
-            c = e @ rh
-            s_h[a] += 45 / 32 / r**3 * ((eye - 3 * np.outer(rh, rh)) - 3 * c * (np.outer(e, rh) + np.outer(rh, e))
-                                        - 3 * c**2 * (eye - 5 * np.outer(rh, rh)))
+            icep, hyd = _pair_stresslets_by_formula(R[None], e)
+            s_icep[a] += icep
+            s_h[a] += hyd
     return s_icep, s_h
+
+
+def _pair_stresslets_by_formula(R, e):
+    """sum over rows of R (K, 3) of S^ICEP and S^H written out from eqs. (11)-(12) in NumPy."""
+    r = np.linalg.norm(R, axis=-1)
+    h = R / r[:, None]
+    c = h @ e
+    a = e[None, :] - 3 * h * c[:, None]
+    icep = 9 / 16 * r[:, None, None] ** -3 * (a[:, :, None] * e[None, None, :] + e[None, :, None] * a[:, None, :])
+    eye, hh = np.eye(3)[None], h[:, :, None] * h[:, None, :]
+    eh = e[None, :, None] * h[:, None, :] + h[:, :, None] * e[None, None, :]
+    hyd = 45 / 32 * r[:, None, None] ** -3 * ((eye - 3 * hh) - 3 * c[:, None, None] * eh
+                                               - 3 * (c ** 2)[:, None, None] * (eye - 5 * hh))
+    return icep.sum(0), hyd.sum(0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -663,19 +673,6 @@ def test_streaming_blocker_matches_batch():
     constant = ob.block_analysis(np.ones(100))
     assert constant.error == 0 and constant.converged
 
-
-def _pair_stresslets_by_formula(R, e):
-    """sum over rows of R (K, 3) of S^ICEP and S^H written out from eqs. (11)-(12) in NumPy."""
-    r = np.linalg.norm(R, axis=-1)
-    h = R / r[:, None]
-    c = h @ e
-    a = e[None, :] - 3 * h * c[:, None]
-    icep = 9 / 16 * r[:, None, None] ** -3 * (a[:, :, None] * e[None, None, :] + e[None, :, None] * a[:, None, :])
-    eye, hh = np.eye(3)[None], h[:, :, None] * h[:, None, :]
-    eh = e[None, :, None] * h[:, None, :] + h[:, :, None] * e[None, None, :]
-    hyd = 45 / 32 * r[:, None, None] ** -3 * ((eye - 3 * hh) - 3 * c[:, None, None] * eh
-                                               - 3 * (c ** 2)[:, None, None] * (eye - 5 * hh))
-    return icep.sum(0), hyd.sum(0)
 
 
 @pytest.mark.parametrize("field", [(0.0, 0.0, 1.0), (0.6, 0.0, 0.8)])
