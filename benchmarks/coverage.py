@@ -184,6 +184,23 @@ def guidance_table(result) -> str:
     return "\n".join(rows)
 
 
+def _keep_earlier_points(result, path):
+    """Carry over from the results file at path the volume fractions this report did not measure (their
+    runs may be gone), each marked `kept_from_earlier_report` with that report's run size, so a report
+    over some phis does not drop the other rows of the guidance table."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        earlier = json.load(f)
+    for phi, entry in earlier.get("phis", {}).items():
+        if phi in result["phis"]:
+            continue
+        result["phis"][phi] = dict(entry, kept_from_earlier_report=dict(size=earlier.get("size"),
+                                                                         environment=earlier.get("environment")))
+        if phi in earlier.get("guidance", {}):
+            result["guidance"][phi] = earlier["guidance"][phi]
+
+
 def report(args):
     env = environment.describe("float64")
     result = dict(description="coverage of single-run 1/2-sigma errors of dipjax analyze against the replica mean",
@@ -235,6 +252,7 @@ def report(args):
                  for q in per_source["in_scan"][0]}
         result["phis"][str(phi)]["error_in_scan_over_frames_median"] = ratio
         print(phi, json.dumps({k: rows[k]["all"] for k in rows}), flush=True)
+    _keep_earlier_points(result, args.out)
     result["guidance_table"] = guidance_table(result)
     print(result["guidance_table"])
     result["wall_s"] = time.perf_counter() - t0

@@ -135,8 +135,10 @@ _STRESSES = ("stress_icep", "stress_h", "stress_p")
 # ---------------------------------------------------------------------------------------- reading
 def check_run_file(path) -> None:
     """Raise one-line errors for a path that is not a readable dipjax run (missing, not HDF5,
-    corrupted, or HDF5 without a trajectory)."""
+    corrupted, held open for writing elsewhere, or HDF5 without a trajectory)."""
     import h5py
+
+    from dipjax import io
 
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -146,7 +148,7 @@ def check_run_file(path) -> None:
     if not h5py.is_hdf5(path):
         raise ValueError(f"{path} is not an HDF5 file (a dipjax run is an H5MD file written by `dipjax run`)")
     try:
-        with h5py.File(path, "r") as f:
+        with io.open_h5(path) as f:
             for name in ("particles/all/position/value", "particles/all/position/step",
                          "particles/all/velocity/value", "parameters/scene"):
                 if name not in f:

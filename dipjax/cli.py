@@ -107,6 +107,12 @@ def _add_sweep_parser(sub, common):
                     help="run the members as several batches of similar boxes: each batch's union box (per-axis "
                          "largest lengths) within this factor (>= 1) of its smallest member's volume; one "
                          "compilation each, and a wide phi or chi sweep runs faster. Default: one batch")
+    sw.add_argument("--cpu-devices", type=_POSITIVE_INT, default=1,
+                    help="on a CPU, split each batch over this many JAX CPU devices (one per core; JAX's "
+                         "jax_num_cpu_devices), each stepping its share of the members: 1.18x the member-steps/s "
+                         "of one device on this project's 2-core CPU (N 400, 2 members). A batch uses the largest "
+                         "count that divides its members; results equal one device's to round-off, not bit for "
+                         "bit. Default 1")
 
 
 def sweep(args) -> int:
@@ -282,6 +288,8 @@ def _main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
+    if getattr(args, "cpu_devices", 1) > 1:
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before any backend starts
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         if args.command == "run":

@@ -172,7 +172,7 @@ class TrajectoryWriter:
         self.dtype = np.dtype(scene.dtype)
         self.run_id = run_id
         if mode == "a" and os.path.exists(self.path):
-            self._file = _open(self.path, "r+")
+            self._file = open_h5(self.path, "r+")
             self._check_existing()
             if parameters:
                 _write_attrs(self._file.require_group("parameters/user"), parameters, "parameters")
@@ -300,15 +300,18 @@ def _text(v) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
-def _open(path, mode: str = "r") -> h5py.File:
+def open_h5(path, mode: str = "r") -> h5py.File:
     """h5py.File, with a one-line ValueError for a file that is not (or no longer) valid HDF5."""
     try:
         return h5py.File(os.fspath(path), mode)
     except FileNotFoundError:
         raise
     except OSError as exc:
-        raise ValueError(f"{os.fspath(path)} cannot be opened as HDF5 (corrupted or not HDF5: "
-                         f"{str(exc).splitlines()[0]})") from None
+        message = str(exc).splitlines()[0]
+        if "unable to lock file" in message:
+            raise ValueError(f"{os.fspath(path)} is open for writing in another process (a run still going?): "
+                             "wait until it ends, or read it as it is with HDF5_USE_FILE_LOCKING=FALSE") from None
+        raise ValueError(f"{os.fspath(path)} cannot be opened as HDF5 (corrupted or not HDF5: {message})") from None
 
 
 def file_kind(path) -> str:
@@ -336,7 +339,7 @@ def _require_run(f: h5py.File, path) -> None:
 
 def read_run_id(path) -> str | None:
     """The run id stored in a dipjax trajectory (None for files written before run ids)."""
-    with _open(path) as f:
+    with open_h5(path) as f:
         _require_run(f, path)
         v = f["parameters"].attrs.get("run_id")
         return None if v is None else _text(v)
@@ -344,7 +347,7 @@ def read_run_id(path) -> str | None:
 
 def last_step(path) -> int | None:
     """The step of the last stored frame of a dipjax trajectory (None if it has no frame)."""
-    with _open(path) as f:
+    with open_h5(path) as f:
         _require_run(f, path)
         s = f[PARTICLE_GROUP + "/position/step"]
         return int(s[-1]) if s.shape[0] else None
@@ -369,7 +372,7 @@ def read_trajectory(path) -> dict[str, Any]:
     frame's edges, or the scene box if no frame), boundary (3 strings), parameters (dict with
     "scene", "user", "dipjax_version" and the unit strings) and scene (the Scene).
     """
-    with _open(path) as f:
+    with open_h5(path) as f:
         _require_run(f, path)
         part = f[PARTICLE_GROUP]
         params = _read_attrs(f["parameters"])
@@ -406,7 +409,7 @@ def truncate_to_step(path, step: int) -> int:
     number of frames kept."""
     step = int(step)
     kept = None
-    with _open(path, "r+") as f:
+    with open_h5(path, "r+") as f:
         _require_run(f, path)
         groups: list[h5py.Group] = []
         for top in ("particles", IN_SCAN_GROUP):
@@ -469,7 +472,7 @@ def save_checkpoint(path, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) 
 
 def load_checkpoint(path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """(arrays, attrs) as given to `save_checkpoint`; arrays come back with identical bits."""
-    with _open(path) as f:
+    with open_h5(path) as f:
         if "arrays" not in f or "attrs" not in f:
             raise ValueError(f"{os.fspath(path)} is not a dipjax checkpoint (no /arrays and /attrs)")
         arrays = {name: d[()] for name, d in f["arrays"].items()}

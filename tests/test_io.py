@@ -177,6 +177,33 @@ def test_unclosed_writer_leaves_readable_file(tmp_path, scene):
     assert np.array_equal(d["positions"], pos)
 
 
+def test_file_open_for_writing_elsewhere_is_named_as_such(tmp_path, scene):
+    """A trajectory that a running process holds open for writing (HDF5's file lock) is reported as
+    that, with what to do, not as a corrupted file; `dipjax analyze` says it in one line, exit 2."""
+    path = tmp_path / "running.h5"
+    with io.TrajectoryWriter(path, scene) as w:
+        pos, vel = frames(scene.n, 1)
+        w.append(0, 0.0, pos[0], vel[0])
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time, h5py
+        f = h5py.File({str(path)!r}, "a")
+        print("open", flush=True)
+        time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(ValueError, match="open for writing in another process"):
+            io.last_step(path)
+        cli = subprocess.run([sys.executable, "-m", "dipjax.cli", "analyze", str(path)], capture_output=True,
+                             text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+        lines = cli.stderr.strip().splitlines()
+        assert cli.returncode == 2 and len(lines) == 1 and "open for writing in another process" in lines[0], cli.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+    assert io.last_step(path) == 0  # readable again once the writer is gone
+
+
 def test_killed_process_leaves_readable_file(tmp_path):
     """A process that dies (os._exit: no close, no cleanup) after 3 appends leaves 3 frames."""
     path = tmp_path / "killed.h5"

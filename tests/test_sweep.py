@@ -448,6 +448,24 @@ def test_sharded_batch_equals_unsharded(tmp_path):
     assert result["diff"] < 1e-7
 
 
+def test_cli_cpu_devices_splits_the_batch(tmp_path):
+    """`dipjax sweep --cpu-devices 2` (the user's way to use both cores) runs the batch on two CPU
+    devices and says so; a count below 1 gets argparse's usage and one error line, exit status 2. (Equality with one device is test_sharded_batch_equals_unsharded's.)"""
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "dipjax.cli", "sweep", "--n", "20", "--phi", "0.03", "0.04", "--steps", "20",
+           "--save-every", "10", "--tol", "1e-3", "--no-near-field", "--quiet", "--out", str(tmp_path / "s")]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    done = subprocess.run(cmd + ["--cpu-devices", "2"], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "2 device(s)" in done.stdout, done.stdout
+    bad = subprocess.run(cmd + ["--cpu-devices", "0", "--force"], env=env, capture_output=True, text=True, timeout=120)
+    last = bad.stderr.strip().splitlines()[-1]   # argparse: its usage lines, then the one error line
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and "--cpu-devices" in last, bad.stderr
+
+
 # ------------------------------------------------------------------------------------ summary
 def _fake_sweep(directory, values, errors, seeds):
     """A sweep directory whose member files hold given observables (no simulation)."""
