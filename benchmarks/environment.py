@@ -1,7 +1,11 @@
 """What every benchmark records with its figures: device, dtype, jax version and machine load."""
+import importlib.util
 import json
 import os
+import pathlib
 import platform
+import subprocess
+import tempfile
 
 
 def describe(dtype):
@@ -44,3 +48,18 @@ def write_json(path, result, indent=1):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         json.dump(result, f, indent=indent)
+
+
+def module_at_commit(relative_path, commit):
+    """A dipjax source file as it was at a git commit (e.g. "dipjax/contact.py"), loaded as a separate
+    module, so that a benchmark can time the previous code beside the current one in one process."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    source = subprocess.run(["git", "show", f"{commit}:{relative_path}"], cwd=root, check=True,
+                            capture_output=True, text=True).stdout
+    name = pathlib.Path(relative_path).stem + "_at_" + commit
+    path = pathlib.Path(tempfile.mkdtemp()) / f"{name}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

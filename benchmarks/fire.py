@@ -14,7 +14,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import json
-import math
 import os
 import platform
 import time

@@ -5,8 +5,12 @@ Steps/s of integrate.rollout at N = 1000, float64, tol 1e-4, with and without th
 phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum). The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
 contact.project on each frame's Euler move against that of mobility.velocity on the same frames.
+With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
 Writes benchmarks/results/near_field_cost.json.
+
+    python benchmarks/near_field_cost.py [--baseline-commit 9e46723]
 """
+import argparse
 import json
 import math
 import pathlib
@@ -17,13 +21,17 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
-from environment import describe  # noqa: E402
+from environment import describe, module_at_commit  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, STEPS, REPEATS = 1000, 20, 3
 
 
 def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--baseline-commit", default=None, help="also time this commit's contact projection")
+    args = parser.parse_args()
+    baseline = None if args.baseline_commit is None else module_at_commit("dipjax/contact.py", args.baseline_commit)
     programs = {}
     for phi in (0.3, 0.6):
         L = (N * 4 / 3 * math.pi / phi) ** (1 / 3)
@@ -35,7 +43,7 @@ def main():
             jax.block_until_ready(run(state))
             programs[(phi, near)] = (run, state)
             if near:
-                programs[(phi, "contact")], programs[(phi, "velocity")] = _projection_programs(scene, state)
+                programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
     best = {k: float("inf") for k in programs}
     for _ in range(REPEATS):
         for k, (run, state) in programs.items():
@@ -50,6 +58,11 @@ def main():
                                  step_ms=1e3 * best[(phi, True)] / STEPS,
                                  adds_to_velocity=best[(phi, "contact")] / best[(phi, "velocity")])
                   for phi in (0.3, 0.6)}
+    if baseline is not None:
+        for phi in (0.3, 0.6):
+            projection[str(phi)].update(baseline_commit=args.baseline_commit,
+                                        baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
+                                        baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
     out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, rows=rows,
                near_field_adds=extra, contact_projection=projection,
                targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
@@ -57,18 +70,25 @@ def main():
     (ROOT / "benchmarks" / "results" / "near_field_cost.json").write_text(json.dumps(out, indent=1))
 
 
-def _projection_programs(scene, state):
-    """Two jitted programs over the same STEPS frames of a run from `state`: the contact projection
-    of each frame's Euler move x + dt u, and the velocity evaluation at each frame."""
+def _projection_programs(scene, state, baseline=None):
+    """Jitted programs over the same STEPS frames of a run from `state`: the contact projection of
+    each frame's Euler move x + dt u ("contact"; "baseline" with the baseline module too), and the
+    velocity evaluation at each frame ("velocity"). Each maps a dummy argument to its timed call."""
     frames = jax.jit(lambda s: integrate.advance_frames(s, scene, STEPS, 1))
     state, (pos, vel, _), *_ = frames(state)
     idx = state.nbrs.idx
-    project = jax.jit(lambda p, v: jax.lax.map(lambda f: contact.project(f[0] + scene.dt * f[1], idx, scene)[0],
-                                                (p, v)))
+    modules = {"contact": contact} if baseline is None else {"contact": contact, "baseline": baseline}
+    programs = {name: jax.jit(lambda p, v, m=m: jax.lax.map(lambda f: m.project(f[0] + scene.dt * f[1], idx,
+                                                                               scene)[0], (p, v)))
+                for name, m in modules.items()}
     velocity = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity(x, idx, scene), p))
-    jax.block_until_ready(project(pos, vel))
+    out = {}
+    for name, program in programs.items():
+        jax.block_until_ready(program(pos, vel))
+        out[name] = (lambda _, program=program: program(pos, vel), None)
     jax.block_until_ready(velocity(pos))
-    return (lambda _: project(pos, vel), None), (lambda _: velocity(pos), None)
+    out["velocity"] = (lambda _: velocity(pos), None)
+    return out
 
 
 if __name__ == "__main__":

@@ -4,11 +4,8 @@ mesh (ewald_sum's opt-in mesh_dtype), and the previous per-point spreading/inter
 of commit BEFORE, loaded from git) against the current row-wise one, interleaved and repeated
 (minimum), neighbour list built, update check included. Writes benchmarks/results/spme_levers.json.
 """
-import importlib.util
 import json
 import pathlib
-import subprocess
-import tempfile
 import time
 
 import jax
@@ -17,23 +14,12 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 from dipjax import Scene, ewald, neighbors, packing  # noqa: E402
-from environment import describe, fft_round_trip_seconds  # noqa: E402
+from environment import describe, fft_round_trip_seconds, module_at_commit  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, L, TOL, REPEATS = 1000, 20.0, 1e-4, 15
 #: The commit whose ewald.py spreads and interpolates point by point (p^3 scatter/gather entries a sphere).
 BEFORE = "c241aec"
-
-
-def ewald_before():
-    source = subprocess.run(["git", "show", f"{BEFORE}:dipjax/ewald.py"], cwd=ROOT, capture_output=True, text=True,
-                            check=True).stdout
-    path = pathlib.Path(tempfile.mkdtemp()) / "ewald_before.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("ewald_before", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def main():
@@ -51,7 +37,7 @@ def main():
         return velocity
 
     cases = {"float64 mesh": program(jnp.float64), "float32 mesh": program(jnp.float32),
-             f"float64 mesh, per-point stencil ({BEFORE})": program(jnp.float64, ewald_before())}
+             f"float64 mesh, per-point stencil ({BEFORE})": program(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))}
     best = {k: float("inf") for k in cases}
     for f in cases.values():
         jax.block_until_ready(f(x, nbrs))

@@ -19,7 +19,7 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import ewald, neighbors, packing, tuning
+from dipjax import ewald, packing, tuning
 
 KERNELS = {"icep+dep": (-9 / 8, -11 / 24 + 1 / 12), "icep": (-9 / 8, -11 / 24), "dep": (0.0, 1 / 12),
            "S": (1.0, 0.0), "T": (0.0, 1.0)}

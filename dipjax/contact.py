@@ -77,16 +77,17 @@ class ContactInfo(NamedTuple):
 
 
 def _pair_pushes(positions, idx, box, walls: bool):
-    """Per-slot overlap push of a away from b, (N, M, 3), and the overlap depth 2 - R (N, M)."""
-    R, valid = neighbors.pair_displacements(positions, idx, box)
+    """Per-slot overlap push of a away from b as components (three (N, M) arrays) and the overlap
+    depth 2 - R (N, M). Component-major: on CPU 2.3x faster per sweep than (N, M, 3) arrays."""
+    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, box)
     if walls:
         valid = valid & neighbors.same_side_of_walls(positions, idx, box)
-    r2 = jnp.sum(R * R, axis=-1)
+    r2 = Rx * Rx + Ry * Ry + Rz * Rz
     overlapping = valid & (r2 < 4.0)
     safe_r = jnp.sqrt(jnp.where(overlapping, r2, 4.0))  # no sqrt(0) gradient for empty slots
     depth = jnp.where(overlapping, 2.0 - safe_r, 0.0)
-    unit = R / safe_r[..., None]
-    return -0.5 * depth[..., None] * unit, depth
+    along = -0.5 * depth / safe_r
+    return (along * Rx, along * Ry, along * Rz), depth
 
 
 def _wall_push(positions, box, walls: bool):
@@ -126,8 +127,8 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     if with_displacements or idx.shape[1] == 0:  # full list (analysis; or no pairs at all)
         x, acc, sweeps, converged = run(start, scene.box, idx, with_displacements=with_displacements)
     else:
-        R, valid = neighbors.pair_displacements(positions, idx, scene.box)
-        near = valid & (jnp.sum(R * R, axis=-1) < (2.0 + CANDIDATE_MARGIN) ** 2)
+        (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, scene.box)
+        near = valid & (Rx * Rx + Ry * Ry + Rz * Rz < (2.0 + CANDIDATE_MARGIN) ** 2)
         close, overflow = neighbors.compact(idx, near, min(CANDIDATES, idx.shape[1]))
         x, acc, sweeps, converged = batching.member_cond(
             overflow, lambda: run(start, scene.box, idx, with_displacements=False),
@@ -146,11 +147,12 @@ def _sweep(state, box, idx, walls, beta, with_displacements):
     y = x + beta * m
     y = y + _wall_push(y, box, walls)
     push, depth = _pair_pushes(y, idx, box, walls)
-    push = _pair_steps(depth, idx)[..., None] * push
-    total = jnp.sum(push, axis=1)
+    step = _pair_steps(depth, idx)
+    push = tuple(step * p for p in push)
+    total = jnp.stack([jnp.sum(p, axis=1) for p in push], axis=-1)
     x_new = y + total
     x_new = x_new + _wall_push(x_new, box, walls)
-    s_new = beta * s + push if with_displacements else s
+    s_new = beta * s + jnp.stack(push, axis=-1) if with_displacements else s
     return (x_new, beta * m + total, s_new), jnp.sum(depth * depth), jnp.max(depth, initial=0.0)
 
 
