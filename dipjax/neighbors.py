@@ -293,16 +293,17 @@ def compact(idx, mask, k: int, n: int | None = None):
 
     idx (N, M) Dense indices, mask (N, M) bool, k static; n: the number of spheres (the empty-slot
     marker), by default N (give it for a block of rows). Returns (idx_k (N, k) with n marking an
-    empty slot, overflow bool: some row had more than k). A cumulative-sum scatter, O(N M).
+    empty slot, overflow bool: some row had more than k). A cumulative-sum scatter, O(N M), into the
+    flattened output (on CPU 2x faster than the same scatter with two index columns).
     """
-    n = idx.shape[0] if n is None else n
+    rows = idx.shape[0]
+    n = rows if n is None else n
     position = jnp.cumsum(mask, axis=1) - 1
     target = jnp.where(mask, jnp.minimum(position, k), k)  # slot k collects the unused and the excess
-    out = jnp.full((idx.shape[0], k + 1), n, idx.dtype)
-    rows = jnp.arange(idx.shape[0])[:, None]
-    out = out.at[rows, target].set(jnp.where(mask, idx, n), mode="drop")
+    flat = (jnp.arange(rows, dtype=target.dtype)[:, None] * (k + 1) + target).reshape(-1)
+    out = jnp.full((rows * (k + 1),), n, idx.dtype).at[flat].set(jnp.where(mask, idx, n).reshape(-1), mode="drop")
     overflow = jnp.any(position[:, -1] >= k)
-    return out[:, :k], overflow
+    return out.reshape(rows, k + 1)[:, :k], overflow
 
 
 #: Rows of a pair sum evaluated at once (map_row_blocks): bounds its (rows, M) pair arrays, which

@@ -89,3 +89,22 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
     monkeypatch.setattr(neighbors, "PAIR_ROW_BLOCK", 30)  # 100 rows -> 4 blocks, the last padded
     for blocked, one in zip(sums(), whole):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
+
+
+@pytest.mark.parametrize("k", [3, 7, 12])
+def test_compact_keeps_masked_neighbours_in_order(k):
+    """neighbors.compact against a NumPy row-by-row selection: the masked entries of each row, in
+    their order, in the first k slots, the empty marker n after them, and the overflow flag exactly
+    when some row has more than k (then its first k are kept). A block of rows (n != rows) too."""
+    rng = np.random.default_rng(k)
+    rows, width, n = 40, 12, 57
+    idx = rng.integers(0, n, size=(rows, width)).astype(np.int32)
+    idx[rng.random((rows, width)) < 0.2] = n  # empty slots
+    mask = (rng.random((rows, width)) < 0.45) & (idx < n)
+    got, overflow = jax.jit(lambda i, m: neighbors.compact(i, m, k, n))(jnp.asarray(idx), jnp.asarray(mask))
+    want = np.full((rows, k), n, np.int32)
+    for r in range(rows):
+        kept = idx[r][mask[r]][:k]
+        want[r, :len(kept)] = kept
+    assert np.array_equal(np.asarray(got), want)
+    assert bool(overflow) == bool((mask.sum(axis=1) > k).any())
