@@ -184,11 +184,7 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy):
         occupancy = jnp.max(jnp.sum(ok, axis=1))
         if max_occupancy is None:
             return None, occupancy
-        position = jnp.cumsum(ok, axis=1) - 1
-        target = jnp.where(ok, jnp.minimum(position, max_occupancy), max_occupancy)
-        out = jnp.full((rows, max_occupancy + 1), n, jnp.int32)
-        out = out.at[jnp.arange(rows)[:, None], target].set(jnp.where(ok, cand, n), mode="drop")
-        return out[:, :max_occupancy], occupancy
+        return compact(cand.astype(jnp.int32), ok, max_occupancy, n)[0], occupancy
 
     if blocks == 1:
         idx, occupancy = block(0)
