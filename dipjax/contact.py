@@ -20,7 +20,9 @@ is below `overlap_tol` or `max_sweeps` (MAX_SWEEPS) is reached; the sweep count 
 flag come back with the positions (ContactInfo), so a projection stopped by its cap is never
 silent. Sweeps run over a compact list of the pairs that can touch (closer
 than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
-cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list.
+cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list. The
+per-pair displacements (`with_displacements`, the contact forces) come from the same sweeps, placed
+back at the slots of the full list.
 Walls normal to z at z = 0 and z = Lz get the same treatment against the sphere surfaces
 (centres kept in [1, Lz - 1]). Nothing acts across a wall: pairs whose minimum image wraps
 through z are ignored when the Scene has walls.
@@ -124,17 +126,34 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     run = functools.partial(_sweeps_reverse if autodiff == "reverse" else _sweeps,
                             walls=scene.walls, tol=float(overlap_tol), max_sweeps=int(max_sweeps))
     start = positions + _wall_push(positions, scene.box, scene.walls)
-    if with_displacements or idx.shape[1] == 0:  # full list (analysis; or no pairs at all)
-        x, acc, sweeps, converged = run(start, scene.box, idx, with_displacements=with_displacements)
+    full = functools.partial(run, start, scene.box, idx, with_displacements=with_displacements)
+    if idx.shape[1] == 0:  # no pairs at all
+        x, acc, sweeps, converged = full()
     else:
         (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, scene.box)
         near = valid & (Rx * Rx + Ry * Ry + Rz * Rz < (2.0 + CANDIDATE_MARGIN) ** 2)
-        close, overflow = neighbors.compact(idx, near, min(CANDIDATES, idx.shape[1]))
-        x, acc, sweeps, converged = batching.member_cond(
-            overflow, lambda: run(start, scene.box, idx, with_displacements=False),
-            lambda: run(start, scene.box, close, with_displacements=False))
+        width = min(CANDIDATES, idx.shape[1])
+        close, overflow = neighbors.compact(idx, near, width)
+
+        def on_candidates():
+            x, acc, sweeps, converged = run(start, scene.box, close, with_displacements=with_displacements)
+            if with_displacements:  # back to the slots of idx
+                slots = jnp.broadcast_to(jnp.arange(idx.shape[1], dtype=idx.dtype), idx.shape)
+                acc = _to_slots(acc, neighbors.compact(slots, near, width, idx.shape[1])[0], idx.shape[1])
+            return x, acc, sweeps, converged
+
+        x, acc, sweeps, converged = batching.member_cond(overflow, full, on_candidates)
     info = ContactInfo(sweeps, converged)
     return (x, acc, info) if with_displacements else (x, info)
+
+
+def _to_slots(values, slot, m):
+    """Per-candidate values (N, k, 3) placed at their slots (N, k; m marks none) of an (N, m, 3) array
+    (zeros elsewhere)."""
+    n, k = slot.shape
+    flat = (jnp.arange(n, dtype=slot.dtype)[:, None] * (m + 1) + slot).reshape(-1)
+    out = jnp.zeros((n * (m + 1), values.shape[-1]), values.dtype).at[flat].set(values.reshape(n * k, -1))
+    return out.reshape(n, m + 1, -1)[:, :m]
 
 
 def _sweep(state, box, idx, walls, beta, with_displacements):
