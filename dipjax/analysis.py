@@ -127,6 +127,9 @@ DEFAULT_SKIP = 100  # steps discarded as transient (the paper drops the first 10
 #: |xx - yy| / error above this is reported as a broken x-y symmetry (3 sigma: 0.3% false alarms
 #: per stress for a Gaussian error).
 SYMMETRY_SIGMAS = 3.0
+#: The summary warns when the replicas scatter more than their single-run errors allow: chi2 with
+#: R - 1 degrees of freedom beyond this tail probability (Bonferroni over the tensor components).
+REPLICA_CONSISTENCY_P = 1e-3
 #: Frames of MSD / C_uu kept by default: the correlator costs O(window N) memory and time per frame.
 DEFAULT_MAX_LAG = 1000
 _STRESSES = ("stress_icep", "stress_h", "stress_p")
@@ -665,7 +668,7 @@ def format_summary(results: dict, header: str) -> str:
     the data cannot support marked as lower bounds with the run length they ask for, the replica
     error source, and broken x-y symmetry."""
     lines = [header]
-    short, broken = [], []
+    short, broken, scattered = [], [], []
     for name, r in results.items():
         v = np.asarray(r["value"])
         e = None if r.get("error") is None else np.asarray(r["error"])
@@ -694,6 +697,8 @@ def format_summary(results: dict, header: str) -> str:
         if "replicas" in r and "chi2" in r:
             chi2 = np.asarray(r["chi2"])
             text += f"  chi2/dof {float(np.nanmax(chi2)):.2g}"
+            if _replicas_inconsistent(chi2, int(r["replicas"])):
+                scattered.append(name)
         lines.append(f"  {name:17s} {text}")
         if lower:
             short.append((name, r["steps_needed"]))
@@ -715,4 +720,21 @@ def format_summary(results: dict, header: str) -> str:
     if broken:
         lines.append(f"  warning: x-y symmetry broken beyond {SYMMETRY_SIGMAS:g} sigma in {', '.join(broken)}: "
                      "the error bars are too small (run longer, or combine replicas)")
+    if scattered:
+        lines.append(f"  warning: the replicas scatter more than their single-run errors allow in {', '.join(scattered)} "
+                     f"(chi2 tail probability < {REPLICA_CONSISTENCY_P:g}): each run is correlated beyond its "
+                     "estimated tau, so single-run errors are too small; the errors above come from the spread")
     return "\n".join(lines)
+
+
+def _replicas_inconsistent(chi2_per_dof, replicas: int) -> bool:
+    """Whether R replicas scatter beyond their single-run errors: some component's chi2 (R - 1 degrees
+    of freedom) has a tail probability below REPLICA_CONSISTENCY_P / (number of components)."""
+    from scipy.stats import chi2
+
+    values = np.asarray(chi2_per_dof, float).reshape(-1)
+    values = values[np.isfinite(values)]
+    if replicas < 2 or values.size == 0:
+        return False
+    dof = replicas - 1
+    return bool(np.min(chi2.sf(values * dof, dof)) < REPLICA_CONSISTENCY_P / values.size)

@@ -340,7 +340,10 @@ def test_error_bars_cover_the_replica_mean(tmp_path):
     """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 and 0.4 with in-scan sampling,
     the transient found from the data, pressures and normal stresses pooled (~440 intervals per phi,
     binomial noise ~2.2%): the single-run 1-sigma intervals cover the replica mean in 60-76% of
-    cases, the 2-sigma ones in 90-98%. Runs benchmarks/coverage.py (about 25 min on 2 cores)."""
+    cases, the 2-sigma ones in 90-98%. Each run is 22000 steps (dt 0.01), about 50 correlation times
+    of Pi at either phi after the transient (shorter runs are flagged unconverged and under-cover:
+    coverage.json). Runs benchmarks/coverage.py: about 3 h on 2 cores (phi 0.1: ~50 s a replica,
+    phi 0.4: ~3-5 min, one core each)."""
     import importlib.util
     import json
     spec = importlib.util.spec_from_file_location(
@@ -348,7 +351,7 @@ def test_error_bars_cover_the_replica_mean(tmp_path):
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     runs, out = str(tmp_path / "runs"), tmp_path / "coverage.json"
-    for phi, steps in (("0.1", "8000"), ("0.4", "6000")):
+    for phi, steps in (("0.1", "22000"), ("0.4", "22000")):
         bench.main(["simulate", "--phi", phi, "--seeds", "0", "40", "--steps", steps, "--dir", runs])
     bench.main(["report", "--phis", "0.1", "0.4", "--replicas", "40", "--dir", runs, "--out", str(out)])
     for phi, r in json.loads(out.read_text())["phis"].items():
@@ -365,3 +368,18 @@ def test_analyze_help_guidance_is_the_committed_measurement():
         table = json.load(f)["guidance_table"]
     for row in table.splitlines():
         assert row in cli._ANALYZE_DESCRIPTION, row
+
+
+def test_summary_warns_when_replicas_scatter_beyond_their_errors():
+    """The combined summary says when the replica spread exceeds what the single-run errors allow
+    (chi2/dof 2.3 with 39 dof: tail probability ~1e-9, as measured for Pi over 40 replicas at phi 0.1
+    in coverage.json), and stays quiet for chi2/dof 1.2 (p ~ 0.2); a tensor's identically zero
+    components (chi2 nan) are ignored."""
+    def results(chi2):
+        return {"pressure": dict(value=4e-4, error=3e-6, converged=True, replicas=40, chi2=chi2,
+                                 error_source="replica spread"),
+                "stress_icep": dict(value=np.zeros((3, 3)), error=np.zeros((3, 3)), converged=True, replicas=40,
+                                    chi2=np.full((3, 3), np.nan), error_source="replica spread")}
+    assert "scatter more than their single-run errors allow in pressure" in analysis.format_summary(results(2.3), "")
+    assert "scatter more" not in analysis.format_summary(results(1.2), "")
+    assert not analysis._replicas_inconsistent(np.full((3, 3), np.nan), 40)
