@@ -3,6 +3,7 @@ another with `dipjax run` (each its own process, compilation included: users pay
 
     python benchmarks/sweep.py                       # the size: N = 400, 1000 steps, 8 members
     python benchmarks/sweep.py --n 60 --steps 100 --no-near-field   # a reduced size for a loaded CPU
+    python benchmarks/sweep.py --layout-ratios --cpu-devices 2 --results benchmarks/results/sweep_cpu_devices.json
 
 Writes benchmarks/results/sweep.json (device, dtype, jax version, sizes, both wall times, their
 ratio, member-steps/s). Both sides run as subprocesses in this process's order, side by side.
@@ -55,6 +56,8 @@ def main(argv=None):
     p.add_argument("--note", default="")
     p.add_argument("--layout-ratios", type=float, nargs="*", default=[2.0, 1.5],
                    help="also time the sweep split into batches of box volumes within each factor")
+    p.add_argument("--cpu-devices", type=int, nargs="*", default=[],
+                   help="also time the one-batch sweep split over each of these numbers of CPU devices")
     p.add_argument("--results", default=os.path.join(HERE, "results", "sweep.json"),
                    help="the JSON to write (its plot beside it, .png)")
     p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
@@ -95,6 +98,8 @@ def main(argv=None):
         batched = _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, "sweep"), *common])
         grouped = {str(r): _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep{r}"),
                                          "--layout-ratio", str(r), *common]) for r in args.layout_ratios}
+        devices = {str(k): _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep_d{k}"),
+                                         "--cpu-devices", str(k), *common]) for k in args.cpu_devices}
         sequential = []
         for k, phi in enumerate(phis):
             with open(partial, "w") as fh:
@@ -120,6 +125,9 @@ def main(argv=None):
                                program_compilations=g["program_compilations"],
                                program_compile_s=g["program_compile_s"])
                        for r, g in grouped.items()},
+        cpu_devices={k: dict(seconds=d["seconds"], ratio_over_sequential=d["seconds"] / sequential_s,
+                             ratio_over_one_device=d["seconds"] / batched["seconds"],
+                             program_compile_s=d["program_compile_s"]) for k, d in devices.items()},
         member_steps_per_s_batched=member_steps / batched["seconds"],
         member_steps_per_s_sequential=member_steps / sequential_s,
         compilations=dict(
@@ -196,8 +204,12 @@ def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
     groups = result.get("layout_groups", {})
     for k, (r, g) in enumerate(groups.items()):
         ax.bar(2 + k, g["seconds"], color="tab:cyan", edgecolor="k")
-    ax.set_xticks(range(2 + len(groups)), [f"{result['members']} x dipjax run", "dipjax sweep"]
-                  + [f"--layout-ratio {r}\n({g['batches']} batches)" for r, g in groups.items()], fontsize=7)
+    devices = result.get("cpu_devices", {})
+    for k, (d, g) in enumerate(devices.items()):
+        ax.bar(2 + len(groups) + k, g["seconds"], color="tab:green", edgecolor="k")
+    ax.set_xticks(range(2 + len(groups) + len(devices)), [f"{result['members']} x dipjax run", "dipjax sweep"]
+                  + [f"--layout-ratio {r}\n({g['batches']} batches)" for r, g in groups.items()]
+                  + [f"--cpu-devices {d}" for d in devices], fontsize=7)
     ax.set_ylabel("wall time incl. compilation (s)")
     target = 0.6 * result["sequential_s"]
     ax.axhline(target, color="tab:green", ls="--", lw=1)
