@@ -109,8 +109,8 @@ def _add_sweep_parser(sub, common):
                          "compilation each, and a wide phi or chi sweep runs faster. Default: one batch")
     sw.add_argument("--cpu-devices", type=_POSITIVE_INT, default=1,
                     help="on a CPU, split each batch over this many JAX CPU devices (one per core; JAX's "
-                         "jax_num_cpu_devices), each stepping its share of the members: 1.18x the member-steps/s "
-                         "of one device on this project's 2-core CPU (N 400, 2 members). A batch uses the largest "
+                         "jax_num_cpu_devices), each stepping its share of the members: on this project's 2-core CPU "
+                         "the 8-member sweep of N 400 ran 1.36x faster on 2 devices than on one. A batch uses the largest "
                          "count that divides its members; results equal one device's to round-off, not bit for "
                          "bit. Default 1")
 
