@@ -301,7 +301,8 @@ def _text(v) -> str:
 
 
 def open_h5(path, mode: str = "r") -> h5py.File:
-    """h5py.File, with a one-line ValueError for a file that is not (or no longer) valid HDF5."""
+    """h5py.File, with one-line ValueErrors for a file that is not (or no longer) valid HDF5, or that
+    another process holds open for writing (HDF5's file lock)."""
     try:
         return h5py.File(os.fspath(path), mode)
     except FileNotFoundError:
