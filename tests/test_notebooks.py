@@ -1,7 +1,7 @@
 """The notebooks execute end to end at their small (CI) size, without overwriting the committed,
 executed copies. The paper-reproduction notebooks share one run cache per test session."""
-import os
 import pathlib
+import signal
 
 import pytest
 
@@ -27,8 +27,15 @@ def test_notebook_executes(path, monkeypatch, run_cache):
     monkeypatch.setenv("DIPJAX_CACHE", str(run_cache))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
-    nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
-                            resources={"metadata": {"path": str(path.parent)}}).execute()
+    # nbclient adds and removes an asyncio SIGINT handler, and asyncio's removal installs Python's
+    # default handler, not the one it found: in a process that ignores SIGINT (a CI job started in the
+    # background) the tests after this one would see another handler. Put back what was there.
+    sigint = signal.getsignal(signal.SIGINT)
+    try:
+        nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                resources={"metadata": {"path": str(path.parent)}}).execute()
+    finally:
+        signal.signal(signal.SIGINT, sigint)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     errors = [f"{o.get('ename')}: {o.get('evalue')}" for o in outputs if o.get("output_type") == "error"]
     assert not errors, errors
