@@ -2,7 +2,9 @@
 (issue 14 item 3).
 
 Steps/s of integrate.rollout at N = 1000, float64, tol 1e-4, with and without the near field, at
-phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum). The contact projection's share:
+phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum); the near field also with its
+series at full (1e-10) accuracy rather than cut for the scene's tol (nearfield.NEAR_SERIES_TOL_FRACTION),
+the length every scene used before. The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
 contact.project on each frame's Euler move against that of mobility.velocity on the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
@@ -11,6 +13,7 @@ Writes benchmarks/results/near_field_cost.json.
     python benchmarks/near_field_cost.py [--baseline-commit 9e46723]
 """
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -43,6 +46,10 @@ def main():
             jax.block_until_ready(run(state))
             programs[(phi, near)] = (run, state)
             if near:
+                full = dataclasses.replace(scene, tol=1e-12)  # tol enters the rollout only through the series
+                programs[(phi, "full_series")] = (jax.jit(lambda s, scene=full: integrate.rollout(s, scene, STEPS)),
+                                                  state)
+                jax.block_until_ready(programs[(phi, "full_series")][0](state))
                 programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
     best = {k: float("inf") for k in programs}
     for _ in range(REPEATS):
@@ -53,6 +60,7 @@ def main():
     rows = [dict(phi=phi, near_field=near, steps_per_s=STEPS / best[(phi, near)]) for phi, near in programs
             if isinstance(near, bool)]
     extra = {str(phi): best[(phi, True)] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
+    extra_full = {str(phi): best[(phi, "full_series")] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
     projection = {str(phi): dict(project_ms=1e3 * best[(phi, "contact")] / STEPS,
                                  velocity_ms=1e3 * best[(phi, "velocity")] / STEPS,
                                  step_ms=1e3 * best[(phi, True)] / STEPS,
@@ -64,7 +72,7 @@ def main():
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
     out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, rows=rows,
-               near_field_adds=extra, contact_projection=projection,
+               near_field_adds=extra, near_field_adds_full_series=extra_full, contact_projection=projection,
                targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
     print(json.dumps(out, indent=1))
     (ROOT / "benchmarks" / "results" / "near_field_cost.json").write_text(json.dumps(out, indent=1))

@@ -50,7 +50,8 @@ def _near_field_rows(positions, rows, idx, scene: Scene):
         (X, Y, Z), ok = components(near_idx)
         ok = ok & mask
         u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0),
-                                                 jnp.where(ok, Z, 0.0), scene.field, scene.dep, scene.icep)
+                                                 jnp.where(ok, Z, 0.0), scene.field, scene.dep, scene.icep,
+                                                 scene.tol)
         return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
 
     if width >= idx.shape[1]:

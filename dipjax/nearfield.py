@@ -324,12 +324,23 @@ def _pair_stresslets(R_vec, e, mechanism):
 # ----------------------------------------------------------------------------------------------
 # the mobility's near-field correction
 # ----------------------------------------------------------------------------------------------
+#: Truncation-error budget of the mobility's near-field series, as a fraction of the scene's tol.
+#: The dropped Chebyshev tail bounds the absolute error of A, B and C; a sphere sums at most about
+#: 30 pairs closer than CUTOFF, against a velocity scale of about 0.1, so even errors adding up
+#: coherently stay below 0.3 tol. Measured at phi 0.3 and 0.6 (N 1000, tol 1e-4): 23 terms instead of
+#: 37, the near field 1.3-1.4x faster, relative velocity errors 8e-8 to 3e-7 rms (tol / 300).
+NEAR_SERIES_TOL_FRACTION = 1e-3
+#: The tightest tail kept (the table series themselves are accurate to about 1e-10).
+NEAR_SERIES_FLOOR = 1e-10
+
+
 @functools.cache
-def _near_series(max_degree=48, rel_tol=1e-10):
+def _near_series(tail_tol=NEAR_SERIES_FLOOR, max_degree=48):
     """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the summed A, B, C of each
-    combination of mechanisms, re-fitted from the full table series (exact to its 1e-10 accuracy)
-    and truncated where the coefficients fall below rel_tol: far fewer terms than the table's 64,
-    for the hot loop of the dynamics. Built on first use (host numpy, no JAX)."""
+    combination of mechanisms, re-fitted from the full table series and truncated at the fewest
+    terms whose dropped tail sum_k max_j |c_kj| (a bound on the absolute error, |T_k| <= 1) is at
+    most tail_tol: for the hot loop of the dynamics, 37 terms at 1e-10, 23 at 1e-7. Built on
+    first use (host numpy, no JAX)."""
     tab = tables()
     r_min = float(tab.R_near[0])
     s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
@@ -341,9 +352,15 @@ def _near_series(max_degree=48, rel_tol=1e-10):
     for dep, icep in ((True, False), (False, True), (True, True)):
         v = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
         c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(3)], axis=1)
-        big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
-        series[(dep, icep)] = c[: int(np.nonzero(big)[0].max()) + 1]
+        tail = np.cumsum(np.abs(c).max(axis=1)[::-1])[::-1]  # tail[k] = sum over terms >= k
+        keep = int(np.argmax(np.append(tail, 0.0) <= max(tail_tol, NEAR_SERIES_FLOOR)))
+        series[(dep, icep)] = c[: max(keep, 1)]
     return (r_min, s0, s1), series
+
+
+def near_series_tail(tol):
+    """The near-field series' tail budget (absolute, in A, B, C) for a scene tolerance tol (None: the floor)."""
+    return NEAR_SERIES_FLOOR if tol is None else max(NEAR_SERIES_FLOOR, NEAR_SERIES_TOL_FRACTION * float(tol))
 
 
 def _unrolled_clenshaw(c, r, r_min, s0, s1):
@@ -359,10 +376,10 @@ def _unrolled_clenshaw(c, r, r_min, s0, s1):
     return out
 
 
-def _near_functions(r, dep, icep):
+def _near_functions(r, dep, icep, tol=None):
     """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
-    that XLA fuses into one elementwise kernel."""
-    (r_min, s0, s1), all_series = _near_series()
+    that XLA fuses into one elementwise kernel; tol: the scene tolerance the series is cut for."""
+    (r_min, s0, s1), all_series = _near_series(near_series_tail(tol))
     return _unrolled_clenshaw(all_series[(dep, icep)], r, r_min, s0, s1)
 
 
@@ -402,10 +419,12 @@ def near_stresslet_components(r, mechanisms):
     return jnp.stack(_unrolled_clenshaw(c, r, r_min, s0, s1), axis=-1)
 
 
-def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool):
+def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool, tol=None):
     """Component-major pair_correction: (Rx, Ry, Rz) arrays of equal shape -> (ux, uy, uz).
 
     For the mobility's hot loop; entries with |R| >= CUTOFF or R = 0 give 0, with finite gradients.
+    tol: the scene's Ewald tolerance, which sets the series' length (NEAR_SERIES_TOL_FRACTION);
+    None: the full-accuracy series.
     """
     c_s, c_t = tensors.kernel_coefficients(dep, icep)
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
@@ -415,7 +434,7 @@ def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool):
     inv_r = 1.0 / jnp.sqrt(r2)
     r = r2 * inv_r
     c = (Rx * e[0] + Ry * e[1] + Rz * e[2]) * inv_r  # cos(theta)
-    A, B, C = _near_functions(r, dep, icep)
+    A, B, C = _near_functions(r, dep, icep, tol)
     radial = -0.5 * (A * c * c + B * (1.0 - c * c) + C * c * c) * inv_r  # U_a = -V/2
     along_e = 0.5 * C * c
     inv_r2 = inv_r * inv_r

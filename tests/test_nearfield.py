@@ -1,4 +1,5 @@
 """Tests of the interpolated two-sphere pair functions (dipjax.nearfield)."""
+import dataclasses
 import math
 
 import jax
@@ -183,3 +184,24 @@ def test_bad_mechanism():
         nf.pair_functions(jnp.array([3.0]), "ep")
     with pytest.raises(ValueError):
         nf.two_sphere_velocity(jnp.array([0.0, 0.0, 3.0]), jnp.array(E), "DEP")
+
+
+@pytest.mark.parametrize("tol", [1e-4, 1e-6])
+def test_near_series_cut_for_the_scene_tolerance(tol):
+    """The mobility's near field, with the series cut for the scene's tol, against the full-accuracy
+    series on a dense packing (phi 0.6: the most near pairs per sphere). The worst case (about 30
+    pairs adding coherently at the tail bound, velocity scale 0.1) is 0.3 tol; the test holds the
+    maximum per-sphere error to that bound and its rms to tol / 10, and checks the series is shorter."""
+    from dipjax import ewald, mobility, neighbors, packing
+    scene = dipjax.Scene.from_phi(300, 0.6, tol=tol, dt=0.005)
+    x = jnp.asarray(packing.pack(scene, seed=3))
+    idx = neighbors.neighbor_fn(scene).allocate(x).idx
+    cut = mobility.near_field_velocity(x, idx, scene)
+    full_scene = dataclasses.replace(scene, tol=1e-12)  # the tail floor: the full series
+    full = mobility.near_field_velocity(x, idx, full_scene)
+    scale = float(jnp.sqrt(jnp.mean(jnp.sum(ewald.jit_velocity(x, idx, scene) ** 2, -1))))
+    err = jnp.linalg.norm(cut - full, axis=-1) / scale
+    assert 0 < float(jnp.max(err)) <= 0.3 * tol
+    assert float(jnp.sqrt(jnp.mean(err ** 2))) <= tol / 10
+    terms = {t: nf._near_series(nf.near_series_tail(t))[1][(True, True)].shape[0] for t in (None, tol)}
+    assert terms[tol] < terms[None]
