@@ -85,7 +85,9 @@ def test_time_step_converges_at_second_order():
     for dt in (0.04, 0.02, 0.01, 0.0025):
         scene = Scene.create(10, (L, L, L), tol=1e-8, dt=dt)
         steps = int(round(1.0 / dt))
-        finals[dt] = dipjax.simulate(scene, x, steps, save_every=steps).positions[-1]
+        # chunks of 25 steps for every dt: dt is traced, so one compiled chunk serves all four runs
+        finals[dt] = dipjax.simulate(scene, x, steps, save_every=25, chunk_steps=25,
+                                    check_ewald=False).positions[-1]
     ref = finals[0.0025]
     errs = [np.max(np.abs(finals[dt] - ref)) for dt in (0.04, 0.02, 0.01)]
     orders = [math.log2(errs[i] / errs[i + 1]) for i in range(2)]
