@@ -1,6 +1,6 @@
 """Execute notebooks in place, keeping their outputs (python notebooks/src/execute.py NB [NB ...]).
 
-Environment variables set here reach the kernel, so `DIPJAX_PAPER=1 python notebooks/src/execute.py ...`
+Environment variables set here reach the kernel, so `DIPJAX_SIZE=paper python notebooks/src/execute.py ...`
 runs a notebook at the paper's size."""
 import pathlib
 import sys

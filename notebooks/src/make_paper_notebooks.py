@@ -1,4 +1,5 @@
-"""Writes the paper-reproduction notebooks 02, 04, 05 and 06 (python notebooks/src/make_paper_notebooks.py).
+"""Writes the paper-reproduction notebooks 02, 04, 05 and 06, or those named
+(python notebooks/src/make_paper_notebooks.py [02_dynamics ...]).
 
 Each runs small by default (CI) and larger with DIPJAX_SIZE=medium or DIPJAX_SIZE=paper; runs are
 cached in notebooks/.cache by notebooks/paper_runs.py and shared between the notebooks."""
@@ -17,10 +18,11 @@ from IPython.display import display
 S = pr.settings()
 print("size:", S["size"], {k: S[k] for k in ("n", "steps", "dt", "phis")}, "transient dropped:", pr.skip_steps(), "steps")"""
 
-SIZE_NOTE = ("Sizes: `DIPJAX_SIZE=small` (CI, default), `medium` (what the committed outputs show) or `paper`\n"
-             "(the paper's L = 20 box; hours on a laptop). The committed outputs state their size in the first\n"
-             "printed line. Error bars are block errors with the integrated correlation time; where a run is too\n"
-             "short for them, dipjax marks the observable unconverged and the error is a lower bound (printed).")
+SIZE_NOTE = ("Sizes: `DIPJAX_SIZE=small` (CI, default), `medium` (N = 200, t = 10) or `paper` (the paper's\n"
+             "L = 20 box, t = 50: about 25 min of runs per series on one core of a 2-core VM). The committed outputs\n"
+             "state their size in the first printed line. Error bars are block errors with the integrated correlation\n"
+             "time; where a run is too short for them, dipjax marks the observable unconverged and the error is a\n"
+             "lower bound (printed).")
 
 
 def notebook(title, intro, cells):
@@ -72,9 +74,19 @@ pr.save("pair_distribution", dict(phi=np.array(S["phis"])), fig)"""),
 ent = np.array([float(res[p]["entropy"]["value"]) for p in phis])
 fig2, ax = plt.subplots(figsize=(4, 3.2))
 ax.loglog(phis, ent, "o-"); ax.set_xlabel("phi"); ax.set_ylabel("1 - S/S_max")
-for p, e in zip(phis, ent):
-    print(f"phi={p:5.3f}  1 - S/S_max = {e:.4g}")
-pr.save("microstructure", dict(phi=phis, entropy_deviation=ent), fig2)"""),
+def g_maximum(r):
+    # the bin of the map (40 x 40 bins of 0.5 a) where g is largest: its g, |R| and |cos th| (th from the field)
+    g = np.asarray(r["pair_distribution"]["value"])
+    s, z = (0.5 * (np.asarray(e)[1:] + np.asarray(e)[:-1]) for e in r["pair_distribution"]["edges"])
+    S_, Z_ = np.meshgrid(s, z, indexing="ij")
+    k = np.nanargmax(g)
+    rho = np.hypot(S_, Z_).flat[k]
+    return g.flat[k], rho, abs(Z_.flat[k]) / rho
+peaks = np.array([g_maximum(res[p]) for p in phis])
+for p, e, (gmax, rmax, cmax) in zip(phis, ent, peaks):
+    print(f"phi={p:5.3f}  1 - S/S_max = {e:.4g}   maximum g = {gmax:.2f} at |R| = {rmax:.2f}, |cos th| = {cmax:.2f} "
+          f"({'pole' if cmax > 0.7 else 'equator' if cmax < 0.5 else 'between'})")
+pr.save("microstructure", dict(phi=phis, entropy_deviation=ent, g_maximum_value_r_cos_theta=peaks), fig2)"""),
      ("md", "The paper: the maximum of g sits at the poles at phi = 0.1-0.2 and moves to the equator above phi ~ 0.3;\n"
             "1 - S/S_max falls as phi^-0.75 up to phi = 0.2 and rises after.")])
 
@@ -228,6 +240,11 @@ pr.save("confinement", dict(phi=phis, pressure_periodic=pp, pressure_periodic_er
      ("md", "The paper: with walls Sigma_zz rises and Pi falls, turning negative earlier (phi ~ 0.2 at chi = 0.1), and\n"
             "Pi(chi) falls and turns negative for every phi <= 0.25. Compare with the printed numbers.")])
 
-for name, nb in (("02_dynamics", DYNAMICS), ("04_microstructure", MICRO), ("05_stress_pressure", STRESS),
-                 ("06_confinement", CONFINE)):
-    nbf.write(nb, f"notebooks/{name}.ipynb")
+NOTEBOOKS = {"02_dynamics": DYNAMICS, "04_microstructure": MICRO, "05_stress_pressure": STRESS,
+             "06_confinement": CONFINE}
+
+if __name__ == "__main__":
+    import sys
+
+    for name in sys.argv[1:] or NOTEBOOKS:  # default: all four
+        nbf.write(NOTEBOOKS[name], f"notebooks/{name}.ipynb")
