@@ -19,7 +19,7 @@ S = pr.settings()
 print("size:", S["size"], {k: S[k] for k in ("n", "steps", "dt", "phis")}, "transient dropped:", pr.skip_steps(), "steps")"""
 
 SIZE_NOTE = ("Sizes: `DIPJAX_SIZE=small` (CI, default), `medium` (N = 200, t = 10) or `paper` (the paper's\n"
-             "L = 20 box, t = 50: about 25 min of runs per series on one core of a 2-core VM). The committed outputs\n"
+             "L = 20 box, t = 50: 48 min of periodic and 88 min of walled runs on one core of a 2-core VM). The committed outputs\n"
              "state their size in the first printed line. Error bars are block errors with the integrated correlation\n"
              "time; where a run is too short for them, dipjax marks the observable unconverged and the error is a\n"
              "lower bound (printed).")
