@@ -2,10 +2,12 @@
 
 Sizes (environment variable DIPJAX_SIZE):
   small   CI: n = 120, 300 steps, two volume fractions and two confinements (about a minute);
-  medium  what the committed notebooks show: n = 200, 2000 steps (t = 10), six volume fractions,
-          five confinements;
-  paper   the paper's box (L = 20 periodic, n from phi; Lz = 2/chi with walls), 10000 steps.
+  medium  n = 200, 2000 steps (t = 10), six volume fractions, five confinements;
+  paper   what the committed notebooks show: the paper's box (L = 20 periodic, n from phi;
+          Lz = 2/chi with walls), 10000 steps.
 A run already in the cache with the same parameters is reused, so the notebooks share runs.
+`python notebooks/paper_runs.py [phi] [chi]` makes the runs; `python notebooks/paper_runs.py replicas
+PHI ...` combines REPLICA_SEEDS independent runs per phi (errors from their spread) into replicas.json.
 """
 from __future__ import annotations
 
@@ -79,24 +81,21 @@ def run(phi: float, chi: float | None = None, seed: int = 0) -> pathlib.Path:
     return path
 
 
+#: Independent packings (seeds 0 .. REPLICA_SEEDS - 1) per phi of `replicas`.
+REPLICA_SEEDS = 4
+
+
+def replicas(phi: float, chi: float | None = None, observables=("pressure", "stress_icep", "stress_h")) -> dict:
+    """dipjax's replica combination (analysis.combine: error from the spread) of REPLICA_SEEDS runs at (phi, chi)."""
+    from dipjax import analysis
+
+    paths = [str(run(phi, chi, seed)) for seed in range(REPLICA_SEEDS)]
+    return analysis.combine(paths, observables, skip=skip_steps())
+
+
 def wall_times() -> dict:
     """Wall time (s) of every cached run, keyed by file name."""
     return {p.stem: json.loads(p.read_text())["wall_s"] for p in sorted(CACHE.glob("*.json"))}
-
-
-if __name__ == "__main__":
-    import sys
-
-    s = settings()
-    which = sys.argv[1:] or ["phi", "chi"]
-    if "phi" in which:
-        for phi in s["phis"]:
-            print(run(phi), flush=True)
-            print(run(phi, chi=0.1), flush=True)
-    if "chi" in which:
-        for phi in s["chi_phis"]:
-            for chi in s["chis"]:
-                print(run(phi, chi=chi), flush=True)
 
 
 RESULTS = pathlib.Path(__file__).parent.parent / "benchmarks" / "results" / "paper"
@@ -121,17 +120,44 @@ def value(results: dict, name: str):
     return np.asarray(r["value"]), (None if r.get("error") is None else np.asarray(r["error"]))
 
 
-def save(name: str, data: dict, fig=None) -> None:
-    """Store a figure's numbers (and PNG) under benchmarks/results/paper/<size>/ (not in CI's small size)."""
+def save(name: str, data: dict, fig=None, command=None) -> None:
+    """Store a figure's numbers (and PNG) under benchmarks/results/paper/<size>/ (not in CI's small size),
+    with the command that made them (default: executing a notebook)."""
     if size() == "small":
         return
     out = RESULTS / size()
     out.mkdir(parents=True, exist_ok=True)
     meta = dict(size=size(), settings={k: v for k, v in settings().items()}, jax=jax.__version__,
                 dipjax=dipjax.__version__, device=str(jax.devices()[0]), dtype="float64",
-                command=f"DIPJAX_SIZE={size()} python notebooks/src/execute.py notebooks/<notebook>.ipynb",
+                command=command or f"DIPJAX_SIZE={size()} python notebooks/src/execute.py notebooks/<notebook>.ipynb",
                 run_wall_s=wall_times())
     with open(out / f"{name}.json", "w") as fh:
         json.dump(dict(meta=meta, data=data), fh, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     if fig is not None:
         fig.savefig(out / f"{name}.png", dpi=120, bbox_inches="tight")
+
+
+if __name__ == "__main__":
+    import sys
+
+    s = settings()
+    which = sys.argv[1:] or ["phi", "chi"]
+    if which[0] == "replicas":  # python notebooks/paper_runs.py replicas PHI [PHI ...]
+        table = {}
+        for phi in map(float, which[1:]):
+            r = replicas(phi)
+            table[f"phi{phi:g}"] = {k: dict(value=r[k]["value"], error=r[k]["error"], source=r[k]["error_source"],
+                                            chi2=r[k]["chi2"], single_error=r[k]["single_error"])
+                                    for k in ("pressure", "stress_icep", "stress_h")}
+            print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
+                  f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
+        save("replicas", table, command=f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}")
+        sys.exit()
+    if "phi" in which:
+        for phi in s["phis"]:
+            print(run(phi), flush=True)
+            print(run(phi, chi=0.1), flush=True)
+    if "chi" in which:
+        for phi in s["chi_phis"]:
+            for chi in s["chis"]:
+                print(run(phi, chi=chi), flush=True)
