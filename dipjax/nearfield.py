@@ -353,7 +353,7 @@ def _near_series(tail_tol=NEAR_SERIES_FLOOR, max_degree=48):
         v = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
         c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(3)], axis=1)
         tail = np.cumsum(np.abs(c).max(axis=1)[::-1])[::-1]  # tail[k] = sum over terms >= k
-        keep = int(np.argmax(np.append(tail, 0.0) <= max(tail_tol, NEAR_SERIES_FLOOR)))
+        keep = int(np.argmax(np.append(tail, 0.0) <= tail_tol))
         series[(dep, icep)] = c[: max(keep, 1)]
     return (r_min, s0, s1), series
 

@@ -146,9 +146,8 @@ if __name__ == "__main__":
         table = {}
         for phi in map(float, which[1:]):
             r = replicas(phi)
-            table[f"phi{phi:g}"] = {k: dict(value=r[k]["value"], error=r[k]["error"], source=r[k]["error_source"],
-                                            chi2=r[k]["chi2"], single_error=r[k]["single_error"])
-                                    for k in ("pressure", "stress_icep", "stress_h")}
+            table[f"phi{phi:g}"] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
+                                            chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
             print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
                   f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
         save("replicas", table, command=f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}")
