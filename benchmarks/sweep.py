@@ -58,6 +58,8 @@ def main(argv=None):
                    help="also time the sweep split into batches of box volumes within each factor")
     p.add_argument("--cpu-devices", type=int, nargs="*", default=[],
                    help="also time the one-batch sweep split over each of these numbers of CPU devices")
+    p.add_argument("--member-loops", nargs="*", default=["vmap"], choices=("map", "vmap"),
+                   help="also time the one-batch sweep with each of these member loops (batched_s is the default's)")
     p.add_argument("--results", default=os.path.join(HERE, "results", "sweep.json"),
                    help="the JSON to write (its plot beside it, .png)")
     p.add_argument("--plot-only", action="store_true", help="redraw results/sweep.png from results/sweep.json")
@@ -100,6 +102,8 @@ def main(argv=None):
                                          "--layout-ratio", str(r), *common]) for r in args.layout_ratios}
         devices = {str(k): _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep_d{k}"),
                                          "--cpu-devices", str(k), *common]) for k in args.cpu_devices}
+        loops = {loop: _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep_{loop}"),
+                                     "--member-loop", loop, *common]) for loop in args.member_loops}
         sequential = []
         for k, phi in enumerate(phis):
             with open(partial, "w") as fh:
@@ -128,6 +132,10 @@ def main(argv=None):
         cpu_devices={k: dict(seconds=d["seconds"], ratio_over_sequential=d["seconds"] / sequential_s,
                              ratio_over_one_device=d["seconds"] / batched["seconds"],
                              program_compile_s=d["program_compile_s"]) for k, d in devices.items()},
+        default_member_loop=sweep.default_member_loop(),
+        member_loops={loop: dict(seconds=d["seconds"], ratio_over_sequential=d["seconds"] / sequential_s,
+                                 ratio_over_default=d["seconds"] / batched["seconds"],
+                                 program_compile_s=d["program_compile_s"]) for loop, d in loops.items()},
         member_steps_per_s_batched=member_steps / batched["seconds"],
         member_steps_per_s_sequential=member_steps / sequential_s,
         compilations=dict(
@@ -155,8 +163,8 @@ def vmap_tax(n=200, phis=(0.3, 0.25, 0.35, 0.4), reps=3, frames=2, save_every=10
     list layout and capacity): the member sequence run one by one ("single", compiled once: the
     members share the static layout), the batch under a plain jax.vmap ("plain_vmap": lax.cond with
     per-member predicates becomes a select, both branches every step, the state before this
-    session) and under the member-axis vmap that dipjax.sweep uses ("member_vmap": batching.member_cond
-    keeps each branch a branch)."""
+    session), under the member-axis vmap ("member_vmap": batching.member_cond keeps each branch a
+    branch) and under lax.map ("member_map", dipjax.sweep's default on CPU)."""
     import jax
 
     from dipjax import driver, integrate, packing, sweep
@@ -171,10 +179,12 @@ def vmap_tax(n=200, phis=(0.3, 0.25, 0.35, 0.4), reps=3, frames=2, save_every=10
         state, nf, capacity = sweep.init_batch(batch, xs)
         singles = [integrate.init_state(s, x, None, nf, capacity) for s, x in zip(scenes, xs)]
         plain, member = sweep._programs(None, False)[0], sweep._programs(None, True)[0]
+        mapped = sweep._programs(None, True, "map")[0]
         runs = dict(single=lambda: [integrate.advance_frames(st, s, frames, save_every)[0].positions
                                     for st, s in zip(singles, scenes)],
                     plain_vmap=lambda: plain(state, batch.scene, frames, save_every)[0].positions,
-                    member_vmap=lambda: member(state, batch.scene, frames, save_every)[0].positions)
+                    member_vmap=lambda: member(state, batch.scene, frames, save_every)[0].positions,
+                    member_map=lambda: mapped(state, batch.scene, frames, save_every)[0].positions)
         best = {}
         for _ in range(reps + 1):  # the first round compiles
             for name, f in runs.items():
@@ -183,7 +193,8 @@ def vmap_tax(n=200, phis=(0.3, 0.25, 0.35, 0.4), reps=3, frames=2, save_every=10
                 best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t0) / (steps * size))
         out[f"batch_of_{size}"] = dict(phis=list(phis[:size]), s_per_member_step=best,
                                        plain_over_single=best["plain_vmap"] / best["single"],
-                                       member_over_single=best["member_vmap"] / best["single"])
+                                       member_over_single=best["member_vmap"] / best["single"],
+                                       map_over_single=best["member_map"] / best["single"])
     return dict(n=n, near_field=True, tol=1e-4, steps_per_call=steps, **out)
 
 
@@ -207,9 +218,14 @@ def plot(result, path=os.path.join(HERE, "results", "sweep.png")):
     devices = result.get("cpu_devices", {})
     for k, (d, g) in enumerate(devices.items()):
         ax.bar(2 + len(groups) + k, g["seconds"], color="tab:green", edgecolor="k")
-    ax.set_xticks(range(2 + len(groups) + len(devices)), [f"{result['members']} x dipjax run", "dipjax sweep"]
+    loops = result.get("member_loops", {})
+    for k, (name, g) in enumerate(loops.items()):
+        ax.bar(2 + len(groups) + len(devices) + k, g["seconds"], color="tab:purple", edgecolor="k")
+    default = f"dipjax sweep\n(member loop {result['default_member_loop']})" if "default_member_loop" in result \
+        else "dipjax sweep"
+    ax.set_xticks(range(2 + len(groups) + len(devices) + len(loops)), [f"{result['members']} x dipjax run", default]
                   + [f"--layout-ratio {r}\n({g['batches']} batches)" for r, g in groups.items()]
-                  + [f"--cpu-devices {d}" for d in devices], fontsize=7)
+                  + [f"--cpu-devices {d}" for d in devices] + [f"--member-loop {name}" for name in loops], fontsize=7)
     ax.set_ylabel("wall time incl. compilation (s)")
     target = 0.6 * result["sequential_s"]
     ax.axhline(target, color="tab:green", ls="--", lw=1)

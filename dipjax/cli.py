@@ -113,6 +113,10 @@ def _add_sweep_parser(sub, common):
                          "the 8-member sweep of N 400 ran 1.36x faster on 2 devices than on one. A batch uses the largest "
                          "count that divides its members; results equal one device's to round-off, not bit for "
                          "bit. Default 1")
+    sw.add_argument("--member-loop", choices=("map", "vmap"), default=None,
+                    help="how a batch's program steps its members: map (one after another; the default on CPU, "
+                         "where it ran 1.3x faster per member-step) or vmap (together; the default on "
+                         "accelerators). A resumed sweep keeps the loop it ran with")
 
 
 def sweep(args) -> int:
@@ -124,7 +128,8 @@ def sweep(args) -> int:
                      chunk_steps=args.checkpoint_every, tol=args.tol, walls=args.walls, near_field=args.near_field,
                      dep=not args.no_dep, icep=not args.no_icep, dt=args.dt,
                      dtype="float32" if args.float32 else "float64", resume=args.resume, force=args.force,
-                     progress=not args.quiet, command=" ".join(sys.argv), layout_ratio=args.layout_ratio)
+                     progress=not args.quiet, command=" ".join(sys.argv), layout_ratio=args.layout_ratio,
+                     member_loop=args.member_loop)
     print(sweeps.format_result(res, time.perf_counter() - t0, args.out))
     return 0
 

@@ -77,27 +77,17 @@ def init_batch(scene: Scene, positions_batch, keys=None) -> State:
     """
     nf = neighbors.neighbor_fn(scene)
     wrapped = [wrap(jnp.asarray(x, scene.real_dtype), scene) for x in positions_batch]
-    capacity = max(int(nf.allocate(w).max_occupancy) for w in wrapped)
-    lists = [allocate(nf, w, capacity, scene.box) for w in wrapped]
-    nbrs = stack_lists(lists, wrapped, [scene.box] * len(lists))
+    nbrs = stack_lists(nf.allocate_batch(wrapped, [scene.box] * len(wrapped)))
     positions = jnp.stack([jnp.asarray(x, scene.real_dtype) for x in positions_batch])
     b = positions.shape[0]
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)
     return State(positions, jnp.zeros_like(positions), nbrs, jnp.zeros(b, jnp.int32), keys)
 
 
-def stack_lists(lists, wrapped, boxes):
-    """One batched neighbour list from per-member lists of one capacity: the static cell capacity
-    (spheres per cell, set by each member's own allocation) is made the largest any member needs
-    (None, the all-pairs build, if one needs that) and every list is rebuilt with it, so the
-    stacked lists share their static metadata. wrapped: each member's wrapped positions (N, 3);
-    boxes: each member's box (3,)."""
-    cells = [nb.cell_list_capacity for nb in lists]
-    if len(set(cells)) > 1:
-        common = None if None in cells else max(cells)
-        lists = [rebuild(dataclasses.replace(nb, cell_list_capacity=common), w, jnp.asarray(b, w.dtype))
-                 for nb, w, b in zip(lists, wrapped, boxes)]
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
+def stack_lists(lists):
+    """One batched neighbour list (leading axis B) from lists that share their static metadata
+    (neighbor_fn's allocate_batch)."""
+    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *lists)
 
 
 @jax.jit

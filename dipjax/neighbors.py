@@ -78,6 +78,7 @@ class NeighborList:
 class NeighborListFns(NamedTuple):
     allocate: Callable
     update: Callable
+    allocate_batch: Callable
 
 
 #: Boxes narrower than this many list cutoffs build the list without cells.
@@ -91,7 +92,8 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) ->
     minimum of a batch's boxes (`layout_box`) to serve them all. The functions are cached per
     (layout, cutoff, skin, multiplier), so repeated runs reuse the compiled builders.
 
-    `allocate(positions, extra_capacity=0, box=None)` (host side: sizes the list) and
+    `allocate(positions, extra_capacity=0, box=None)` (host side: sizes the list; `allocate_batch`
+    sizes the lists of several members alike) and
     `list.update(positions, box=None, rebuild=False)` (jit-able) take Cartesian positions: with `box`
     (a member's, possibly traced, box (3,)) any positions, mapped to u = mod(x / box, 1) B; without
     it, positions already wrapped into the layout box (u = x). The list lists every pair closer than
@@ -224,23 +226,45 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
 
     jit_build = jax.jit(build)
 
-    def allocate(positions, extra_capacity: int = 0, box=None):
-        u, member_box = scaled(jnp.asarray(positions), box)
-        n = u.shape[0]
-        cell_capacity = None
-        if cells != (1, 1, 1):
-            ids = np.asarray(_cell_ids(u, layout, cells)[1])
-            fullest = int(np.bincount(ids, minlength=1).max())
-            cell_capacity = int(fullest * capacity_multiplier) + 1 + int(extra_capacity)
-            if len(_stencil(cells)) * cell_capacity >= n:  # the stencil covers (nearly) everything
-                cell_capacity = None
-        occupancy = int(occupancy_of(u, member_box, cell_capacity))
-        max_occupancy = min(int(occupancy * capacity_multiplier + extra_capacity), max(n - 1, 0))
-        empty = NeighborList(jnp.zeros((n, max_occupancy), jnp.int32), u, jnp.zeros((), jnp.uint8), max_occupancy,
-                             cell_capacity, update)
+    def cell_capacity_for(u, extra_capacity):
+        """Spheres per cell of a build from layout coordinates u (N, 3); None: the all-pairs build."""
+        if cells == (1, 1, 1):
+            return None
+        fullest = int(np.bincount(np.asarray(_cell_ids(u, layout, cells)[1]), minlength=1).max())
+        capacity = int(fullest * capacity_multiplier) + 1 + int(extra_capacity)
+        return None if len(_stencil(cells)) * capacity >= u.shape[0] else capacity  # the stencil covers ~all
+
+    def built(u, member_box, max_occupancy, cell_capacity):
+        empty = NeighborList(jnp.zeros((u.shape[0], max_occupancy), jnp.int32), u, jnp.zeros((), jnp.uint8),
+                             max_occupancy, cell_capacity, update)
         return jit_build(u, member_box, empty)
 
-    return NeighborListFns(allocate, update)
+    def allocate(positions, extra_capacity: int = 0, box=None):
+        u, member_box = scaled(jnp.asarray(positions), box)
+        cell_capacity = cell_capacity_for(u, extra_capacity)
+        occupancy = int(occupancy_of(u, member_box, cell_capacity))
+        max_occupancy = min(int(occupancy * capacity_multiplier + extra_capacity), max(u.shape[0] - 1, 0))
+        return built(u, member_box, max_occupancy, cell_capacity)
+
+    def allocate_batch(positions, boxes, capacity: int | None = None):
+        """Lists of several members, positions (B, N, 3) in boxes (B, 3), that share their static
+        metadata (so they stack into one batched list): `capacity` slots each (default: what the
+        fullest member needs, times the multiplier) and one cell capacity, the largest any member
+        needs, grown by the slots added beyond that default (as `allocate`'s extra_capacity, so
+        a reallocation after a cell overflow gets more room). Two compilations for any B."""
+        scaled_all = [scaled(jnp.asarray(x), jnp.asarray(b, jnp.asarray(x).dtype)) for x, b in zip(positions, boxes)]
+        own = [cell_capacity_for(u, 0) for u, _ in scaled_all]
+        common = None if None in own else max(own)
+        n = scaled_all[0][0].shape[0]
+        needed = max(int(occupancy_of(u, member_box, common)) for u, member_box in scaled_all)
+        needed = min(int(needed * capacity_multiplier), max(n - 1, 0))
+        capacity = needed if capacity is None else min(int(capacity), max(n - 1, 0))
+        if common is not None and capacity > needed:
+            common = common + capacity - needed
+            common = None if len(_stencil(cells)) * common >= n else common
+        return [built(u, member_box, capacity, common) for u, member_box in scaled_all]
+
+    return NeighborListFns(allocate, update, allocate_batch)
 
 
 def minimum_image(dR, box):

@@ -230,7 +230,8 @@ def checked_batch_tol(batch: BatchScene, positions, idx, tol: float) -> tuple[fl
         return None, None
     ratios, flagged = [], []
     for k, s in enumerate(batch.members):
-        u = np.asarray(ewald.jit_velocity(positions[k], idx[k], s))
+        # the batch's static fields (members differ only in predicted_error): one compilation for all
+        u = np.asarray(ewald.jit_velocity(positions[k], idx[k], s.replace(predicted_error=batch.scene.predicted_error)))
         measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
         at_measured = ewald._error_at(s, measured)
         ratios.append(s.predicted_error / at_measured)          # the measured RMS over the assumed one
@@ -247,7 +248,8 @@ def checked_batch_tol(batch: BatchScene, positions, idx, tol: float) -> tuple[fl
 # ---------------------------------------------------------------------------------------------- batch state
 def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = None):
     """A batched integrate.State for the batch: one list layout (batch.layout, one capacity, the
-    largest any member needs unless given), each member's list built in its own box.
+    largest any member needs unless given, and one cell capacity: neighbors' allocate_batch), each
+    member's list built in its own box.
 
     positions (B, N, 3). Returns (state, neighbour functions, capacity).
     """
@@ -259,11 +261,9 @@ def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = N
     scenes = batch.members
     nf = neighbors.neighbor_fn(scenes[0], layout=batch.layout)
     xs = [jnp.asarray(np.asarray(x, float), s.real_dtype) for x, s in zip(positions, scenes)]
-    if capacity is None:
-        capacity = max(int(nf.allocate(x, box=s.box).max_occupancy) for x, s in zip(xs, scenes))
-    wrapped = [integrate.wrap(x, s) for x, s in zip(xs, scenes)]
-    lists = [integrate.allocate(nf, w, capacity, s.box) for w, s in zip(wrapped, scenes)]
-    nbrs = integrate.stack_lists(lists, wrapped, [s.box for s in scenes])
+    lists = nf.allocate_batch([integrate.wrap(x, s) for x, s in zip(xs, scenes)], [s.box for s in scenes], capacity)
+    capacity = lists[0].max_occupancy
+    nbrs = integrate.stack_lists(lists)
     x = jnp.stack(xs)
     b = x.shape[0]
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(b)]) if keys is None else jnp.asarray(keys)
@@ -277,23 +277,51 @@ EWALD_CHECK_ROUNDS = 3
 DEVICE_AXIS = "devices"
 
 
-@functools.lru_cache(maxsize=None)
-def _programs(devices: tuple | None = None, member_axis: bool = True):
-    """The jitted batch programs (built on first use, so importing sweep does not import jax):
-    (advance, rebuild, velocity), each a vmap over the members.
+#: How the members of a batch run inside its one program: "map" steps them one after another
+#: (lax.map), "vmap" steps them together (jax.vmap over batching.MEMBER_AXIS).
+MEMBER_LOOPS = ("map", "vmap")
 
-    The vmap names its axis batching.MEMBER_AXIS, so the step's branches (neighbour-list rebuild,
-    compact-list fallbacks) stay branches, run only when some member needs them (batching); with
-    devices (a tuple of several), each device vmaps its own members under shard_map, so that even
-    this reduction stays on the device: no collective. member_axis=False: a plain vmap, whose
-    branches become selects that evaluate both sides every step (kept for benchmarks/sweep.py)."""
+
+def default_member_loop() -> str:
+    """"map" on CPU, "vmap" on accelerators. On XLA:CPU a member's step already keeps the cores
+    busy, and vmap only adds batched gathers and scatters and, where members' branches differ,
+    both sides of a branch: measured 1.3x slower per member-step than lax.map (N = 400, phi 0.1-0.55,
+    near field; benchmarks/results/sweep.json). An accelerator needs the batch axis to fill it."""
+    import jax
+
+    return "map" if jax.default_backend() == "cpu" else "vmap"
+
+
+def _check_member_loop(loop):
+    if loop not in MEMBER_LOOPS:
+        raise ValueError(f"member_loop={loop!r} is not allowed: give one of {', '.join(MEMBER_LOOPS)} (or None: "
+                         f"{default_member_loop()!r} on this backend)")
+    return loop
+
+
+@functools.lru_cache(maxsize=None)
+def _programs(devices: tuple | None = None, member_axis: bool = True, loop: str = "vmap"):
+    """The jitted batch programs (built on first use, so importing sweep does not import jax):
+    (advance, rebuild, velocity), each over the members (leading axis B).
+
+    loop "map": lax.map, each member its own unbatched step (its branches real branches). loop
+    "vmap": the vmap names its axis batching.MEMBER_AXIS, so the step's branches (neighbour-list
+    rebuild, compact-list fallbacks) stay branches, run only when some member needs them (batching);
+    member_axis=False: a plain vmap, whose branches become selects that evaluate both sides every
+    step (kept for benchmarks/sweep.py). With devices (a tuple of several), each device loops over
+    its own members under shard_map, so that even the vmap's reduction stays on the device: no
+    collective."""
     import jax
     from jax.sharding import Mesh, PartitionSpec
 
     from dipjax import batching, integrate, mobility
 
     def over_members(f, n_args):
-        g = jax.vmap(f, axis_name=batching.MEMBER_AXIS if member_axis else None)
+        if loop == "map":
+            def g(*args):
+                return jax.lax.map(lambda a: f(*a), args)
+        else:
+            g = jax.vmap(f, axis_name=batching.MEMBER_AXIS if member_axis else None)
         if devices is None:
             return g
         spec = PartitionSpec(DEVICE_AXIS)
@@ -397,7 +425,7 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         tol: float = 1e-4, walls: bool = False, near_field: bool = True, dep: bool = True, icep: bool = True,
         dt: float = 0.005, dtype: str = "float64", resume: bool = False, force: bool = False, progress: bool = False,
         shard_devices: bool = True, handle_signals: bool = True, command: str | None = None,
-        layout_ratio: float | None = None) -> SweepResult:
+        layout_ratio: float | None = None, member_loop: str | None = None) -> SweepResult:
     """Run every member of `members` (from `plan`) for `steps` steps into out_dir, as batches.
 
     Writes out_dir/<member>.h5 (the `dipjax run` layout: each file is analysed as a single run),
@@ -417,10 +445,13 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
     gets dipjax.simulate's start-of-run Ewald check for every member (checked_batch_tol): where a
     member's packing would miss tol, the group is retuned in one warning line and its tolerance is
     kept in sweep.json (`ewald_tol`), so that a resumed group runs with the same parameters.
+    member_loop: how a group's program steps its members (MEMBER_LOOPS; None: default_member_loop());
+    kept per group in sweep.json, so that a resumed group runs the same program.
     """
     from dipjax import driver
 
     _check_layout_ratio(layout_ratio)
+    loop = _check_member_loop(default_member_loop() if member_loop is None else member_loop)
     steps = driver._check_int("steps", steps, 0)
     save_every = driver._check_int("save_every", save_every, 1)
     if steps % save_every:
@@ -445,7 +476,7 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         k = len(description["groups"])
         group_chunk = chunk_steps or driver.default_checkpoint_every(n * len(batch), save_every)
         description["groups"].append(dict(checkpoint=CHECKPOINT_FILE if k == 0 else f"sweep.{k}.ckpt",
-                                          members=[m.name for m in batch], steps_done=0, fresh=True,
+                                          members=[m.name for m in batch], steps_done=0, fresh=True, member_loop=loop,
                                           chunk_steps=max(save_every, group_chunk // save_every * save_every)))
         group_of.update((m.name, k) for m in batch)
     description["members"] += [dict(name=m.name, phi=m.phi, chi=m.chi, seed=m.seed, box=list(m.box),
@@ -459,6 +490,10 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         if chunk_steps is not None and not g.get("fresh") and chunk_steps != g["chunk_steps"]:
             raise ValueError(f"checkpoint_every={chunk_steps} is not allowed: members of {out_dir} were run with "
                              f"checkpoint_every={g['chunk_steps']}; resume them with that value (or leave it out)")
+        ran = g.get("member_loop", "vmap")  # groups written before the choice existed ran under vmap
+        if member_loop is not None and not g.get("fresh") and member_loop != ran:
+            raise ValueError(f"member_loop={member_loop!r} is not allowed: members of {out_dir} were run with "
+                             f"member_loop={ran!r}; resume them with that value (or leave it out)")
     entries = {e["name"]: e for e in description["members"]}
     starts = [0 if g.get("fresh") else _checkpoint_step(os.path.join(out_dir, g["checkpoint"])) for g in todo]
     bar = driver._Progress(sum(len(g["members"]) * steps for g in todo),
@@ -538,7 +573,8 @@ def _run_group(out_dir, description, group, members, steps, config, bar, shard_d
         scene, devices = batch.scene, 1
         if shard_devices:
             (state, scene), devices = shard((state, scene))
-        advance, rebuild_all, velocity_all = _programs(shard_devices_for(len(members)) if devices > 1 else None)
+        advance, rebuild_all, velocity_all = _programs(shard_devices_for(len(members)) if devices > 1 else None,
+                                                       loop=group.get("member_loop", "vmap"))
         if fresh:
             _save_batch(checkpoint, state, batch, capacity, meta)
             group.pop("fresh")

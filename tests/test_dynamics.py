@@ -203,8 +203,9 @@ def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch):
     x = packing.pack(scene, seed=4)
     good = dipjax.simulate(scene, x, 40, save_every=10)
     original = neighbors.neighbor_fn
-    monkeypatch.setattr(neighbors, "neighbor_fn", lambda s: original(s, capacity_multiplier=0.3))
+    # 0.7 of the needed capacity: one regrowth (x 1.5) suffices, so two compilations instead of four
+    monkeypatch.setattr(neighbors, "neighbor_fn", lambda s: original(s, capacity_multiplier=0.7))
     grown = dipjax.simulate(scene, x, 40, save_every=10)
-    assert grown.final_state.nbrs.max_occupancy > 0.3 * good.final_state.nbrs.max_occupancy
+    assert grown.final_state.nbrs.max_occupancy > 0.7 * good.final_state.nbrs.max_occupancy
     # same pairs; only the padding (summation order) differs
     np.testing.assert_allclose(grown.positions, good.positions, rtol=0, atol=1e-11)

@@ -149,28 +149,32 @@ def test_start_of_run_ewald_check_retunes_a_batch_with_a_lattice_member():
         assert ewald._error_at(s, float(np.sqrt(np.mean(np.sum(u**2, axis=1))))) <= tuning.SAFETY * 1e-4
 
 
-def test_members_with_different_cell_capacities_stack_into_one_list():
-    # Each member's allocation sets the list's static cell capacity (spheres per cell); stacked
-    # lists must share it, so the largest serves all. The pairs stay exactly the brute-force ones.
-    import dataclasses
-
-    from dipjax import integrate
-
-    box = np.array([20.0, 20.0, 20.0])                  # 6 cells a side: a cell-list build
+def test_members_with_different_cell_capacities_share_one_list_layout():
+    # Each member's own allocation would set its own static cell capacity (spheres per cell) and
+    # slot count; allocate_batch gives all members the largest of each, so the lists stack into one
+    # batched list. The pairs stay exactly the brute-force ones, and asking for more slots (the
+    # reallocation after an overflow) also widens the cells.
+    box = np.array([30.0, 30.0, 30.0])                  # 9 cells a side: a cell-list build
     config = SimpleNamespace(box=box, list_cutoff=3.1, skin=0.5)
     nf = neighbors.neighbor_fn(config, layout=box)
-    xs = [np.random.default_rng(k).uniform(size=(400, 3)) * box for k in (2, 3)]
-    lists = [nf.allocate(jnp.asarray(x), box=jnp.asarray(box)) for x in xs]
-    capacity = max(nb.max_occupancy for nb in lists)
-    lists = [integrate.allocate(nf, jnp.asarray(x), capacity, box) for x in xs]
-    widest = lists[1].cell_list_capacity + 3
-    lists[1] = integrate.rebuild(dataclasses.replace(lists[1], cell_list_capacity=widest), jnp.asarray(xs[1]),
-                                 jnp.asarray(box))
-    stacked = integrate.stack_lists(lists, [jnp.asarray(x) for x in xs], [box, box])
-    assert stacked.cell_list_capacity == widest and stacked.idx.shape == (2, 400, capacity)
+    rng = np.random.default_rng(2)
+    sparse = rng.uniform(size=(1000, 3)) * box
+    clustered = sparse.copy()
+    clustered[:20] = rng.uniform(0.2, 3.1, size=(20, 3))    # 20 more spheres in the corner cell
+    xs = [jnp.asarray(sparse), jnp.asarray(clustered)]
+    own = [nf.allocate(x, box=jnp.asarray(box)) for x in xs]
+    assert own[0].cell_list_capacity < own[1].cell_list_capacity and own[0].max_occupancy < own[1].max_occupancy
+    lists = nf.allocate_batch(xs, [box, box])
+    assert {nb.cell_list_capacity for nb in lists} == {own[1].cell_list_capacity}
+    assert {nb.max_occupancy for nb in lists} == {own[1].max_occupancy}
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
     for k in range(2):
         assert not stacked.did_buffer_overflow[k]
-        assert _listed_pairs(np.asarray(stacked.idx[k])) == _brute_force_pairs(xs[k], box, 3.1)
+        assert _listed_pairs(np.asarray(stacked.idx[k])) == _brute_force_pairs(np.asarray(xs[k]), box, 3.1)
+    wider = nf.allocate_batch(xs, [box, box], own[1].max_occupancy + 7)
+    assert wider[0].max_occupancy == own[1].max_occupancy + 7
+    assert wider[0].cell_list_capacity == own[1].cell_list_capacity + 7
+    assert np.array_equal(np.asarray(wider[1].idx[:, :own[1].max_occupancy]), np.asarray(lists[1].idx))
 
 
 @pytest.mark.parametrize("kwargs, fragment", [
@@ -231,6 +235,26 @@ def test_batch_equals_single_runs(batch_run):
         assert np.max(np.abs(data["velocities"] - np.stack([f[1] for f in frames]))) < 1e-12
 
 
+def test_vmap_member_loop_equals_the_map_loop(batch_run, tmp_path):
+    """The fixture ran under the CPU default, lax.map (each member its own unbatched step); under
+    vmap (the accelerators' default) the members step together, their branches kept by
+    batching.member_cond. Same per-member arithmetic, so the frames agree to round-off (1e-12: far
+    above it, far below a mixed-up member's O(1))."""
+    from dipjax import io, sweep
+
+    out, members, _ = batch_run
+    assert json.loads((out / "sweep.json").read_text())["groups"][0]["member_loop"] == "map"
+    res = sweep.run(tmp_path / "vmap", members, 20, chunk_steps=20, member_loop="vmap", **RUN)
+    assert json.loads((tmp_path / "vmap" / "sweep.json").read_text())["groups"][0]["member_loop"] == "vmap"
+    for m, path in zip(members, res.paths):
+        a, b = io.read_trajectory(out / f"{m.name}.h5"), io.read_trajectory(path)
+        assert list(b["steps"]) == [0, 10, 20]
+        assert np.max(np.abs(a["positions"][:3] - b["positions"])) < 1e-12
+        assert np.max(np.abs(a["velocities"][:3] - b["velocities"])) < 1e-12
+    with pytest.raises(ValueError, match="give one of map, vmap"):
+        sweep.run(tmp_path / "bad", members, 20, chunk_steps=20, member_loop="pmap", **RUN)
+
+
 def test_layout_groups_split_by_box_volume_and_keep_the_order():
     from dipjax import sweep
 
@@ -281,6 +305,8 @@ def test_batch_resume_is_bit_identical(batch_run, tmp_path):
     out, members, res = batch_run
     part = tmp_path / "part"
     sweep.run(part, members, 20, chunk_steps=20, **RUN)
+    with pytest.raises(ValueError, match="were run with member_loop='map'"):  # another program would not be bit-identical
+        sweep.run(part, members, 40, chunk_steps=20, resume=True, member_loop="vmap", **RUN)
     sweep.run(part, members, 40, chunk_steps=20, resume=True, **RUN)
     for m in members:
         a, b = io.read_trajectory(out / f"{m.name}.h5"), io.read_trajectory(part / f"{m.name}.h5")
@@ -419,11 +445,14 @@ import numpy as np
 from dipjax import io, sweep
 members = sweep.plan(20, [0.03, 0.04, 0.05, 0.06])
 run = dict(n=20, save_every=10, chunk_steps=10, tol=1e-3, near_field=False, handle_signals=False)
-a = sweep.run(sys.argv[1] + "/sharded", members, 20, shard_devices=True, **run)
-b = sweep.run(sys.argv[1] + "/plain", members, 20, shard_devices=False, **run)
-diff = max(float(np.max(np.abs(io.read_trajectory(p)["positions"] - io.read_trajectory(q)["positions"])))
-           for p, q in zip(a.paths, b.paths))
-print(json.dumps(dict(devices=len(jax.devices()), used=a.devices, plain=b.devices, diff=diff)))
+out = {}
+for loop in sweep.MEMBER_LOOPS:
+    a = sweep.run(f"{sys.argv[1]}/sharded_{loop}", members, 20, shard_devices=True, member_loop=loop, **run)
+    b = sweep.run(f"{sys.argv[1]}/plain_{loop}", members, 20, shard_devices=False, member_loop=loop, **run)
+    diff = max(float(np.max(np.abs(io.read_trajectory(p)["positions"] - io.read_trajectory(q)["positions"])))
+               for p, q in zip(a.paths, b.paths))
+    out[loop] = dict(used=a.devices, plain=b.devices, diff=diff)
+print(json.dumps(dict(devices=len(jax.devices()), loops=out)))
 """
 
 
@@ -439,13 +468,17 @@ def test_sharded_batch_equals_unsharded(tmp_path):
                           text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    assert result["devices"] == 4 and result["used"] == 4 and result["plain"] == 1
-    # Each device runs the same per-member arithmetic (shard_map: a vmap of its own members);
-    # members never communicate, so the split can only change round-off: XLA compiles a batch of 1
-    # per device apart from a batch of 4, and a contact projection stopping at its 1e-10 tolerance
-    # one sweep apart turns that into ~1e-10 jumps (measured: 2e-16 after 20 steps with shard_map,
-    # 2e-9 with jit's own partitioning before). A member mixed up or mis-sharded differs by O(1).
-    assert result["diff"] < 1e-7
+    assert result["devices"] == 4
+    for loop in ("map", "vmap"):
+        assert result["loops"][loop]["used"] == 4 and result["loops"][loop]["plain"] == 1
+    # Each device runs the same per-member arithmetic (shard_map: a lax.map or vmap of its own
+    # members); members never communicate, so the split can only change round-off: XLA compiles a
+    # batch of 1 per device apart from a batch of 4, and a contact projection stopping at its 1e-10
+    # tolerance one sweep apart turns that into ~1e-10 jumps (measured: 1.1e-16 after 20 steps under
+    # both loops, 2e-9 with jit's own partitioning before shard_map). A member mixed up or
+    # mis-sharded differs by O(1).
+    for loop in ("map", "vmap"):
+        assert result["loops"][loop]["diff"] < 1e-7
 
 
 def test_cli_cpu_devices_splits_the_batch(tmp_path):
