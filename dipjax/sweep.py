@@ -1,4 +1,4 @@
-"""Sweeps over volume fraction and confinement as one compiled, vmapped program.
+"""Sweeps over volume fraction and confinement as one compiled program.
 
     batch = sweep.batch_scene(400, boxes, tol=1e-4)          # one static Ewald layout for all boxes
     sweep.run(out_dir, sweep.plan(400, phis=[0.1, 0.3]), steps=2000)
@@ -7,9 +7,10 @@
 
 A sweep member is (phi, chi, seed) with N fixed: phi varies through the box volume, chi = 2a/Lz
 through Lz (walls), with Lx = Ly holding phi. Every member shares one Scene layout (grid, spline
-order, real-space cutoff, neighbour-list layout and capacity), so the batch is one jit(vmap(...))
-of integrate.advance_frames, vmapped over batching.MEMBER_AXIS so that the step's branches stay
-branches (batching.member_cond); traced per member: box, field, dt and the Ewald splitting xi,
+order, real-space cutoff, neighbour-list layout and capacity), so the batch is one jitted program
+of integrate.advance_frames over its members: a lax.map on CPU, a vmap over batching.MEMBER_AXIS
+on accelerators, whose step's branches stay branches (batching.member_cond) (default_member_loop;
+MEMBER_LOOPS); traced per member: box, field, dt and the Ewald splitting xi,
 tuned per member so that each member's predicted error is <= tol. Positions are Cartesian; the one
 neighbour list works in box-scaled coordinates (neighbors: layout box = per-axis minimum box).
 
@@ -18,7 +19,7 @@ Scene); DIR/sweep.json (run parameters, members, groups); per group, a checkpoin
 then sweep.1.ckpt, ...: the group's state at the last chunk boundary, written after every member's
 frames are flushed). A group is one batch with its own tuning: a sweep starts as one, and each
 `run(..., resume=True)` that adds members adds one, leaving finished groups untouched. The batch
-axis is sharded over the available devices (a 1-D mesh: shard_map, each device vmapping its own
+axis is sharded over the available devices (a 1-D mesh: shard_map, each device stepping its own
 members); members never communicate.
 """
 from __future__ import annotations
