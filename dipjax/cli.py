@@ -110,7 +110,8 @@ def _add_sweep_parser(sub, common):
     sw.add_argument("--cpu-devices", type=_POSITIVE_INT, default=1,
                     help="on a CPU, split each batch over this many JAX CPU devices (one per core; JAX's "
                          "jax_num_cpu_devices), each stepping its share of the members: on this project's 2-core CPU "
-                         "the 8-member sweep of N 400 ran 1.36x faster on 2 devices than on one. A batch uses the largest "
+                         "the 8-member sweep of N 400 ran 1.11x faster on 2 devices than on one (1.36x under "
+                         "--member-loop vmap). A batch uses the largest "
                          "count that divides its members; results equal one device's to round-off, not bit for "
                          "bit. Default 1")
     sw.add_argument("--member-loop", choices=("map", "vmap"), default=None,
