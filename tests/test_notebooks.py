@@ -9,8 +9,10 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOKS = sorted((pathlib.Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-#: Executed only under -m slow: the gradient study compiles a rollout per box and takes minutes even small.
-SLOW = {"03_gradients.ipynb"}
+#: Executed only under -m slow: the gradient study compiles a rollout per box and takes minutes even
+#: small; the two-sphere trajectories (not one of the paper's suspension figures, 40-50 s of CI)
+#: integrate nearfield.pair_functions, which tests/test_nearfield.py checks against fresh solves.
+SLOW = {"03_gradients.ipynb", "07_pair_trajectories.ipynb"}
 
 
 @pytest.fixture(scope="session")
