@@ -103,7 +103,8 @@ def main(argv=None):
         devices = {str(k): _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep_d{k}"),
                                          "--cpu-devices", str(k), *common]) for k in args.cpu_devices}
         loops = {loop: _timed(exe + ["sweep", "--phi", *map(str, phis), "--out", os.path.join(tmp, f"sweep_{loop}"),
-                                     "--member-loop", loop, *common]) for loop in args.member_loops}
+                                     "--member-loop", loop, *common])
+                 for loop in args.member_loops if loop != sweep.default_member_loop()}  # the default is batched_s
         sequential = []
         for k, phi in enumerate(phis):
             with open(partial, "w") as fh:

@@ -252,7 +252,8 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
         fullest member needs, times the multiplier) and one cell capacity, the largest any member
         needs, grown by the slots added beyond that default (as `allocate`'s extra_capacity, so
         a reallocation after a cell overflow gets more room). Two compilations for any B."""
-        scaled_all = [scaled(jnp.asarray(x), jnp.asarray(b, jnp.asarray(x).dtype)) for x, b in zip(positions, boxes)]
+        xs = [jnp.asarray(x) for x in positions]
+        scaled_all = [scaled(x, jnp.asarray(b, x.dtype)) for x, b in zip(xs, boxes)]
         own = [cell_capacity_for(u, 0) for u, _ in scaled_all]
         common = None if None in own else max(own)
         n = scaled_all[0][0].shape[0]

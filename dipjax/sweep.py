@@ -293,6 +293,12 @@ def default_member_loop() -> str:
     return "map" if jax.default_backend() == "cpu" else "vmap"
 
 
+def _group_loop(group) -> str:
+    """The member loop a group of sweep.json runs with (groups written before the choice existed
+    ran under vmap)."""
+    return group.get("member_loop", "vmap")
+
+
 def _check_member_loop(loop):
     if loop not in MEMBER_LOOPS:
         raise ValueError(f"member_loop={loop!r} is not allowed: give one of {', '.join(MEMBER_LOOPS)} (or None: "
@@ -491,7 +497,7 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         if chunk_steps is not None and not g.get("fresh") and chunk_steps != g["chunk_steps"]:
             raise ValueError(f"checkpoint_every={chunk_steps} is not allowed: members of {out_dir} were run with "
                              f"checkpoint_every={g['chunk_steps']}; resume them with that value (or leave it out)")
-        ran = g.get("member_loop", "vmap")  # groups written before the choice existed ran under vmap
+        ran = _group_loop(g)
         if member_loop is not None and not g.get("fresh") and member_loop != ran:
             raise ValueError(f"member_loop={member_loop!r} is not allowed: members of {out_dir} were run with "
                              f"member_loop={ran!r}; resume them with that value (or leave it out)")
@@ -575,7 +581,7 @@ def _run_group(out_dir, description, group, members, steps, config, bar, shard_d
         if shard_devices:
             (state, scene), devices = shard((state, scene))
         advance, rebuild_all, velocity_all = _programs(shard_devices_for(len(members)) if devices > 1 else None,
-                                                       loop=group.get("member_loop", "vmap"))
+                                                       loop=_group_loop(group))
         if fresh:
             _save_batch(checkpoint, state, batch, capacity, meta)
             group.pop("fresh")
