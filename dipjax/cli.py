@@ -192,14 +192,10 @@ def run(args) -> int:
         warnings.showwarning = lambda message, *_a, **_k: print(f"dipjax run: warning: {message}", file=sys.stderr)
         positions = None if args.resume else packing.pack(scene, seed=args.seed)
         t0 = time.perf_counter()
-        try:
-            traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
-                                   resume=args.resume, progress=not args.quiet, chunk_steps=args.checkpoint_every,
-                                   overwrite=args.force, sample_every=args.sample_every,
-                                   parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
-        except driver.RunInterrupted as exc:
-            print(f"dipjax run: {exc}; continue with the same command and --resume", file=sys.stderr)
-            return 128 + exc.signum
+        traj = driver.simulate(scene, positions, args.steps, save_every=args.save_every, out=args.out,
+                               resume=args.resume, progress=not args.quiet, chunk_steps=args.checkpoint_every,
+                               overwrite=args.force, sample_every=args.sample_every,
+                               parameters=dict(seed=args.seed, phi=args.phi, command=" ".join(sys.argv)))
         print(_summary(traj, traj.scene, time.perf_counter() - t0, args.out))  # a signal here only sets the flag
     return 0
 
@@ -299,6 +295,8 @@ def _main(argv=None) -> int:
     if getattr(args, "cpu_devices", 1) > 1:
         jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before any backend starts
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    from dipjax import driver
+
     try:
         if args.command == "run":
             return run(args)
@@ -306,6 +304,9 @@ def _main(argv=None) -> int:
             return sweep(args)
         if args.command == "analyze":
             return analyze(args)
+    except driver.RunInterrupted as exc:  # run and sweep: stopped at a chunk boundary, everything saved
+        print(f"dipjax {args.command}: {exc}; continue with the same command and --resume", file=sys.stderr)
+        return 128 + exc.signum
     except (ValueError, FileNotFoundError, FloatingPointError, OSError) as exc:
         print(f"dipjax {args.command}: error: {exc}", file=sys.stderr)
         return 2

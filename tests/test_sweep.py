@@ -154,6 +154,8 @@ def test_members_with_different_cell_capacities_share_one_list_layout():
     # slot count; allocate_batch gives all members the largest of each, so the lists stack into one
     # batched list. The pairs stay exactly the brute-force ones, and asking for more slots (the
     # reallocation after an overflow) also widens the cells.
+    from dipjax import integrate
+
     box = np.array([30.0, 30.0, 30.0])                  # 9 cells a side: a cell-list build
     config = SimpleNamespace(box=box, list_cutoff=3.1, skin=0.5)
     nf = neighbors.neighbor_fn(config, layout=box)
@@ -167,7 +169,7 @@ def test_members_with_different_cell_capacities_share_one_list_layout():
     lists = nf.allocate_batch(xs, [box, box])
     assert {nb.cell_list_capacity for nb in lists} == {own[1].cell_list_capacity}
     assert {nb.max_occupancy for nb in lists} == {own[1].max_occupancy}
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *lists)
+    stacked = integrate.stack_lists(lists)
     for k in range(2):
         assert not stacked.did_buffer_overflow[k]
         assert _listed_pairs(np.asarray(stacked.idx[k])) == _brute_force_pairs(np.asarray(xs[k]), box, 3.1)
@@ -479,6 +481,45 @@ def test_sharded_batch_equals_unsharded(tmp_path):
     # mis-sharded differs by O(1).
     for loop in ("map", "vmap"):
         assert result["loops"][loop]["diff"] < 1e-7
+
+
+def test_cli_sweep_interrupted_by_ctrl_c_says_so_and_resumes(tmp_path, capsys):
+    """Ctrl-C during `dipjax sweep` (a subprocess): the notice, then one line naming the step and the
+    checkpoint, exit 130, no traceback; every member's frames up to the checkpoint stay readable; a resume under
+    another member loop is refused in one line, and the plain resume finishes every member."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from dipjax import cli, io
+
+    out = tmp_path / "s"
+    args = ["sweep", "--n", "20", "--phi", "0.03", "0.04", "--steps", "3000", "--save-every", "10",
+            "--checkpoint-every", "10", "--tol", "1e-3", "--no-near-field", "--quiet", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "dipjax.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    t0 = time.monotonic()
+    while not (out / "sweep.ckpt").exists():   # the first checkpoint: the batch is stepping
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < 300
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    last = err.strip().splitlines()[-1]   # after the notice that the signal was received
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 2, err
+    assert "interrupted by SIGINT" in last and "continue with the same command and --resume" in last
+    step = int(io.load_checkpoint(out / "sweep.ckpt")[0]["step"][0])
+    assert step < 3000
+    for name in ("phi0.03_seed0", "phi0.04_seed0"):
+        assert io.last_step(out / f"{name}.h5") == step - 10   # frame `step` is written by the next chunk
+    assert cli.main(args + ["--resume", "--member-loop", "vmap"]) == 2
+    assert "were run with member_loop='map'" in capsys.readouterr().err
+    assert cli.main(args + ["--resume"]) == 0
+    for name in ("phi0.03_seed0", "phi0.04_seed0"):
+        assert io.read_trajectory(out / f"{name}.h5")["steps"][-1] == 3000
 
 
 def test_cli_cpu_devices_splits_the_batch(tmp_path):
