@@ -500,8 +500,14 @@ def test_cli_sweep_interrupted_by_ctrl_c_says_so_and_resumes(tmp_path, capsys):
             "--checkpoint-every", "10", "--tol", "1e-3", "--no-near-field", "--quiet", "--out", str(out)]
     proc = subprocess.Popen([sys.executable, "-m", "dipjax.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    def stepping():  # a checkpoint past step 0: the chunk loop, with its signal guard, is running
+        try:
+            return int(io.load_checkpoint(out / "sweep.ckpt")[0]["step"][0]) > 0
+        except (OSError, KeyError, ValueError):   # not there yet, or being replaced
+            return False
+
     t0 = time.monotonic()
-    while not (out / "sweep.ckpt").exists():   # the first checkpoint: the batch is stepping
+    while not stepping():
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() - t0 < 300
         time.sleep(0.05)
