@@ -123,6 +123,7 @@ def _add_sweep_parser(sub, common):
 def sweep(args) -> int:
     from dipjax import sweep as sweeps
 
+    _interruptible()  # the sweep writes its description before its chunk loop takes signals over
     members = sweeps.plan(args.n, args.phi, chis=args.chi, seeds=args.seeds, walls=args.walls, first_seed=args.seed)
     t0 = time.perf_counter()
     res = sweeps.run(args.out, members, args.steps, n=args.n, save_every=args.save_every,
@@ -187,6 +188,7 @@ def run(args) -> int:
     scene = _scene(args)
     driver.check_memory(scene)
     # Signals during the packing are held too: the run then stops at step 0 with a checkpoint.
+    _interruptible()
     with warnings.catch_warnings(), driver.stop_on_signals():
         warnings.simplefilter("always", UserWarning)
         warnings.showwarning = lambda message, *_a, **_k: print(f"dipjax run: warning: {message}", file=sys.stderr)
@@ -234,6 +236,7 @@ def _analyze_targets(paths) -> list:
 def analyze(args) -> int:
     from dipjax import analysis
 
+    _interruptible()  # analyze writes /observables into the run files
     if len(args.paths) == 1 and os.path.isdir(args.paths[0]):  # a sweep directory: every member, then the summary
         return _analyze_sweep(args)
     paths = _analyze_targets(args.paths)
@@ -273,6 +276,12 @@ def _exit_interrupted(command: str, what: str, code: int = 130) -> None:
     os._exit(code)
 
 
+def _interruptible() -> None:
+    """From here on a command may write: Ctrl-C raises KeyboardInterrupt (or the run's own stop
+    handler takes it) instead of the direct exit of the start."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv=None) -> int:
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     code = _main(argv)
@@ -287,14 +296,14 @@ def _main(argv=None) -> int:
     args = _parser().parse_args(argv)
     warnings.simplefilter("ignore", FutureWarning)
     signal.signal(signal.SIGTERM, lambda *_: _exit_interrupted(args.command, "by SIGTERM", 143))
-    # A Ctrl-C while JAX loads can land in a callback that swallows KeyboardInterrupt: exit directly.
+    # A Ctrl-C while JAX loads, or anywhere before a command writes, can land in a callback (the GC's,
+    # XLA's) that swallows KeyboardInterrupt: exit directly until the command takes signals over.
     signal.signal(signal.SIGINT, lambda *_: _exit_interrupted(args.command, "while starting; nothing was written"))
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the command is the whole program: float64 by default
     if getattr(args, "cpu_devices", 1) > 1:
         jax.config.update("jax_num_cpu_devices", args.cpu_devices)  # before any backend starts
-    signal.signal(signal.SIGINT, signal.default_int_handler)
     from dipjax import driver
 
     try:
