@@ -101,6 +101,17 @@ def wall_times() -> dict:
 RESULTS = pathlib.Path(__file__).parent.parent / "benchmarks" / "results" / "paper"
 
 
+def earlier_replicas() -> tuple[dict, dict]:
+    """The rows of this size's replicas.json and the command that made each ({} when there is none):
+    `replicas PHI ...` adds its rows to them, so the runs of one phi need not be repeated for another."""
+    path = RESULTS / size() / "replicas.json"
+    if not path.exists():
+        return {}, {}
+    old = json.loads(path.read_text())
+    made_by = old["meta"].get("made_by") or {row: old["meta"]["command"] for row in old["data"]}
+    return old["data"], made_by
+
+
 def skip_steps() -> int:
     """Transient dropped before averaging: the first fifth of the run (the paper drops 100 steps)."""
     return settings()["steps"] // 5
@@ -120,9 +131,10 @@ def value(results: dict, name: str):
     return np.asarray(r["value"]), (None if r.get("error") is None else np.asarray(r["error"]))
 
 
-def save(name: str, data: dict, fig=None, command=None) -> None:
+def save(name: str, data: dict, fig=None, command=None, made_by=None) -> None:
     """Store a figure's numbers (and PNG) under benchmarks/results/paper/<size>/ (not in CI's small size),
-    with the command that made them (default: executing a notebook)."""
+    with the command that made them (default: executing a notebook); made_by: {row: command} where the
+    rows were made by different commands."""
     if size() == "small":
         return
     out = RESULTS / size()
@@ -131,6 +143,11 @@ def save(name: str, data: dict, fig=None, command=None) -> None:
                 dipjax=dipjax.__version__, device=str(jax.devices()[0]), dtype="float64",
                 command=command or f"DIPJAX_SIZE={size()} python notebooks/src/execute.py notebooks/<notebook>.ipynb",
                 run_wall_s=wall_times())
+    if made_by:  # rows made earlier keep the wall times of their runs, whose cache may be gone
+        meta["made_by"] = made_by
+        if (out / f"{name}.json").exists():
+            earlier = json.loads((out / f"{name}.json").read_text())["meta"].get("run_wall_s", {})
+            meta["run_wall_s"] = {**earlier, **meta["run_wall_s"]}
     with open(out / f"{name}.json", "w") as fh:
         json.dump(dict(meta=meta, data=data), fh, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     if fig is not None:
@@ -143,14 +160,17 @@ if __name__ == "__main__":
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
     if which[0] == "replicas":  # python notebooks/paper_runs.py replicas PHI [PHI ...]
-        table = {}
+        command = f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}"
+        table, made_by = earlier_replicas()
         for phi in map(float, which[1:]):
             r = replicas(phi)
             table[f"phi{phi:g}"] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
                                             chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
+            made_by[f"phi{phi:g}"] = command
             print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
                   f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
-        save("replicas", table, command=f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}")
+            table = dict(sorted(table.items(), key=lambda kv: float(kv[0][3:])))
+            save("replicas", table, command=command, made_by=made_by)   # after each phi: hours of runs
         sys.exit()
     if "phi" in which:
         for phi in s["phis"]:
