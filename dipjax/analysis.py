@@ -115,6 +115,9 @@ REGISTRY: dict[str, Observable] = {
     "vacf": Observable(frozenset({"vacf"}), "1", "velocity autocorrelation C_uu per component, 1 at lag 0"),
     "relaxation_time": Observable(frozenset({"vacf"}), TIME_UNITS,
                                   "time of the first global minimum of C_uu, (x, z) components"),
+    "crossover_time": Observable(frozenset({"msd", "vacf"}), TIME_UNITS,
+                                 "time where the MSD's ballistic and diffusive asymptotes meet, 2D/<u^2>, (x, z) "
+                                 "components; NaN where the lags kept do not reach the diffusive regime"),
 }
 OBSERVABLES = tuple(REGISTRY)
 
@@ -520,9 +523,14 @@ def analyze(trajectory, scene: Scene | None = None, observables=None, *, skip: i
             results["entropy"] = dict(
                 value=np.asarray(obs.normalized_entropy_deviation(jnp.asarray(g), jnp.asarray(mask))), error=None,
                 **meta, shannon=np.asarray(obs.shannon_entropy(jnp.asarray(g), jnp.asarray(mask))))
-    if "msd" in observables:
+    if "msd" in states:
         t, m = acc["msd"].finalize(states["msd"])
-        results["msd"] = dict(value=np.asarray(m), error=None, step=None, time=np.asarray(t))
+        if "msd" in observables:
+            results["msd"] = dict(value=np.asarray(m), error=None, step=None, time=np.asarray(t))
+        if "crossover_time" in observables:
+            u2 = obs.correlator_lag_zero(states["vacf"])
+            t_c = [float(obs.crossover_time(t, m[:, d], u2[d])) for d in (0, 2)]
+            results["crossover_time"] = dict(value=np.asarray(t_c), error=None, **meta, components=("x", "z"))
     if "vacf" in states:
         t, c = (np.asarray(a) for a in acc["vacf"].finalize(states["vacf"]))
         if "vacf" in observables:
@@ -681,7 +689,7 @@ def format_summary(results: dict, header: str) -> str:
         elif v.shape == (3, 3) and e is not None:
             text = "diag " + "  ".join(f"{a} {v[i, i]:.4g} +- {e[i, i]:.2g}" for i, a in enumerate(("xx", "yy", "zz")))
             text += mark
-        elif name == "relaxation_time":
+        elif name in ("relaxation_time", "crossover_time"):
             text = "x {:.4g}  z {:.4g}".format(*v.tolist())
         else:
             text = f"array {v.shape}"

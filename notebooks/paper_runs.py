@@ -7,7 +7,9 @@ Sizes (environment variable DIPJAX_SIZE):
           Lz = 2/chi with walls), 10000 steps.
 A run already in the cache with the same parameters is reused, so the notebooks share runs.
 `python notebooks/paper_runs.py [phi] [chi]` makes the runs; `python notebooks/paper_runs.py replicas
-PHI ...` combines REPLICA_SEEDS independent runs per phi (errors from their spread) into replicas.json.
+PHI ...` combines REPLICA_SEEDS independent runs per phi (errors from their spread) into replicas.json;
+`python notebooks/paper_runs.py crossover PHI ...` measures the crossover time on one long run per phi
+(LONG_RUN) into crossover.json.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import pathlib
 import time
 
 import jax
+import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import dipjax  # noqa: E402
@@ -60,11 +63,17 @@ def scene_for(phi: float, chi: float | None = None) -> Scene:
     return Scene.create(n, (lxy, lxy, lz), walls=True, dt=DT)
 
 
-def run(phi: float, chi: float | None = None, seed: int = 0) -> pathlib.Path:
-    """Path of the cached run at (phi, chi, seed), simulated first if it is not in the cache."""
-    s = settings()
+def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None = None,
+        save_every: int | None = None) -> pathlib.Path:
+    """Path of the cached run at (phi, chi, seed), simulated first if it is not in the cache; steps and
+    save_every default to the size's."""
+    s = dict(settings())
+    s["steps"] = s["steps"] if steps is None else int(steps)
+    s["save_every"] = s["save_every"] if save_every is None else int(save_every)
     scene = scene_for(phi, chi)
     tag = f"phi{phi:g}_" + ("periodic" if chi is None else f"chi{chi:g}") + f"_n{scene.n}_steps{s['steps']}_seed{seed}"
+    if s["save_every"] != SIZES[size()]["save_every"]:
+        tag += f"_every{s['save_every']}"
     CACHE.mkdir(parents=True, exist_ok=True)
     path = CACHE / f"{tag}.h5"
     done = CACHE / f"{tag}.json"
@@ -79,6 +88,29 @@ def run(phi: float, chi: float | None = None, seed: int = 0) -> pathlib.Path:
     done.write_text(json.dumps(dict(phi=phi, chi=chi, seed=seed, n=scene.n, steps=s["steps"], dt=DT,
                                     wall_s=round(time.perf_counter() - t0, 1))))
     return path
+
+
+#: The runs of `crossover`, 6x the size's length (t = 300 at the paper's size): the MSD must turn
+#: diffusive well inside the lag window (at phi 0.1, C_uu is still 0.2-0.3 at t = 20), and the
+#: crossover time's fit starts at a quarter of the largest lag.
+LONG_RUN = dict(factor=6, save_every=50)
+
+
+def long_run(phi: float) -> pathlib.Path:
+    """The cached long run (seed 0, periodic) of `crossover` at phi."""
+    return run(phi, None, 0, steps=LONG_RUN["factor"] * settings()["steps"], save_every=LONG_RUN["save_every"])
+
+
+def crossover(phi: float) -> dict:
+    """Crossover and first-minimum relaxation times, (x, z), of the long run at phi (transient: its
+    first fifth)."""
+    path = long_run(phi)
+    res = dipjax.analyze(str(path), observables=("crossover_time", "relaxation_time", "vacf"),
+                         skip=LONG_RUN["factor"] * skip_steps())
+    t, c = res["vacf"]["time"], res["vacf"]["value"]
+    return dict(crossover_time=res["crossover_time"]["value"], relaxation_time=res["relaxation_time"]["value"],
+                steps=LONG_RUN["factor"] * settings()["steps"], lag_max=float(t[np.isfinite(c[:, 0])][-1]),
+                vacf_at={f"{x:g}": np.interp(x, t, c[:, 0]).round(4).tolist() for x in (5.0, 10.0, 20.0, 40.0)})
 
 
 #: Independent packings (seeds 0 .. REPLICA_SEEDS - 1) per phi of `replicas`.
@@ -101,10 +133,11 @@ def wall_times() -> dict:
 RESULTS = pathlib.Path(__file__).parent.parent / "benchmarks" / "results" / "paper"
 
 
-def earlier_replicas() -> tuple[dict, dict]:
-    """The rows of this size's replicas.json and the command that made each ({} when there is none):
-    `replicas PHI ...` adds its rows to them, so the runs of one phi need not be repeated for another."""
-    path = RESULTS / size() / "replicas.json"
+def earlier_rows(name: str) -> tuple[dict, dict]:
+    """The rows of this size's <name>.json and the command that made each ({} when there is none):
+    `replicas PHI ...` and `crossover PHI ...` add their rows to them, so the runs of one phi need not
+    be repeated for another."""
+    path = RESULTS / size() / f"{name}.json"
     if not path.exists():
         return {}, {}
     old = json.loads(path.read_text())
@@ -159,18 +192,23 @@ if __name__ == "__main__":
 
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
-    if which[0] == "replicas":  # python notebooks/paper_runs.py replicas PHI [PHI ...]
+    if which[0] in ("replicas", "crossover"):  # python notebooks/paper_runs.py replicas|crossover PHI [PHI ...]
         command = f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}"
-        table, made_by = earlier_replicas()
+        table, made_by = earlier_rows(which[0])
         for phi in map(float, which[1:]):
-            r = replicas(phi)
-            table[f"phi{phi:g}"] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
-                                            chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
+            if which[0] == "replicas":
+                r = replicas(phi)
+                table[f"phi{phi:g}"] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
+                                                chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
+                print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
+                      f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
+            else:
+                table[f"phi{phi:g}"] = row = crossover(phi)
+                print(f"phi={phi:g}  crossover time (x, z) = {row['crossover_time']}, first minimum of C_uu = "
+                      f"{row['relaxation_time']}", flush=True)
             made_by[f"phi{phi:g}"] = command
-            print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
-                  f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
             table = dict(sorted(table.items(), key=lambda kv: float(kv[0][3:])))
-            save("replicas", table, command=command, made_by=made_by)   # after each phi: hours of runs
+            save(which[0], table, command=command, made_by=made_by)   # after each phi: hours of runs
         sys.exit()
     if "phi" in which:
         for phi in s["phis"]:

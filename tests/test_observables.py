@@ -600,6 +600,42 @@ def test_msd_ballistic_then_diffusive(ou):
     np.testing.assert_allclose(mf[5], direct[0], rtol=1e-9)
 
 
+def test_crossover_time_of_ornstein_uhlenbeck_motion(ou):
+    """t_c = 2 D / <u^2> against the exact value of the summed AR(1): the MSD's diffusive slope per
+    frame is dt^2 sigma^2 (1 + rho) / (1 - rho), so t_c = dt (1 + rho) / (1 - rho) (2 tau as dt -> 0)."""
+    u, rho, tau = ou
+    dt = 0.1
+    x = np.cumsum(u * dt, axis=0)
+    exact = dt * (1 + rho) / (1 - rho)
+    t, m = ob.msd(x, dt, max_lag=240)
+    u2 = np.mean(u**2, axis=(0, 1))
+    t_c = np.array([float(ob.crossover_time(t, m[:, d], u2[d])) for d in range(3)])
+    # the fit runs over lags 60-120 frames (12-24 tau; the residual curvature, exp(-12), is nothing)
+    # of 3000 frames x 150 particles: the slope of a difference of MSDs 60 lags apart has a ~5%
+    # statistical error per component (the three components here: 0.95-1.07 of exact), so 20% per
+    # component and 10% on their mean are 4 and 3.5 sigma.
+    np.testing.assert_allclose(t_c, exact, rtol=0.2)
+    assert abs(np.mean(t_c) / exact - 1) < 0.1
+    assert abs(exact / (2 * tau * dt) - 1) < 0.01      # ... which is twice the correlation time
+    # the streaming correlators give the same, with <u^2> from the VACF's lag-0 value (half the frames:
+    # ~7% error, so 30% is 4 sigma)
+    msd_acc = ob.correlator_accumulator("msd", 240, u.shape[1], dt)
+    vacf_acc = ob.correlator_accumulator("vacf", 240, u.shape[1], dt)
+    sm = jax.lax.scan(lambda s, f: (msd_acc.update(s, f), None), msd_acc.init(), x[:1500])[0]
+    sv = jax.lax.scan(lambda s, f: (vacf_acc.update(s, f), None), vacf_acc.init(), u[:1500])[0]
+    np.testing.assert_allclose(ob.correlator_lag_zero(sv), np.mean(u[:1500] ** 2, axis=(0, 1)), rtol=1e-12)
+    ts, ms = msd_acc.finalize(sm)
+    np.testing.assert_allclose(float(ob.crossover_time(ts, ms[:, 2], ob.correlator_lag_zero(sv)[2])), exact, rtol=0.3)
+    # a lag window that ends before the diffusive regime (fit from 2.5 tau): no answer, not a wrong one
+    t_short, m_short = ob.msd(x, dt, max_lag=10)
+    assert np.isnan(ob.crossover_time(t_short, m_short[:, 0], u2[0]))
+    # lags not reached (NaN) are ignored: the largest reached lag sets the fit window
+    m_cut = np.where(np.arange(480)[:, None] < 240, np.pad(m, ((0, 240), (0, 0))), np.nan)
+    np.testing.assert_allclose(ob.crossover_time(np.arange(480) * dt, m_cut[:, 0], u2[0]), t_c[0], rtol=1e-12)
+    with pytest.raises(ValueError, match="same length"):
+        ob.crossover_time(t, m[:5, 0], 1.0)
+
+
 def test_relaxation_time_of_noisy_damped_oscillation():
     tau, omega = 2.0, 2.0
     t = np.linspace(0, 10, 1001)

@@ -1,5 +1,6 @@
 """Dynamics (paper section III.A): mean-square displacement, velocity autocorrelation, the relaxation
-time, nearest-neighbour distances and the mean gap, and a streaming correlator (correlator_accumulator).
+time (first minimum of C_uu) and the crossover time (where the MSD's asymptotes meet), nearest-neighbour
+distances and the mean gap, and a streaming correlator (correlator_accumulator).
 
 Units: lengths in sphere radii a, times in eta / (eps E0^2), velocities in eps a E0^2 / eta.
 """
@@ -157,6 +158,49 @@ def relaxation_time(t, c, *, window=None, nsigma=3.0, noise=None):
                             window=window)
 
 
+#: Lags of the diffusive fit of crossover_time, as fractions of the largest lag reached: long enough
+#: to be diffusive, short enough that many time origins enter each lag.
+CROSSOVER_FIT = (0.25, 0.5)
+#: The fit must start at this many crossover times or later: for C_uu = exp(-t/tau) (t_c = 2 tau)
+#: the MSD slope there is 1 - exp(-3) = 95% of its diffusive value and 99.75% at the window's end.
+CROSSOVER_FIT_START = 1.5
+
+
+def crossover_time(t, msd_component, mean_square_velocity):
+    """Crossover time t_c = 2 D / <u^2> of one component: where the ballistic asymptote <u^2> t^2 of
+    the MSD meets its diffusive one 2 D t (the paper's "relaxation time (also known as crossover
+    time)", section III.A). It equals twice the integral of the normalised C_uu: 2 tau for
+    C_uu = exp(-t / tau).
+
+    D is half the least-squares slope of the MSD over lags CROSSOVER_FIT of the largest lag with a
+    value (an intercept absorbs the MSD's offset). NaN when the MSD there is not yet diffusive (the
+    fit starts before CROSSOVER_FIT_START t_c: run longer, or keep more lags) or D <= 0.
+    t (L,) time; msd_component (L,) in a^2, NaN at lags not reached; mean_square_velocity scalar
+    <u_i^2> (eps a E0^2 / eta)^2 -> scalar time (eta / (eps E0^2)).
+    """
+    t = jnp.asarray(t, jnp.result_type(float))
+    m = jnp.asarray(msd_component, t.dtype)
+    if t.ndim != 1 or m.shape != t.shape or t.shape[0] < 8:
+        raise ValueError(f"t and msd_component must be 1-D of the same length >= 8, got {t.shape} and {m.shape}")
+    return _crossover_core(t, m, jnp.asarray(mean_square_velocity, t.dtype))
+
+
+@jax.jit
+def _crossover_core(t, m, u2):
+    reached = jnp.isfinite(m)
+    t_max = jnp.max(jnp.where(reached, t, -jnp.inf))
+    lo, hi = CROSSOVER_FIT[0] * t_max, CROSSOVER_FIT[1] * t_max
+    w = (reached & (t >= lo) & (t <= hi)).astype(t.dtype)
+    count = jnp.sum(w)
+    mean_t = jnp.sum(w * t) / jnp.maximum(count, 1.0)
+    mean_m = jnp.sum(w * jnp.where(reached, m, 0.0)) / jnp.maximum(count, 1.0)
+    dt, dm = t - mean_t, jnp.where(reached, m, 0.0) - mean_m
+    slope = jnp.sum(w * dt * dm) / jnp.maximum(jnp.sum(w * dt * dt), jnp.finfo(t.dtype).tiny)
+    t_c = slope / u2                                            # 2 D / <u^2>, with 2 D the slope
+    ok = (count >= 3) & (slope > 0) & (u2 > 0) & (lo >= CROSSOVER_FIT_START * t_c)
+    return jnp.where(ok, t_c, jnp.nan)
+
+
 @functools.partial(jax.jit, static_argnames=("chunk",))
 def _nearest_core(positions, box, chunk):
     def body(carry, R, valid, _):
@@ -226,6 +270,12 @@ def correlator_accumulator(kind, window, n, dt_frame, dtype=None) -> Accumulator
         return jnp.arange(window) * jnp.asarray(dt_frame, dtype), val
 
     return Accumulator(init, update, finalize)
+
+
+def correlator_lag_zero(state: CorrelatorState):
+    """The unnormalised lag-0 value of a correlator per component, (3,): <u_i^2> for 'vacf' (the
+    normalisation its finalize divides out), 0 for 'msd'; NaN before the first frame."""
+    return jnp.where(state.counts[0] > 0, state.sums[0] / jnp.maximum(state.counts[0], 1), jnp.nan)
 
 
 @functools.partial(jax.jit, static_argnames=("kind",))
