@@ -116,7 +116,7 @@ REGISTRY: dict[str, Observable] = {
     "relaxation_time": Observable(frozenset({"vacf"}), TIME_UNITS,
                                   "time of the first global minimum of C_uu, (x, z) components"),
     "crossover_time": Observable(frozenset({"msd", "vacf"}), TIME_UNITS,
-                                 "time where the MSD's ballistic and diffusive asymptotes meet, 2D/<u^2>, (x, z) "
+                                 "time where the MSD's ballistic and diffusive asymptotes meet, 2D/<u^2>, (x, y, z) "
                                  "components; NaN where the lags kept do not reach the diffusive regime"),
 }
 OBSERVABLES = tuple(REGISTRY)
@@ -529,8 +529,8 @@ def analyze(trajectory, scene: Scene | None = None, observables=None, *, skip: i
             results["msd"] = dict(value=np.asarray(m), error=None, step=None, time=np.asarray(t))
         if "crossover_time" in observables:
             u2 = obs.correlator_lag_zero(states["vacf"])
-            t_c = [float(obs.crossover_time(t, m[:, d], u2[d])) for d in (0, 2)]
-            results["crossover_time"] = dict(value=np.asarray(t_c), error=None, **meta, components=("x", "z"))
+            t_c = [float(obs.crossover_time(t, m[:, d], u2[d])) for d in range(3)]
+            results["crossover_time"] = dict(value=np.asarray(t_c), error=None, **meta, components=("x", "y", "z"))
     if "vacf" in states:
         t, c = (np.asarray(a) for a in acc["vacf"].finalize(states["vacf"]))
         if "vacf" in observables:
@@ -689,8 +689,8 @@ def format_summary(results: dict, header: str) -> str:
         elif v.shape == (3, 3) and e is not None:
             text = "diag " + "  ".join(f"{a} {v[i, i]:.4g} +- {e[i, i]:.2g}" for i, a in enumerate(("xx", "yy", "zz")))
             text += mark
-        elif name in ("relaxation_time", "crossover_time"):
-            text = "x {:.4g}  z {:.4g}".format(*v.tolist())
+        elif "components" in r and v.ndim == 1 and len(r["components"]) == v.size:
+            text = "  ".join(f"{a} {x:.4g}" for a, x in zip(r["components"], v.tolist()))
         else:
             text = f"array {v.shape}"
         if r.get("units") and r["units"] != "1":

@@ -28,11 +28,12 @@ from dipjax import Scene, packing  # noqa: E402
 from dipjax.scene import SPHERE_VOLUME  # noqa: E402
 
 SIZES = {
-    "small": dict(n=120, steps=300, phis=(0.1, 0.3), chis=(0.1, 0.2), chi_phis=(0.1,), save_every=10),
+    "small": dict(n=120, steps=300, phis=(0.1, 0.3), chis=(0.1, 0.2), chi_phis=(0.1,), save_every=10, long_phis=(0.1,)),
     "medium": dict(n=200, steps=2000, phis=(0.05, 0.1, 0.2, 0.3, 0.4, 0.5), chis=(0.05, 0.1, 0.15, 0.2, 0.25),
-                   chi_phis=(0.05, 0.1, 0.2), save_every=10),
+                   chi_phis=(0.05, 0.1, 0.2), save_every=10, long_phis=(0.1, 0.3)),
     "paper": dict(n=None, steps=10000, phis=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6),
-                  chis=(0.05, 0.1, 0.15, 0.2, 0.25), chi_phis=(0.05, 0.1, 0.15, 0.2, 0.25), save_every=10),
+                  chis=(0.05, 0.1, 0.15, 0.2, 0.25), chi_phis=(0.05, 0.1, 0.15, 0.2, 0.25), save_every=10,
+                  long_phis=(0.05, 0.1, 0.2, 0.3, 0.4)),
 }
 DT = 0.005
 PAPER_BOX = 20.0
@@ -102,15 +103,20 @@ def long_run(phi: float) -> pathlib.Path:
 
 
 def crossover(phi: float) -> dict:
-    """Crossover and first-minimum relaxation times, (x, z), of the long run at phi (transient: its
-    first fifth)."""
+    """Crossover times (x, y, z; their transverse mean and z) and first-minimum relaxation times (x, z)
+    of the long run at phi (transient: its first fifth)."""
     path = long_run(phi)
     res = dipjax.analyze(str(path), observables=("crossover_time", "relaxation_time", "vacf"),
                          skip=LONG_RUN["factor"] * skip_steps())
     t, c = res["vacf"]["time"], res["vacf"]["value"]
+    lag_max = float(t[np.isfinite(c[:, 0])][-1])
+    x, y, z = res["crossover_time"]["value"]
     return dict(crossover_time=res["crossover_time"]["value"], relaxation_time=res["relaxation_time"]["value"],
-                steps=LONG_RUN["factor"] * settings()["steps"], lag_max=float(t[np.isfinite(c[:, 0])][-1]),
-                vacf_at={f"{x:g}": np.interp(x, t, c[:, 0]).round(4).tolist() for x in (5.0, 10.0, 20.0, 40.0)})
+                # x and y are equivalent: their mean, with half their difference as a rough error
+                transverse=float(np.mean([x, y])), transverse_error=float(abs(x - y) / 2), field=float(z),
+                steps=LONG_RUN["factor"] * settings()["steps"], lag_max=lag_max,
+                vacf_at={f"{x:g}": round(float(np.interp(x, t, c[:, 0])), 4) for x in (5.0, 10.0, 20.0, 40.0)
+                         if x <= lag_max})
 
 
 #: Independent packings (seeds 0 .. REPLICA_SEEDS - 1) per phi of `replicas`.
