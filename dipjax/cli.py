@@ -216,15 +216,16 @@ packings; tau from the in-scan series in save intervals of 50 steps; steps after
 benchmarks/results/coverage.json):
 
   phi   N    runs x steps  transient  tau(Pi) steps [time]  converged  Pi (eps E0^2)  steps for 10%  for 1%
-  0.1   100   40 x 22000       500   691 [6.9]               5/40      4.17e-04          34536   608984
+  0.1   100   40 x 60000       500   902 [9]                28/40      4.14e-04          45086   483786
   0.2   100    4 x 3000        500   182 [1.8]               0/4       7.98e-04           9120   115379
   0.3   100    4 x 3000        500   205 [2.1]               0/4      -7.71e-04          46255  4625549
   0.4   100   40 x 22000      1500   1225 [12]               0/40     -7.01e-03          61247  1361065
   0.5   100    4 x 3000        500   168 [1.7]               0/4      -5.23e-03           8391   649436
 
-Where few runs are converged, tau and the lengths above are lower bounds: tau(Pi) grew from 410 to
-691 steps (phi 0.1) and from 353 to 1225 (phi 0.4) when the runs grew from 8000 and 6000 steps to
-22000, and the replicas scatter 1.2-2.5x more than their single-run errors. Larger N averages over
+Where few runs are converged, tau and the lengths above are lower bounds: at phi 0.4, tau(Pi) grew from
+353 to 1225 steps when the runs grew from 6000 to 22000 steps, and at phi 0.1 from 410 (8000 steps) to
+691 (22000) and 902 (60000, where 28/40 runs converged and the 1- and 2-sigma intervals covered 69% and
+91%, as honest errors do). Larger N averages over
 more pairs per frame; these lengths were not measured at other N."""
 
 

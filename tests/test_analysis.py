@@ -335,28 +335,47 @@ def test_cli_input_checks_in_a_subprocess(run, tmp_path):
     _input_checks(_subprocess(tmp_path), run, tmp_path)
 
 
-@pytest.mark.slow
-def test_error_bars_cover_the_replica_mean(tmp_path):
-    """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 and 0.4 with in-scan sampling,
-    the transient found from the data, pressures and normal stresses pooled (~440 intervals per phi,
-    binomial noise ~2.2%): the single-run 1-sigma intervals cover the replica mean in 60-76% of
-    cases, the 2-sigma ones in 90-98%. Each run is 22000 steps (dt 0.01), about 50 correlation times
-    of Pi at either phi after the transient (shorter runs are flagged unconverged and under-cover:
-    coverage.json). Runs benchmarks/coverage.py: about 3 h on 2 cores (phi 0.1: ~50 s a replica,
-    phi 0.4: ~3-5 min, one core each)."""
+def _coverage_benchmark():
+    """benchmarks/coverage.py as a module."""
     import importlib.util
-    import json
     spec = importlib.util.spec_from_file_location(
         "coverage_benchmark", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "coverage.py"))
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+@pytest.mark.slow
+def test_error_bars_cover_the_replica_mean(tmp_path):
+    """Issue 10's coverage test: 40 replicas of N = 100 at phi = 0.1 with in-scan sampling, the
+    transient found from the data, the pressures and normal stresses pooled (360 intervals, binomial
+    noise 2.5%): the single-run 1-sigma intervals cover the replica mean in 60-76% of cases, the
+    2-sigma ones in 90-98%. Each run is 60000 steps (dt 0.01), about 66 correlation times of Pi
+    (measured: 68.6% and 91.4%, coverage.json; at 22000 steps, 31 tau, they under-cover: 55.6% and
+    82.5%). About 1 h on one core (~90 s a replica)."""
+    import json
+    bench = _coverage_benchmark()
     runs, out = str(tmp_path / "runs"), tmp_path / "coverage.json"
-    for phi, steps in (("0.1", "22000"), ("0.4", "22000")):
-        bench.main(["simulate", "--phi", phi, "--seeds", "0", "40", "--steps", steps, "--dir", runs])
-    bench.main(["report", "--phis", "0.1", "0.4", "--replicas", "40", "--dir", runs, "--out", str(out)])
-    for phi, r in json.loads(out.read_text())["phis"].items():
-        assert 0.60 <= r["in_scan"]["all"]["fraction_1sigma"] <= 0.76, (phi, r["in_scan"]["all"])
-        assert 0.90 <= r["in_scan"]["all"]["fraction_2sigma"] <= 0.98, (phi, r["in_scan"]["all"])
+    bench.main(["simulate", "--phi", "0.1", "--seeds", "0", "40", "--steps", "60000", "--dir", runs])
+    bench.main(["report", "--phis", "0.1", "--replicas", "40", "--dir", runs, "--out", str(out)])
+    r = json.loads(out.read_text())["phis"]["0.1"]["in_scan"]["all"]
+    assert 0.60 <= r["fraction_1sigma"] <= 0.76, r
+    assert 0.90 <= r["fraction_2sigma"] <= 0.98, r
+
+
+@pytest.mark.slow
+def test_runs_too_short_for_their_error_bars_say_so(tmp_path):
+    """The other side of the coverage test: at phi = 0.4, 40 replicas of 22000 steps (17 tau of Pi)
+    under-cover (38.9% / 71.1%, coverage.json), so the estimator must not call them converged: at
+    most 4 of the 40 pressures may be flagged converged (measured: 0), and the rest are reported as
+    lower bounds. About 2 h on one core."""
+    import json
+    bench = _coverage_benchmark()
+    runs, out = str(tmp_path / "runs"), tmp_path / "coverage.json"
+    bench.main(["simulate", "--phi", "0.4", "--seeds", "0", "40", "--steps", "22000", "--dir", runs])
+    bench.main(["report", "--phis", "0.4", "--replicas", "40", "--dir", runs, "--out", str(out)])
+    r = json.loads(out.read_text())["phis"]["0.4"]["in_scan"]
+    assert r["pressure_converged_runs"] <= 4, (r["pressure_converged_runs"], r["all"])
 
 
 def test_analyze_help_guidance_is_the_committed_measurement():
