@@ -36,7 +36,8 @@ def notebook(title, intro, cells):
 DYNAMICS = notebook(
     "Suspension dynamics: MSD, velocity autocorrelation, relaxation time, mean gap (paper Figs. 1-4)",
     "Periodic suspensions at several volume fractions, DEP + ICEP with the near field (the paper's method).",
-    [("code", """res = {phi: pr.analyze(phi, observables=("msd", "vacf", "relaxation_time", "mean_gap")) for phi in S["phis"]}
+    [("code", """res = {phi: pr.analyze(phi, observables=("msd", "vacf", "relaxation_time", "crossover_time", "mean_gap"))
+       for phi in S["phis"]}
 fig = dplot.msd({f"phi={phi:g}": (r["msd"]["time"], r["msd"]["value"]) for phi, r in res.items()})
 fig2 = dplot.velocity_autocorrelation({f"phi={phi:g}": (r["vacf"]["time"], r["vacf"]["value"]) for phi, r in res.items()})
 display(fig, fig2)"""),
@@ -55,6 +56,40 @@ for p, t, g, e in zip(phis, tau, gap, gap_err):
     print(f"phi={p:5.3f}  tau_x={t[0]:.3g}  tau_z={t[1]:.3g}  mean gap={g:.4g} +- {e:.2g}  "
           f"(gap converged: {res[p]['mean_gap']['converged']})")
 pr.save("dynamics", dict(phi=phis, relaxation_time_xz=tau, mean_gap=gap, mean_gap_error=gap_err), fig3)"""),
+     ("md", "Crossover time t_c = 2D/<u^2>, where the MSD's ballistic and diffusive asymptotes meet (the paper's\n"
+            "\"relaxation time (also known as crossover time)\"; `crossover_time`). The runs above are too short for it\n"
+            "at low phi (C_uu is still 0.2-0.3 at t = 20 at phi = 0.1), so one run 6x longer per phi gives it\n"
+            "(`python notebooks/paper_runs.py crossover PHI ...` makes them); open markers: the runs above, where their\n"
+            "lags reach the diffusive regime. NaN: not reached."),
+     ("code", """long_phis = np.array(S["long_phis"])
+cross = {f"phi{p:g}": pr.crossover(p) for p in long_phis}
+rows = [cross[f"phi{p:g}"] for p in long_phis]
+tr, tr_err, tz = (np.array([r[k] for r in rows]) for k in ("transverse", "transverse_error", "field"))
+tc = np.array([res[p]["crossover_time"]["value"] for p in phis])       # (x, y, z) of the runs above
+t_long, t_short = pr.LONG_RUN["factor"] * S["steps"] * S["dt"], S["steps"] * S["dt"]
+fig4, ax = plt.subplots(figsize=(4.8, 3.4))
+ax.errorbar(long_phis, tr, yerr=tr_err, marker="o", label=f"transverse (x, y), t = {t_long:g}")
+ax.plot(long_phis, tz, "s-", label=f"field (z), t = {t_long:g}")
+ax.plot(phis, tc[:, :2].mean(axis=1), "o", mfc="none", color="C0", label=f"transverse, t = {t_short:g}")
+ax.plot(phis, tc[:, 2], "s", mfc="none", color="C1", label=f"field, t = {t_short:g}")
+ok = np.isfinite(tr)
+if ok.sum() >= 2:   # the paper's semi-dilute slope, through the first finite point, for the eye
+    ref = np.array([long_phis[ok][0], 0.35])
+    ax.plot(ref, tr[ok][0] * (ref / ref[0]) ** -1.0, "k:", lw=1, label="slope -1 (paper, 0.05-0.35)")
+ax.set_xscale("log"); ax.set_yscale("log")
+ax.set_xlabel("phi"); ax.set_ylabel("crossover time 2D/<u^2>"); ax.legend(fontsize=7)
+fig4.tight_layout()
+for p, r in zip(long_phis, rows):
+    print(f"phi={p:5.3f}  t_c transverse={r['transverse']:.3g} +- {r['transverse_error']:.2g} (x, y: "
+          f"{r['crossover_time'][0]:.3g}, {r['crossover_time'][1]:.3g})  field={r['field']:.3g}  "
+          f"first minimum of C_uu x={r['relaxation_time'][0]:.3g} z={r['relaxation_time'][1]:.3g}  "
+          f"(lags to {r['lag_max']:g}; C_xx at t = 5, 10, 20, 40: {r['vacf_at']})")
+for name, v in (("transverse", tr), ("field", tz)):
+    good = np.isfinite(v)
+    if good.sum() >= 2:
+        print(f"local slopes d ln t_c / d ln phi, {name}:",
+              np.round(np.diff(np.log(v[good])) / np.diff(np.log(long_phis[good])), 2).tolist())
+pr.save("crossover", cross, fig4)"""),
      ("md", "The paper reports tau ~ phi^-0.5 (dilute), ~phi^-1 (semi-dilute), a rise between phi = 0.35 and 0.475, and\n"
             "h ~ phi^-1/3 in the dilute regime. Compare with the printed numbers: they are what dipjax measured.")])
 
