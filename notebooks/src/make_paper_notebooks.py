@@ -76,7 +76,10 @@ ok = np.isfinite(tr)
 if ok.sum() >= 2:   # the paper's semi-dilute slope, through the first finite point, for the eye
     ref = np.array([long_phis[ok][0], 0.35])
     ax.plot(ref, tr[ok][0] * (ref / ref[0]) ** -1.0, "k:", lw=1, label="slope -1 (paper, 0.05-0.35)")
-ax.set_xscale("log"); ax.set_yscale("log")
+if np.any(np.isfinite(np.concatenate([tr, tz, tc.ravel()]))):
+    ax.set_xscale("log"); ax.set_yscale("log")
+else:   # small runs: none reaches the diffusive regime
+    ax.text(0.5, 0.5, "no run reaches the diffusive regime", transform=ax.transAxes, ha="center")
 ax.set_xlabel("phi"); ax.set_ylabel("crossover time 2D/<u^2>"); ax.legend(fontsize=7)
 fig4.tight_layout()
 for p, r in zip(long_phis, rows):
