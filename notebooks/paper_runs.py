@@ -151,6 +151,12 @@ def earlier_rows(name: str) -> tuple[dict, dict]:
     return old["data"], made_by
 
 
+def row_order(key: str) -> tuple:
+    """Sort key of a results row named phi<phi>[_chi<chi>]: by phi, periodic first, then by chi."""
+    phi, _, chi = key[3:].partition("_chi")
+    return float(phi), -1.0 if not chi else float(chi)
+
+
 def skip_steps() -> int:
     """Transient dropped before averaging: the first fifth of the run (the paper drops 100 steps)."""
     return settings()["steps"] // 5
@@ -198,23 +204,34 @@ if __name__ == "__main__":
 
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
-    if which[0] in ("replicas", "crossover"):  # python notebooks/paper_runs.py replicas|crossover PHI [PHI ...]
+    if which[0] in ("replicas", "crossover"):
+        # python notebooks/paper_runs.py replicas PHI [PHI ...] [--chi CHI]  |  crossover PHI [PHI ...]
         command = f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}"
-        table, made_by = earlier_rows(which[0])
-        for phi in map(float, which[1:]):
+        args = which[1:]
+        chi = None
+        if "--chi" in args:
+            k = args.index("--chi")
+            chi, args = float(args[k + 1]), args[:k] + args[k + 2:]
+        rows, made = {}, {}
+        for phi in map(float, args):
+            key = f"phi{phi:g}" + ("" if chi is None else f"_chi{chi:g}")
             if which[0] == "replicas":
-                r = replicas(phi)
-                table[f"phi{phi:g}"] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
-                                                chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
-                print(f"phi={phi:g}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
+                names = ("pressure", "stress_icep", "stress_h") + (() if chi is None else ("pressure_in_slab",))
+                r = replicas(phi, chi, names)
+                rows[key] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
+                                     chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
+                print(f"{key}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
                       f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
             else:
-                table[f"phi{phi:g}"] = row = crossover(phi)
-                print(f"phi={phi:g}  crossover time (x, z) = {row['crossover_time']}, first minimum of C_uu = "
+                rows[key] = row = crossover(phi)
+                print(f"{key}  crossover time (x, y, z) = {row['crossover_time']}, first minimum of C_uu = "
                       f"{row['relaxation_time']}", flush=True)
-            made_by[f"phi{phi:g}"] = command
-            table = dict(sorted(table.items(), key=lambda kv: float(kv[0][3:])))
-            save(which[0], table, command=command, made_by=made_by)   # after each phi: hours of runs
+            made[key] = command
+            # after each phi (hours of runs), merged with what the file holds now: another process may
+            # be adding other rows
+            table, made_by = earlier_rows(which[0])
+            table = dict(sorted({**table, **rows}.items(), key=lambda kv: row_order(kv[0])))
+            save(which[0], table, command=command, made_by={**made_by, **made})
         sys.exit()
     if "phi" in which:
         for phi in s["phis"]:
