@@ -115,17 +115,21 @@ def crossover(phi: float) -> dict:
                 # x and y are equivalent: their mean, with half their difference as a rough error
                 transverse=float(np.mean([x, y])), transverse_error=float(abs(x - y) / 2), field=float(z),
                 steps=LONG_RUN["factor"] * settings()["steps"], lag_max=lag_max,
-                vacf_at={f"{x:g}": round(float(np.interp(x, t, c[:, 0])), 4) for x in (5.0, 10.0, 20.0, 40.0)
-                         if x <= lag_max})
+                vacf_at={f"{lag:g}": round(float(np.interp(lag, t, c[:, 0])), 4) for lag in (5.0, 10.0, 20.0, 40.0)
+                         if lag <= lag_max})
 
 
 #: Independent packings (seeds 0 .. REPLICA_SEEDS - 1) per phi of `replicas`.
 REPLICA_SEEDS = 4
 
 
-def replicas(phi: float, chi: float | None = None, observables=("pressure", "stress_icep", "stress_h")) -> dict:
-    """dipjax's replica combination (analysis.combine: error from the spread) of REPLICA_SEEDS runs at (phi, chi)."""
+def replicas(phi: float, chi: float | None = None, observables=None) -> dict:
+    """dipjax's replica combination (analysis.combine: error from the spread) of REPLICA_SEEDS runs at (phi, chi);
+    observables default to the pressure and the normal stresses, plus the slab pressure between walls."""
     from dipjax import analysis
+
+    if observables is None:
+        observables = ("pressure", "stress_icep", "stress_h") + (() if chi is None else ("pressure_in_slab",))
 
     paths = [str(run(phi, chi, seed)) for seed in range(REPLICA_SEEDS)]
     return analysis.combine(paths, observables, skip=skip_steps())
@@ -216,8 +220,7 @@ if __name__ == "__main__":
         for phi in map(float, args):
             key = f"phi{phi:g}" + ("" if chi is None else f"_chi{chi:g}")
             if which[0] == "replicas":
-                names = ("pressure", "stress_icep", "stress_h") + (() if chi is None else ("pressure_in_slab",))
-                r = replicas(phi, chi, names)
+                r = replicas(phi, chi)
                 rows[key] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
                                      chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
                 print(f"{key}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
