@@ -10,7 +10,8 @@ import tempfile
 
 
 def describe(dtype):
-    """dict(device, platform, dtype, jax_version, cpus, load_average, note) for a results JSON."""
+    """dict(device, platform, dtype, jax_version, cpus, load_average, malloc_reuses_large_blocks (whether
+    dipjax.hostmemory's setting is in force: XLA's CPU temporaries reused between calls), note)."""
     import jax
 
     device = jax.devices()[0]
@@ -18,9 +19,12 @@ def describe(dtype):
         load = list(os.getloadavg())
     except OSError:
         load = None
+    from dipjax import hostmemory
+
     return dict(device=str(device), device_kind=getattr(device, "device_kind", device.platform),
                 platform=device.platform, dtype=dtype, jax_version=jax.__version__,
                 python=platform.python_version(), cpus=os.cpu_count(), load_average=load,
+                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20),
                 note=("2-core CPU shared with other engineers' jobs: absolute times vary by 25% or more "
                       "(see load_average); compare only figures from one run") if device.platform == "cpu" else "")
 

@@ -8,6 +8,8 @@ the length every scene used before. The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
 contact.project on each frame's Euler move against that of mobility.velocity on the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
+Two phases in one process, as in spme_levers.py: glibc malloc's default, then
+dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets).
 Writes benchmarks/results/near_field_cost.json.
 
     python benchmarks/near_field_cost.py [--baseline-commit 9e46723]
@@ -23,11 +25,11 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
+from dipjax import Scene, contact, hostmemory, integrate, mobility, packing  # noqa: E402
 from environment import describe, module_at_commit  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, STEPS, REPEATS = 1000, 20, 3
+N, STEPS, REPEATS = 1000, 20, 5
 
 
 def main():
@@ -51,6 +53,17 @@ def main():
                                                   state)
                 jax.block_until_ready(programs[(phi, "full_series")][0](state))
                 programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
+    phases = {"malloc default": _measure(programs, args.baseline_commit)}
+    applied = hostmemory.reuse_large_blocks()
+    phases["hostmemory.reuse_large_blocks"] = dict(_measure(programs, args.baseline_commit), applied=applied)
+    out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, phases=phases,
+               targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
+    print(json.dumps(out, indent=1))
+    (ROOT / "benchmarks" / "results" / "near_field_cost.json").write_text(json.dumps(out, indent=1))
+
+
+def _measure(programs, baseline_commit):
+    """Interleaved minimum over REPEATS of every program; the rows and shares of the JSON."""
     best = {k: float("inf") for k in programs}
     for _ in range(REPEATS):
         for k, (run, state) in programs.items():
@@ -66,16 +79,13 @@ def main():
                                  step_ms=1e3 * best[(phi, True)] / STEPS,
                                  adds_to_velocity=best[(phi, "contact")] / best[(phi, "velocity")])
                   for phi in (0.3, 0.6)}
-    if baseline is not None:
+    if baseline_commit is not None:
         for phi in (0.3, 0.6):
-            projection[str(phi)].update(baseline_commit=args.baseline_commit,
+            projection[str(phi)].update(baseline_commit=baseline_commit,
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
-    out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, rows=rows,
-               near_field_adds=extra, near_field_adds_full_series=extra_full, contact_projection=projection,
-               targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
-    print(json.dumps(out, indent=1))
-    (ROOT / "benchmarks" / "results" / "near_field_cost.json").write_text(json.dumps(out, indent=1))
+    return dict(rows=rows, near_field_adds=extra, near_field_adds_full_series=extra_full,
+                contact_projection=projection, malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
 
 
 def _projection_programs(scene, state, baseline=None):

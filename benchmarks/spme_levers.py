@@ -1,8 +1,15 @@
 """SPME velocity at N = 1000, L = 20, tol 1e-4, float64: the issue-14 target (<= 5 ms, about 3x a
-64^3 float64 rfftn + irfftn round trip timed in the same process), with and without the float32
-mesh (ewald_sum's opt-in mesh_dtype), and the previous per-point spreading/interpolation (ewald.py
-of commit BEFORE, loaded from git) against the current row-wise one, interleaved and repeated
-(minimum), neighbour list built, update check included. Writes benchmarks/results/spme_levers.json.
+64^3 float64 rfftn + irfftn round trip timed in the same process), neighbour list built, update
+check included.
+
+Cases, interleaved and repeated (minimum): one jitted call per evaluation with the float64 mesh,
+the opt-in float32 mesh (ewald_sum's mesh_dtype) and the previous per-point spreading and
+interpolation (ewald.py of commit BEFORE, loaded from git); and INSCAN evaluations inside one
+lax.scan (per evaluation), as a run's steps meet them. Two phases in one process: first glibc
+malloc's default, then dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets),
+which keeps XLA's per-call temporaries in the heap instead of faulting them in afresh. The setting
+cannot be undone in a process, hence phases rather than interleaving; each phase times its own
+FFT yardstick. Writes benchmarks/results/spme_levers.json.
 """
 import json
 import pathlib
@@ -13,31 +20,44 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from dipjax import Scene, ewald, neighbors, packing  # noqa: E402
+from dipjax import Scene, ewald, hostmemory, neighbors, packing  # noqa: E402
 from environment import describe, fft_round_trip_seconds, module_at_commit  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, L, TOL, REPEATS = 1000, 20.0, 1e-4, 15
+N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 15, 20
 #: The commit whose ewald.py spreads and interpolates point by point (p^3 scatter/gather entries a sphere).
 BEFORE = "c241aec"
+IN_SCAN = "float64 mesh, in a scan (per evaluation)"
 
 
-def main():
-    scene = Scene.create(N, (L, L, L), tol=TOL)
-    x = jnp.asarray(packing.random_packing(N, (L, L, L), seed=11))
-    nbrs = neighbors.neighbor_fn(scene).allocate(x)
+def _programs(scene):
     c_s, c_t = scene.kernel_coefficients
 
-    def program(mesh_dtype, module=ewald):
-        @jax.jit
+    def velocity_of(mesh_dtype, module=ewald):
         def velocity(pos, nbrs):
             nbrs = nbrs.update(pos)
             return module.ewald_sum(pos, nbrs.idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid,
                                     scene.order, c_s, c_t, mesh_dtype), nbrs
         return velocity
 
-    cases = {"float64 mesh": program(jnp.float64), "float32 mesh": program(jnp.float32),
-             f"float64 mesh, per-point stencil ({BEFORE})": program(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))}
+    one = velocity_of(jnp.float64)
+
+    @jax.jit
+    def in_scan(pos, nbrs):
+        def body(carry, _):
+            x, nbrs = carry
+            u, nbrs = one(x, nbrs)
+            return (x + 1e-9 * u, nbrs), None  # a new configuration each step: nothing is loop-invariant
+        return jax.lax.scan(body, (pos, nbrs), None, length=INSCAN)[0]
+
+    return {"float64 mesh": jax.jit(one), "float32 mesh": jax.jit(velocity_of(jnp.float32)),
+            f"float64 mesh, per-point stencil ({BEFORE})":
+                jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
+            IN_SCAN: in_scan}
+
+
+def _phase(cases, x, nbrs):
+    """Best seconds per evaluation of each case, and the best FFT round trip, interleaved."""
     best = {k: float("inf") for k in cases}
     for f in cases.values():
         jax.block_until_ready(f(x, nbrs))
@@ -47,16 +67,28 @@ def main():
         for name, f in cases.items():
             t = time.perf_counter()
             jax.block_until_ready(f(x, nbrs))
-            best[name] = min(best[name], time.perf_counter() - t)
-    u64, u32, before = (cases[k](x, nbrs)[0] for k in cases)
-    diff = float(jnp.sqrt(jnp.mean((u64 - u32) ** 2) / jnp.mean(u64**2)))
-    diff_before = float(jnp.sqrt(jnp.mean((u64 - before) ** 2) / jnp.mean(u64**2)))
+            best[name] = min(best[name], (time.perf_counter() - t) / (INSCAN if name == IN_SCAN else 1))
     yard = min(fft)
+    return dict(ms={k: v * 1e3 for k, v in best.items()}, fft_round_trip_64_ms=yard * 1e3,
+                over_fft_round_trip={k: v / yard for k, v in best.items()},
+                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
+
+
+def main():
+    scene = Scene.create(N, (L, L, L), tol=TOL)
+    x = jnp.asarray(packing.random_packing(N, (L, L, L), seed=11))
+    nbrs = neighbors.neighbor_fn(scene).allocate(x)
+    cases = _programs(scene)
+    phases = {"malloc default": _phase(cases, x, nbrs)}
+    applied = hostmemory.reuse_large_blocks()
+    phases["hostmemory.reuse_large_blocks"] = dict(_phase(cases, x, nbrs), applied=applied)
+    u64, u32, before = (cases[k](x, nbrs)[0] for k in list(cases)[:3])
+    rel = lambda u: float(jnp.sqrt(jnp.mean((u64 - u) ** 2) / jnp.mean(u64**2)))  # noqa: E731
+    temp = jax.jit(cases["float64 mesh"]).lower(x, nbrs).compile().memory_analysis()
     out = dict(environment=describe("float64 (mesh float64 or float32)"), n=N, L=L, tol=TOL, grid=scene.grid,
-               order=scene.order, r_cut=scene.r_cut, xi=float(scene.xi), repeats=REPEATS,
-               ms={k: v * 1e3 for k, v in best.items()}, fft_round_trip_64_ms=yard * 1e3,
-               over_fft_round_trip={k: v / yard for k, v in best.items()},
-               float32_mesh_relative_difference=diff, per_point_relative_difference=diff_before,
+               order=scene.order, r_cut=scene.r_cut, xi=float(scene.xi), repeats=REPEATS, in_scan_length=INSCAN,
+               temporaries_bytes_per_call=getattr(temp, "temp_size_in_bytes", None), phases=phases,
+               float32_mesh_relative_difference=rel(u32), per_point_relative_difference=rel(before),
                target_ms=5.0, target_over_fft_round_trip=3.0)
     print(json.dumps(out, indent=1))
     (ROOT / "benchmarks" / "results" / "spme_levers.json").write_text(json.dumps(out, indent=1))

@@ -8,7 +8,8 @@
 A bad argument gets a one-line error (exit status 2), never a traceback; --help and argument
 errors answer before JAX is imported. An existing --out is never replaced without --force.
 SIGINT/SIGTERM stop `run` after the current chunk with its frames and checkpoint saved (exit 130 /
-143; a second signal exits at once); `--resume` continues bit for bit.
+143; a second signal exits at once); `--resume` continues bit for bit. The command keeps XLA's large
+CPU temporaries in the heap between calls (dipjax.hostmemory; MALLOC_MMAP_THRESHOLD_ set by the user wins).
 """
 from __future__ import annotations
 
@@ -285,7 +286,7 @@ def _interruptible() -> None:
 
 def main(argv=None) -> int:
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    code = _main(argv)
+    code = _main(argv, program=argv is None)
     for s, handler in previous.items():
         # the program itself (argv None): its work is done, so a late signal must not raise during
         # teardown; called from Python: the caller's handlers come back
@@ -293,8 +294,12 @@ def main(argv=None) -> int:
     return code
 
 
-def _main(argv=None) -> int:
+def _main(argv=None, program=False) -> int:
     args = _parser().parse_args(argv)
+    if program:  # the whole process is ours: XLA's per-call temporaries are reused, not faulted in anew
+        from dipjax import hostmemory
+
+        hostmemory.reuse_large_blocks()
     warnings.simplefilter("ignore", FutureWarning)
     signal.signal(signal.SIGTERM, lambda *_: _exit_interrupted(args.command, "by SIGTERM", 143))
     # A Ctrl-C while JAX loads, or anywhere before a command writes, can land in a callback (the GC's,

@@ -7,9 +7,10 @@ Sizes (environment variable DIPJAX_SIZE):
           Lz = 2/chi with walls), 10000 steps.
 A run already in the cache with the same parameters is reused, so the notebooks share runs.
 `python notebooks/paper_runs.py [phi] [chi]` makes the runs; `python notebooks/paper_runs.py replicas
-PHI ...` combines REPLICA_SEEDS independent runs per phi (errors from their spread) into replicas.json;
-`python notebooks/paper_runs.py crossover PHI ...` measures the crossover time on one long run per phi
-(LONG_RUN) into crossover.json.
+PHI ... [--chi CHI] [--seeds K]` combines K (default REPLICA_SEEDS) independent runs per phi (errors
+from their spread) into replicas.json; `python notebooks/paper_runs.py crossover PHI ... [--factor F]`
+measures the crossover time on one long run per phi (F times the size's length, default LONG_RUN's)
+into crossover.json.
 """
 from __future__ import annotations
 
@@ -97,24 +98,25 @@ def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None =
 LONG_RUN = dict(factor=6, save_every=50)
 
 
-def long_run(phi: float) -> pathlib.Path:
-    """The cached long run (seed 0, periodic) of `crossover` at phi."""
-    return run(phi, None, 0, steps=LONG_RUN["factor"] * settings()["steps"], save_every=LONG_RUN["save_every"])
+def long_run(phi: float, factor: int = LONG_RUN["factor"]) -> pathlib.Path:
+    """The cached long run (seed 0, periodic, `factor` times the size's length) of `crossover` at phi."""
+    return run(phi, None, 0, steps=factor * settings()["steps"], save_every=LONG_RUN["save_every"])
 
 
-def crossover(phi: float) -> dict:
+def crossover(phi: float, factor: int = LONG_RUN["factor"]) -> dict:
     """Crossover times (x, y, z; their transverse mean and z) and first-minimum relaxation times (x, z)
-    of the long run at phi (transient: its first fifth)."""
-    path = long_run(phi)
+    of the long run at phi, `factor` times the size's length (transient: its first fifth). A crossover
+    time is resolved (not NaN) up to lag_max / 6 (dynamics.crossover_time's fit window)."""
+    path = long_run(phi, factor)
     res = dipjax.analyze(str(path), observables=("crossover_time", "relaxation_time", "vacf"),
-                         skip=LONG_RUN["factor"] * skip_steps())
+                         skip=factor * skip_steps())
     t, c = res["vacf"]["time"], res["vacf"]["value"]
     lag_max = float(t[np.isfinite(c[:, 0])][-1])
     x, y, z = res["crossover_time"]["value"]
     return dict(crossover_time=res["crossover_time"]["value"], relaxation_time=res["relaxation_time"]["value"],
                 # x and y are equivalent: their mean, with half their difference as a rough error
                 transverse=float(np.mean([x, y])), transverse_error=float(abs(x - y) / 2), field=float(z),
-                steps=LONG_RUN["factor"] * settings()["steps"], lag_max=lag_max,
+                steps=factor * settings()["steps"], lag_max=lag_max,
                 vacf_at={f"{lag:g}": round(float(np.interp(lag, t, c[:, 0])), 4) for lag in (5.0, 10.0, 20.0, 40.0)
                          if lag <= lag_max})
 
@@ -123,15 +125,16 @@ def crossover(phi: float) -> dict:
 REPLICA_SEEDS = 4
 
 
-def replicas(phi: float, chi: float | None = None, observables=None) -> dict:
-    """dipjax's replica combination (analysis.combine: error from the spread) of REPLICA_SEEDS runs at (phi, chi);
-    observables default to the pressure and the normal stresses, plus the slab pressure between walls."""
+def replicas(phi: float, chi: float | None = None, observables=None, seeds: int = REPLICA_SEEDS) -> dict:
+    """dipjax's replica combination (analysis.combine: error from the spread) of the runs of seeds 0 .. seeds - 1
+    at (phi, chi); observables default to the pressure and the normal stresses, plus the slab pressure
+    between walls."""
     from dipjax import analysis
 
     if observables is None:
         observables = ("pressure", "stress_icep", "stress_h") + (() if chi is None else ("pressure_in_slab",))
 
-    paths = [str(run(phi, chi, seed)) for seed in range(REPLICA_SEEDS)]
+    paths = [str(run(phi, chi, seed)) for seed in range(seeds)]
     return analysis.combine(paths, observables, skip=skip_steps())
 
 
@@ -209,24 +212,28 @@ if __name__ == "__main__":
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
     if which[0] in ("replicas", "crossover"):
-        # python notebooks/paper_runs.py replicas PHI [PHI ...] [--chi CHI]  |  crossover PHI [PHI ...]
+        # python notebooks/paper_runs.py replicas PHI [PHI ...] [--chi CHI] [--seeds K]
+        #                                crossover PHI [PHI ...] [--factor F]
         command = f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}"
         args = which[1:]
-        chi = None
-        if "--chi" in args:
-            k = args.index("--chi")
-            chi, args = float(args[k + 1]), args[:k] + args[k + 2:]
+        options = dict(chi=None, seeds=REPLICA_SEEDS, factor=LONG_RUN["factor"])
+        for name, kind in (("chi", float), ("seeds", int), ("factor", int)):
+            if f"--{name}" in args:
+                k = args.index(f"--{name}")
+                options[name], args = kind(args[k + 1]), args[:k] + args[k + 2:]
+        chi = options["chi"]
         rows, made = {}, {}
         for phi in map(float, args):
             key = f"phi{phi:g}" + ("" if chi is None else f"_chi{chi:g}")
             if which[0] == "replicas":
-                r = replicas(phi, chi)
+                r = replicas(phi, chi, seeds=options["seeds"])
                 rows[key] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
-                                     chi2=v["chi2"], single_error=v["single_error"]) for k, v in r.items()}
+                                     chi2=v["chi2"], single_error=v["single_error"], replicas=options["seeds"])
+                             for k, v in r.items()}
                 print(f"{key}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
-                      f"({r['pressure']['error_source']}, {REPLICA_SEEDS} replicas)", flush=True)
+                      f"({r['pressure']['error_source']}, {options['seeds']} replicas)", flush=True)
             else:
-                rows[key] = row = crossover(phi)
+                rows[key] = row = crossover(phi, options["factor"])
                 print(f"{key}  crossover time (x, y, z) = {row['crossover_time']}, first minimum of C_uu = "
                       f"{row['relaxation_time']}", flush=True)
             made[key] = command

@@ -15,6 +15,9 @@ from dipjax import Scene, simulate
 assert warnings.filters == before, "import changed warnings.filters"
 assert "jax_md" not in sys.modules, "jax-md (which compiles at its own import) was imported"
 assert not jax.config.jax_enable_x64, "import switched on x64"
+from dipjax import hostmemory
+# 64 MiB is above glibc's adaptive mmap threshold (<= 32 MiB): only dipjax's opt-in setting keeps it in the heap
+assert hostmemory.reuses_blocks_of(64 << 20) in (False, None), "import changed malloc's thresholds"
 print("ok")
 """
 
