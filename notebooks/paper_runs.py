@@ -209,6 +209,9 @@ def save(name: str, data: dict, fig=None, command=None, made_by=None) -> None:
 if __name__ == "__main__":
     import sys
 
+    from dipjax import hostmemory
+
+    hostmemory.reuse_large_blocks()  # the script is the whole program, as the dipjax command is
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
     if which[0] in ("replicas", "crossover"):
