@@ -2,10 +2,13 @@
 
 XLA on CPU takes each call's temporaries, and those of a lax.scan over steps, from malloc. glibc
 serves a block above its mmap threshold (adaptive, at most 32 MiB) with fresh pages and unmaps it
-on free, so every call faults its temporaries in again. At N = 1000 a far-field velocity with its
-neighbour-list check needs 39 MB of temporaries, and on this project's 2-core CPU it took 15 ms per
-call against 7 ms once the block was reused; 20-step rollouts ran 1.3-1.5x faster
-(benchmarks/results/spme_levers.json and near_field_cost.json, both settings side by side).
+on free, so every call faults its temporaries in again. Measured on this project's idle 2-core CPU,
+both settings in one process: a jitted far-field velocity with its neighbour-list check (N = 1000,
+L = 20, 35 MB of temporaries) took 15.2 ms per call, and 6.5 ms with the blocks reused; in a scan,
+7.7 against 6.2 ms per evaluation (benchmarks/results/spme_levers.json). Rollouts of 20 steps at
+N = 1000 did not change (187 against 183 steps/s, near_field_cost.json): their temporaries are
+already reused under glibc's adaptive threshold. At N = 1e4 (211 MB) rollouts scattered between 5.1
+and 6.9 steps/s with either setting.
 
 `reuse_large_blocks()` raises glibc's mmap and trim thresholds (mallopt) so that such blocks stay
 in the heap between calls. That is process-wide state, so importing dipjax never does it: the
