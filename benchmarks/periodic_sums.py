@@ -6,6 +6,8 @@ N = 1000 hard spheres, L = 20, tol 1e-6 (both sums). Timed, interleaved and repe
 * fn_new_positions: the same, alternating between two configurations (the list is rebuilt);
 * periodic_sums: the convenience wrapper (dictionary look-up of the cached function + fn);
 * fft_round_trip: a 64^3 float64 rfftn + irfftn, the machine yardstick.
+Two phases in one process, as in spme_levers.py: glibc malloc's default, then
+dipjax.hostmemory.reuse_large_blocks().
 Writes benchmarks/results/periodic_sums.json.
 """
 import json
@@ -19,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax_md import partition, space  # noqa: E402
 
-from dipjax import ewald, packing  # noqa: E402
+from dipjax import ewald, hostmemory, packing  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 L, N, TOL, REPEATS = 20.0, 1000, 1e-6, 10
@@ -51,6 +53,18 @@ def main():
     cases = dict(core=lambda: core(xs[0], idx), fn=lambda: fn(xs[0]), fn_new_positions=new_positions,
                  periodic_sums=lambda: ewald.periodic_sums(xs[0], tuple(box_np), TOL),
                  fft_round_trip=lambda: round_trip(mesh))
+    phases = {"malloc default": _phase(cases)}
+    applied = hostmemory.reuse_large_blocks()
+    phases["hostmemory.reuse_large_blocks"] = dict(_phase(cases), applied=applied)
+    from environment import describe
+    out = dict(environment=describe("float64"), n=N, box=L, tol=TOL, repeats=REPEATS,
+               timing="minimum of interleaved repeats", phases=phases)
+    print(json.dumps(out, indent=1))
+    (ROOT / "benchmarks" / "results" / "periodic_sums.json").write_text(json.dumps(out, indent=1))
+
+
+def _phase(cases):
+    """Interleaved minimum over REPEATS of every case (ms) and the ratios to the core."""
     best = {}
     for name, call in cases.items():
         jax.block_until_ready(call())
@@ -61,14 +75,10 @@ def main():
             jax.block_until_ready(call())
             best[name] = min(best[name], time.perf_counter() - t0)
     ms = {k: v * 1e3 for k, v in best.items()}
-    from environment import describe
-    out = dict(environment=describe("float64"), n=N, box=L, tol=TOL, repeats=REPEATS,
-               timing="minimum of interleaved repeats",
-               ms=ms, fn_over_core=ms["fn"] / ms["core"], periodic_sums_over_core=ms["periodic_sums"] / ms["core"],
-               fn_new_positions_over_core=ms["fn_new_positions"] / ms["core"],
-               core_over_fft_round_trip=ms["core"] / ms["fft_round_trip"])
-    print(json.dumps(out, indent=1))
-    (ROOT / "benchmarks" / "results" / "periodic_sums.json").write_text(json.dumps(out, indent=1))
+    return dict(ms=ms, fn_over_core=ms["fn"] / ms["core"], periodic_sums_over_core=ms["periodic_sums"] / ms["core"],
+                fn_new_positions_over_core=ms["fn_new_positions"] / ms["core"],
+                core_over_fft_round_trip=ms["core"] / ms["fft_round_trip"],
+                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
 
 
 if __name__ == "__main__":
