@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import environment  # noqa: E402
 
 import dipjax  # noqa: E402
-from dipjax import analysis, contact, io, neighbors, packing  # noqa: E402
+from dipjax import analysis, contact, hostmemory, io, neighbors, packing  # noqa: E402
 from dipjax import observables as obs  # noqa: E402
 from dipjax.observables._common import _default_chunk, _scan_targets  # noqa: E402
 from dipjax.observables.structure import Histogram, _bin_index  # noqa: E402
@@ -152,6 +152,13 @@ def main(argv=None):
                 max_abs_difference_to_old={k: float(v) for k, v in diff.items()},
                 note="new path timed through analysis.analyze on the file, writing its results (what the CLI does)")
             print(label, json.dumps(result["sets"][label], indent=1), flush=True)
+        # the same analyze calls once the process keeps XLA's temporaries (what the dipjax command sets;
+        # process-wide and not undone, hence after every default-malloc timing)
+        result["reused_blocks_applied"] = hostmemory.reuse_large_blocks()
+        for label, names in SETS.items():
+            t_new, _ = timed(lambda: analysis.analyze(new_file, scene, names, skip=0, out=os.path.join(tmp, "w.h5")))
+            result["sets"][label]["new_frames_per_s_reused_blocks"] = args.frames / t_new
+            print(label, "reused blocks:", args.frames / t_new, "frames/s", flush=True)
     result["environment_after"] = environment.describe("float64")["load_average"]
     environment.write_json(args.out, result, indent=1)
 
