@@ -8,6 +8,7 @@ hard-sphere packing (packing.random_packing) where that is affordable here, else
 lattice (minimum distance 2), which the JSON says.
 
     flock /tmp/dipjax-cpu.lock python benchmarks/memory.py [--n 1000 10000 100000] [--lattice-above 100000]
+                                                           [--reused-blocks]
 
 Writes benchmarks/results/memory.json (merging with earlier entries for other N).
 """
@@ -59,9 +60,13 @@ def positions_file(n, lattice):
     return path
 
 
-def child(n, path):
+def child(n, path, reused_blocks=False):
     stages = {}
     t0 = time.perf_counter()
+    if reused_blocks:
+        from dipjax import hostmemory
+
+        stages["reused_blocks_applied"] = hostmemory.reuse_large_blocks()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -109,22 +114,27 @@ def main():
     ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--lattice-above", type=int, default=100000,
                     help="use the jittered lattice for N above this (a packing of 1e5 takes ~3 min here)")
+    ap.add_argument("--reused-blocks", action="store_true",
+                    help="children keep XLA's temporaries (dipjax.hostmemory, as the dipjax command does); "
+                         "their rows go to runs_reused_blocks")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--positions", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print("RESULT " + json.dumps(child(args.child, args.positions)))
+        print("RESULT " + json.dumps(child(args.child, args.positions, args.reused_blocks)))
         return
     sys.path.insert(0, str(HERE))
     from environment import describe
 
     out = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    runs = {str(r["n"]): r for r in out.get("runs", [])}
+    key = "runs_reused_blocks" if args.reused_blocks else "runs"
+    runs = {str(r["n"]): r for r in out.get(key, [])}
     for n in args.n:
         lattice = n > args.lattice_above
         path = positions_file(n, lattice)
         t = time.perf_counter()
-        done = subprocess.run([sys.executable, __file__, "--child", str(n), "--positions", str(path)],
+        done = subprocess.run([sys.executable, __file__, "--child", str(n), "--positions", str(path)]
+                              + (["--reused-blocks"] if args.reused_blocks else []),
                               check=False, capture_output=True, text=True)
         wall = time.perf_counter() - t
         lines = [ln for ln in done.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -136,11 +146,11 @@ def main():
                    load_after=list(os.getloadavg()))
         runs[str(n)] = row
         print(json.dumps({k: row.get(k) for k in ("n", "peak_rss_gb", "failed", "wall_seconds")}), flush=True)
-        out = {"task": f"peak resident memory (ru_maxrss, fresh process per N) and time; phi={PHI}, tol={TOL}, "
-                        "float64, near field on; stages: import, Scene, list allocation, velocity, one step",
-                   "target": "peak < 2 GB at N = 1e5", "environment": describe("float64"),
-                   "runs": sorted(runs.values(), key=lambda r: r["n"])}
-        ok = [r for r in out["runs"] if not r.get("failed") and 1000 <= r["n"] <= 100000]
+        out.update({"task": f"peak resident memory (ru_maxrss, fresh process per N) and time; phi={PHI}, tol={TOL}, "
+                            "float64, near field on; stages: import, Scene, list allocation, velocity, one step",
+                    "target": "peak < 2 GB at N = 1e5", "environment": describe("float64"),
+                    key: sorted(runs.values(), key=lambda r: r["n"])})
+        ok = [r for r in out.get("runs", []) if not r.get("failed") and 1000 <= r["n"] <= 100000]
         if len(ok) >= 2:  # cost exponent of one velocity evaluation, least squares in log-log
             import numpy as np
 
