@@ -14,7 +14,8 @@ and 6.9 steps/s with either setting.
 in the heap between calls. That is process-wide state, so importing dipjax never does it: the
 `dipjax` command (the whole program) does, and a notebook or script opts in by calling it, or by
 starting Python with MALLOC_MMAP_THRESHOLD_ and MALLOC_TRIM_THRESHOLD_ set (which it respects).
-The price: memory freed by large computations stays with the process (its peak is unchanged).
+The price: memory freed by large computations stays with the process; the peak did not change
+(N = 1e5 step: 1.59 GB either way, benchmarks/results/memory.json).
 """
 from __future__ import annotations
 
@@ -27,8 +28,10 @@ import os
 REUSE_UP_TO = 1 << 30
 #: glibc's mallopt parameter numbers (malloc.h).
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-#: Environment variables through which the user sets the thresholds before Python starts.
-USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+#: Environment variables through which the user sets the thresholds before Python starts, and the
+#: GLIBC_TUNABLES entries that do the same.
+USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+USER_TUNABLES = ("glibc.malloc.mmap_threshold", "glibc.malloc.trim_threshold")
 
 
 class _MallInfo2(ctypes.Structure):
@@ -67,7 +70,8 @@ def reuse_large_blocks(up_to: int = REUSE_UP_TO) -> bool:
 
     Returns True where applied; False where the C library is not glibc, or where the user set the
     thresholds in the environment (their setting wins)."""
-    if any(name in os.environ for name in USER_SETTINGS):
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    if any(name in os.environ for name in USER_SETTINGS) or any(t in tunables for t in USER_TUNABLES):
         return False
     return set_thresholds(up_to)
 

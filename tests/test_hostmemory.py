@@ -14,7 +14,7 @@ BIG = 64 << 20
 
 
 def _python(code, **env):
-    clean = {k: v for k, v in os.environ.items() if k not in hostmemory.USER_SETTINGS}
+    clean = {k: v for k, v in os.environ.items() if k not in hostmemory.USER_SETTINGS + ("GLIBC_TUNABLES",)}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                           env={**clean, **env})
     assert done.returncode == 0, done.stderr[-2000:]
@@ -36,6 +36,12 @@ from dipjax import hostmemory as h
 print(h.reuse_large_blocks(), h.reuses_blocks_of({BIG}), h.reuses_blocks_of(4 << 20))""",
                   MALLOC_MMAP_THRESHOLD_=str(1 << 20))
     assert out == ["False", "False", "False"]
+
+
+def test_tunables_for_other_things_do_not_block_it_and_the_users_own_do():
+    code = "from dipjax import hostmemory as h; print(h.reuse_large_blocks())"
+    assert _python(code, GLIBC_TUNABLES="glibc.malloc.tcache_count=7") == ["True"]
+    assert _python(code, GLIBC_TUNABLES="glibc.malloc.mmap_threshold=1048576") == ["False"]
 
 
 def test_the_command_applies_it_and_a_library_import_does_not():
