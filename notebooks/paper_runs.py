@@ -108,11 +108,13 @@ def long_run(phi: float, factor: int = LONG_RUN["factor"]) -> pathlib.Path:
 
 def crossover(phi: float, factor: int = LONG_RUN["factor"]) -> dict:
     """Crossover times (x, y, z; their transverse mean and z) and first-minimum relaxation times (x, z)
-    of the long run at phi, `factor` times the size's length (transient: its first fifth). A crossover
-    time is resolved (not NaN) up to lag_max / 6 (dynamics.crossover_time's fit window)."""
+    of the long run at phi, `factor` times the size's length (transient: its first fifth), over every
+    lag the run holds. A crossover time is resolved (not NaN) up to lag_max / 6 (the fit window of
+    dynamics.crossover_time)."""
     path = long_run(phi, factor)
+    # every lag the run holds (analyze keeps DEFAULT_MAX_LAG frames by default: 250 time units here)
     res = dipjax.analyze(str(path), observables=("crossover_time", "relaxation_time", "vacf"),
-                         skip=factor * skip_steps())
+                         skip=factor * skip_steps(), max_lag=None)
     t, c = res["vacf"]["time"], res["vacf"]["value"]
     lag_max = float(t[np.isfinite(c[:, 0])][-1])
     x, y, z = res["crossover_time"]["value"]
