@@ -58,18 +58,21 @@ for p, t, g, e in zip(phis, tau, gap, gap_err):
 pr.save("dynamics", dict(phi=phis, relaxation_time_xz=tau, mean_gap=gap, mean_gap_error=gap_err), fig3)"""),
      ("md", "Crossover time t_c = 2D/<u^2>, where the MSD's ballistic and diffusive asymptotes meet (the paper's\n"
             "\"relaxation time (also known as crossover time)\"; `crossover_time`). The runs above are too short for it\n"
-            "at low phi (C_uu is still 0.2-0.3 at t = 20 at phi = 0.1), so one run 6x longer per phi gives it\n"
-            "(`python notebooks/paper_runs.py crossover PHI ...` makes them); open markers: the runs above, where their\n"
-            "lags reach the diffusive regime. NaN: not reached."),
+            "at low phi (C_uu is still 0.2-0.3 at t = 20 at phi = 0.1), so one longer run per phi gives it (the size's\n"
+            "`long_factors`: at the paper's size 24x, t = 1200, at phi 0.05-0.2 and 12x, t = 600, at 0.3-0.4;\n"
+            "`python notebooks/paper_runs.py crossover PHI ... --factor F` makes them), over every lag it holds; open\n"
+            "markers: the runs above, where their lags reach the diffusive regime. NaN: not reached."),
      ("code", """long_phis = np.array(S["long_phis"])
-cross = {f"phi{p:g}": pr.crossover(p) for p in long_phis}
+cross = {f"phi{p:g}": pr.crossover(p, f) for p, f in zip(long_phis, S["long_factors"])}
 rows = [cross[f"phi{p:g}"] for p in long_phis]
 tr, tr_err, tz = (np.array([r[k] for r in rows]) for k in ("transverse", "transverse_error", "field"))
 tc = np.array([res[p]["crossover_time"]["value"] for p in phis])       # (x, y, z) of the runs above
-t_long, t_short = pr.LONG_RUN["factor"] * S["steps"] * S["dt"], S["steps"] * S["dt"]
+t_long = np.array([r["steps"] for r in rows]) * S["dt"]   # each long run's length
+t_short = S["steps"] * S["dt"]
+long_label = "t = " + "-".join(f"{t:g}" for t in sorted({t_long.min(), t_long.max()}))
 fig4, ax = plt.subplots(figsize=(4.8, 3.4))
-ax.errorbar(long_phis, tr, yerr=tr_err, marker="o", label=f"transverse (x, y), t = {t_long:g}")
-ax.plot(long_phis, tz, "s-", label=f"field (z), t = {t_long:g}")
+ax.errorbar(long_phis, tr, yerr=tr_err, marker="o", label=f"transverse (x, y), {long_label}")
+ax.plot(long_phis, tz, "s-", label=f"field (z), {long_label}")
 ax.plot(phis, tc[:, :2].mean(axis=1), "o", mfc="none", color="C0", label=f"transverse, t = {t_short:g}")
 ax.plot(phis, tc[:, 2], "s", mfc="none", color="C1", label=f"field, t = {t_short:g}")
 ok = np.isfinite(tr)
@@ -83,7 +86,7 @@ else:   # small runs: none reaches the diffusive regime
 ax.set_xlabel("phi"); ax.set_ylabel("crossover time 2D/<u^2>"); ax.legend(fontsize=7)
 fig4.tight_layout()
 for p, r in zip(long_phis, rows):
-    print(f"phi={p:5.3f}  t_c transverse={r['transverse']:.3g} +- {r['transverse_error']:.2g} (x, y: "
+    print(f"phi={p:5.3f}  t = {r['steps'] * S['dt']:g}  t_c transverse={r['transverse']:.3g} +- {r['transverse_error']:.2g} (x, y: "
           f"{r['crossover_time'][0]:.3g}, {r['crossover_time'][1]:.3g})  field={r['field']:.3g}  "
           f"first minimum of C_uu x={r['relaxation_time'][0]:.3g} z={r['relaxation_time'][1]:.3g}  "
           f"(lags to {r['lag_max']:g}; C_xx at t = 5, 10, 20, 40: {r['vacf_at']})")
