@@ -19,14 +19,38 @@ def describe(dtype):
         load = list(os.getloadavg())
     except OSError:
         load = None
-    from dipjax import hostmemory
-
     return dict(device=str(device), device_kind=getattr(device, "device_kind", device.platform),
                 platform=device.platform, dtype=dtype, jax_version=jax.__version__,
                 python=platform.python_version(), cpus=os.cpu_count(), load_average=load,
-                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20),
+                malloc_reuses_large_blocks=malloc_reuses_large_blocks(),
                 note=("2-core CPU shared with other engineers' jobs: absolute times vary by 25% or more "
                       "(see load_average); compare only figures from one run") if device.platform == "cpu" else "")
+
+
+#: Probe size of malloc_reuses_large_blocks: above glibc's adaptive mmap threshold (<= 32 MiB), so only
+#: dipjax.hostmemory's setting keeps such a block in the heap.
+MALLOC_PROBE_BYTES = 64 << 20
+
+
+def malloc_reuses_large_blocks():
+    """Whether dipjax.hostmemory's setting is in force (None where malloc is not glibc)."""
+    from dipjax import hostmemory
+
+    return hostmemory.reuses_blocks_of(MALLOC_PROBE_BYTES)
+
+
+def under_both_malloc_settings(measure):
+    """{"malloc default": measure(), "hostmemory.reuse_large_blocks": measure()}: the second after
+    dipjax.hostmemory.reuse_large_blocks() (what the dipjax command sets). The setting cannot be undone
+    in a process, hence two phases in this order rather than interleaving. Each phase's dict (measure's)
+    gains malloc_reuses_large_blocks, and the second also `applied`."""
+    from dipjax import hostmemory
+
+    phases = {"malloc default": dict(measure(), malloc_reuses_large_blocks=malloc_reuses_large_blocks())}
+    applied = hostmemory.reuse_large_blocks()
+    phases["hostmemory.reuse_large_blocks"] = dict(measure(), malloc_reuses_large_blocks=malloc_reuses_large_blocks(),
+                                                   applied=applied)
+    return phases
 
 
 def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):

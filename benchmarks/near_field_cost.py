@@ -25,8 +25,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from dipjax import Scene, contact, hostmemory, integrate, mobility, packing  # noqa: E402
-from environment import describe, module_at_commit  # noqa: E402
+from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
+from environment import describe, module_at_commit, under_both_malloc_settings  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, STEPS, REPEATS = 1000, 20, 5
@@ -53,9 +53,7 @@ def main():
                                                   state)
                 jax.block_until_ready(programs[(phi, "full_series")][0](state))
                 programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
-    phases = {"malloc default": _measure(programs, args.baseline_commit)}
-    applied = hostmemory.reuse_large_blocks()
-    phases["hostmemory.reuse_large_blocks"] = dict(_measure(programs, args.baseline_commit), applied=applied)
+    phases = under_both_malloc_settings(lambda: _measure(programs, args.baseline_commit))
     out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, phases=phases,
                targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
     print(json.dumps(out, indent=1))
@@ -85,7 +83,7 @@ def _measure(programs, baseline_commit):
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
     return dict(rows=rows, near_field_adds=extra, near_field_adds_full_series=extra_full,
-                contact_projection=projection, malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
+                contact_projection=projection)
 
 
 def _projection_programs(scene, state, baseline=None):

@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax_md import partition, space  # noqa: E402
 
-from dipjax import ewald, hostmemory, packing  # noqa: E402
+from dipjax import ewald, packing  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 L, N, TOL, REPEATS = 20.0, 1000, 1e-6, 10
@@ -53,10 +53,8 @@ def main():
     cases = dict(core=lambda: core(xs[0], idx), fn=lambda: fn(xs[0]), fn_new_positions=new_positions,
                  periodic_sums=lambda: ewald.periodic_sums(xs[0], tuple(box_np), TOL),
                  fft_round_trip=lambda: round_trip(mesh))
-    phases = {"malloc default": _phase(cases)}
-    applied = hostmemory.reuse_large_blocks()
-    phases["hostmemory.reuse_large_blocks"] = dict(_phase(cases), applied=applied)
-    from environment import describe
+    from environment import describe, under_both_malloc_settings
+    phases = under_both_malloc_settings(lambda: _phase(cases))
     out = dict(environment=describe("float64"), n=N, box=L, tol=TOL, repeats=REPEATS,
                timing="minimum of interleaved repeats", phases=phases)
     print(json.dumps(out, indent=1))
@@ -77,8 +75,7 @@ def _phase(cases):
     ms = {k: v * 1e3 for k, v in best.items()}
     return dict(ms=ms, fn_over_core=ms["fn"] / ms["core"], periodic_sums_over_core=ms["periodic_sums"] / ms["core"],
                 fn_new_positions_over_core=ms["fn_new_positions"] / ms["core"],
-                core_over_fft_round_trip=ms["core"] / ms["fft_round_trip"],
-                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
+                core_over_fft_round_trip=ms["core"] / ms["fft_round_trip"])
 
 
 if __name__ == "__main__":

@@ -20,8 +20,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from dipjax import Scene, ewald, hostmemory, neighbors, packing  # noqa: E402
-from environment import describe, fft_round_trip_seconds, module_at_commit  # noqa: E402
+from dipjax import Scene, ewald, neighbors, packing  # noqa: E402
+from environment import describe, fft_round_trip_seconds, module_at_commit, under_both_malloc_settings  # noqa: E402,E501
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 15, 20
@@ -70,8 +70,7 @@ def _phase(cases, x, nbrs):
             best[name] = min(best[name], (time.perf_counter() - t) / (INSCAN if name == IN_SCAN else 1))
     yard = min(fft)
     return dict(ms={k: v * 1e3 for k, v in best.items()}, fft_round_trip_64_ms=yard * 1e3,
-                over_fft_round_trip={k: v / yard for k, v in best.items()},
-                malloc_reuses_large_blocks=hostmemory.reuses_blocks_of(64 << 20))
+                over_fft_round_trip={k: v / yard for k, v in best.items()})
 
 
 def main():
@@ -79,9 +78,7 @@ def main():
     x = jnp.asarray(packing.random_packing(N, (L, L, L), seed=11))
     nbrs = neighbors.neighbor_fn(scene).allocate(x)
     cases = _programs(scene)
-    phases = {"malloc default": _phase(cases, x, nbrs)}
-    applied = hostmemory.reuse_large_blocks()
-    phases["hostmemory.reuse_large_blocks"] = dict(_phase(cases, x, nbrs), applied=applied)
+    phases = under_both_malloc_settings(lambda: _phase(cases, x, nbrs))
     u64, u32, before = (cases[k](x, nbrs)[0] for k in list(cases)[:3])
     rel = lambda u: float(jnp.sqrt(jnp.mean((u64 - u) ** 2) / jnp.mean(u64**2)))  # noqa: E731
     temp = jax.jit(cases["float64 mesh"]).lower(x, nbrs).compile().memory_analysis()
