@@ -220,28 +220,30 @@ if __name__ == "__main__":
     s = settings()
     which = sys.argv[1:] or ["phi", "chi"]
     if which[0] in ("replicas", "crossover"):
-        # python notebooks/paper_runs.py replicas PHI [PHI ...] [--chi CHI] [--seeds K]
-        #                                crossover PHI [PHI ...] [--factor F]
+        import argparse
+
+        parser = argparse.ArgumentParser(prog=f"paper_runs.py {which[0]}")
+        parser.add_argument("phis", type=float, nargs="+", metavar="PHI")
+        if which[0] == "replicas":
+            parser.add_argument("--chi", type=float, default=None, help="walls at this confinement (default periodic)")
+            parser.add_argument("--seeds", type=int, default=REPLICA_SEEDS, help="independent packings per phi")
+        else:
+            parser.add_argument("--factor", type=int, default=LONG_RUN["factor"], help="run length / the size's")
+        options = parser.parse_args(which[1:])
         command = f"DIPJAX_SIZE={size()} python notebooks/paper_runs.py {' '.join(which)}"
-        args = which[1:]
-        options = dict(chi=None, seeds=REPLICA_SEEDS, factor=LONG_RUN["factor"])
-        for name, kind in (("chi", float), ("seeds", int), ("factor", int)):
-            if f"--{name}" in args:
-                k = args.index(f"--{name}")
-                options[name], args = kind(args[k + 1]), args[:k] + args[k + 2:]
-        chi = options["chi"]
+        chi = getattr(options, "chi", None)
         rows, made = {}, {}
-        for phi in map(float, args):
+        for phi in options.phis:
             key = f"phi{phi:g}" + ("" if chi is None else f"_chi{chi:g}")
             if which[0] == "replicas":
-                r = replicas(phi, chi, seeds=options["seeds"])
+                r = replicas(phi, chi, seeds=options.seeds)
                 rows[key] = {k: dict(value=v["value"], error=v["error"], source=v["error_source"],
-                                     chi2=v["chi2"], single_error=v["single_error"], replicas=options["seeds"])
+                                     chi2=v["chi2"], single_error=v["single_error"], replicas=options.seeds)
                              for k, v in r.items()}
                 print(f"{key}  Pi = {float(r['pressure']['value']):+.3e} +- {float(r['pressure']['error']):.1e} "
-                      f"({r['pressure']['error_source']}, {options['seeds']} replicas)", flush=True)
+                      f"({r['pressure']['error_source']}, {options.seeds} replicas)", flush=True)
             else:
-                rows[key] = row = crossover(phi, options["factor"])
+                rows[key] = row = crossover(phi, options.factor)
                 print(f"{key}  crossover time (x, y, z) = {row['crossover_time']}, first minimum of C_uu = "
                       f"{row['relaxation_time']}", flush=True)
             made[key] = command
