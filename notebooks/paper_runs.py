@@ -119,11 +119,43 @@ def crossover(phi: float, factor: int = LONG_RUN["factor"]) -> dict:
     lag_max = float(t[np.isfinite(c[:, 0])][-1])
     x, y, z = res["crossover_time"]["value"]
     return dict(crossover_time=res["crossover_time"]["value"], relaxation_time=res["relaxation_time"]["value"],
+                fixed_windows=fixed_window_crossovers(path, factor * skip_steps()),
                 # x and y are equivalent: their mean, with half their difference as a rough error
                 transverse=float(np.mean([x, y])), transverse_error=float(abs(x - y) / 2), field=float(z),
                 steps=factor * settings()["steps"], lag_max=lag_max,
                 vacf_at={f"{lag:g}": round(float(np.interp(lag, t, c[:, 0])), 4) for lag in (5.0, 10.0, 20.0, 40.0)
                          if lag <= lag_max})
+
+
+#: Fit windows (t_lo, t_hi) of fixed_window_crossovers, in time units: each twice the last, so that a
+#: t_c that no longer moves from one to the next is converged in the window.
+CROSSOVER_WINDOWS = ((5.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0), (80.0, 160.0), (160.0, 320.0))
+#: Blocks of fixed_window_crossovers: at most this many, each at least twice its window's t_hi long.
+CROSSOVER_MAX_BLOCKS = 8
+
+
+def fixed_window_crossovers(path: pathlib.Path, skip: int) -> list[dict]:
+    """t_c over each of CROSSOVER_WINDOWS that at least two blocks can hold, with the block error
+    (observables.crossover_time_blocks): transverse (the per-block mean of x and y) and field.
+    A window whose fit starts before 1.5 t_c in any block gives NaN (not diffusive there)."""
+    from dipjax import io, observables
+
+    traj = io.read_trajectory(path)
+    keep = traj["steps"] >= skip
+    x, u = traj["positions"][keep], traj["velocities"][keep]
+    dt_frame = float(np.diff(traj["times"][keep][:2])[0])
+    duration = x.shape[0] * dt_frame
+    rows = []
+    for window in CROSSOVER_WINDOWS:
+        blocks = min(CROSSOVER_MAX_BLOCKS, int(duration // (2.0 * window[1])))
+        if blocks < 2:
+            continue
+        res = observables.crossover_time_blocks(x, u, dt_frame, window, blocks=blocks)
+        transverse = np.asarray(res.per_block)[:, :2].mean(axis=1)   # NaN where x or y is
+        rows.append(dict(window=list(window), blocks=blocks, transverse=float(np.mean(transverse)),
+                         transverse_error=float(np.std(transverse, ddof=1) / math.sqrt(blocks)),
+                         field=float(res.value[2]), field_error=float(res.error[2])))
+    return rows
 
 
 #: Independent packings (seeds 0 .. REPLICA_SEEDS - 1) per phi of `replicas`.

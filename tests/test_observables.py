@@ -600,15 +600,20 @@ def test_msd_ballistic_then_diffusive(ou):
     np.testing.assert_allclose(mf[5], direct[0], rtol=1e-9)
 
 
+def _summed_ou(ou, max_lag):
+    """The OU velocities summed into positions at dt = 0.1: (dt, x, exact t_c, t, MSD, <u_i^2>)."""
+    u, rho, _ = ou
+    dt = 0.1
+    x = np.cumsum(u * dt, axis=0)
+    t, m = ob.msd(x, dt, max_lag=max_lag)
+    return dt, x, dt * (1 + rho) / (1 - rho), t, m, np.mean(u**2, axis=(0, 1))
+
+
 def test_crossover_time_of_ornstein_uhlenbeck_motion(ou):
     """t_c = 2 D / <u^2> against the exact value of the summed AR(1): the MSD's diffusive slope per
     frame is dt^2 sigma^2 (1 + rho) / (1 - rho), so t_c = dt (1 + rho) / (1 - rho) (2 tau as dt -> 0)."""
     u, rho, tau = ou
-    dt = 0.1
-    x = np.cumsum(u * dt, axis=0)
-    exact = dt * (1 + rho) / (1 - rho)
-    t, m = ob.msd(x, dt, max_lag=240)
-    u2 = np.mean(u**2, axis=(0, 1))
+    dt, x, exact, t, m, u2 = _summed_ou(ou, 240)
     t_c = np.array([float(ob.crossover_time(t, m[:, d], u2[d])) for d in range(3)])
     # the fit runs over lags 60-120 frames (12-24 tau; the residual curvature, exp(-12), is nothing)
     # of 3000 frames x 150 particles: the slope of a difference of MSDs 60 lags apart has a ~5%
@@ -635,6 +640,59 @@ def test_crossover_time_of_ornstein_uhlenbeck_motion(ou):
     with pytest.raises(ValueError, match="same length"):
         ob.crossover_time(t, m[:5, 0], 1.0)
 
+
+def test_crossover_time_over_a_fixed_window(ou):
+    """A window in time units: the default's own window reproduces the default; windows later in
+    the diffusive regime agree with the exact value; too early, beyond the run, or malformed is
+    refused (NaN or ValueError), never a wrong number."""
+    u, rho, tau = ou
+    dt, x, exact, t, m, u2 = _summed_ou(ou, 480)
+    t_max = float(t[-1])
+    default = float(ob.crossover_time(t, m[:, 0], u2[0]))
+    same = float(ob.crossover_time(t, m[:, 0], u2[0], fit_window=(0.25 * t_max, 0.5 * t_max)))
+    np.testing.assert_allclose(same, default, rtol=1e-12)
+    # windows of 60 lags starting at 12, 24 and 40 tau (tau = 0.5 here): each has the ~5% per-component error of
+    # the test above, and the mean of three components ~3%; 15% is 5 sigma
+    for lo in (6.0, 12.0, 20.0):
+        t_c = np.array([float(ob.crossover_time(t, m[:, d], u2[d], fit_window=(lo, lo + 6.0))) for d in range(3)])
+        assert abs(np.mean(t_c) / exact - 1) < 0.15, (lo, t_c / exact)
+    # from 0.25 t_c: not diffusive yet (the slope there is ~40% of its diffusive value)
+    assert np.isnan(ob.crossover_time(t, m[:, 0], u2[0], fit_window=(0.25 * exact, 2 * exact)))
+    # a window past the largest lag holds no reached lag
+    assert np.isnan(ob.crossover_time(t, m[:, 0], u2[0], fit_window=(2 * t_max, 3 * t_max)))
+    for bad in ((5.0, 5.0), (-1.0, 2.0), (1.0, np.inf), (3.0, 1.0)):
+        with pytest.raises(ValueError, match="fit_window"):
+            ob.crossover_time(t, m[:, 0], u2[0], fit_window=bad)
+
+
+def test_crossover_time_blocks_error_covers_the_exact_value():
+    """Block errors against the exact t_c of summed AR(1) motion over 12 independent data sets of
+    3 components: the normalised deviations (value - exact) / error must scatter like a standard
+    normal. Their mean square over 36 values is 1 +- 0.24 (chi^2 with 36 dof, a little wider for
+    8-block errors, themselves uncertain by ~25 %); 0.4-2.2 is about 3 sigma each way."""
+    rho = np.exp(-1 / 5.0)
+    dt = 0.1
+    exact = dt * (1 + rho) / (1 - rho)
+    z = []
+    for seed in range(12):
+        u = ou_velocities(np.random.default_rng(100 + seed), 2400, 40, rho)
+        res = ob.crossover_time_blocks(np.cumsum(u * dt, axis=0), u, dt, (4.0, 8.0), blocks=8)
+        assert res.per_block.shape == (8, 3) and res.fit_window == (4.0, 8.0)
+        np.testing.assert_allclose(res.value, np.mean(res.per_block, axis=0), rtol=1e-12)
+        z.extend((np.asarray(res.value) - exact) / np.asarray(res.error))
+    z = np.asarray(z)
+    assert 0.4 < np.mean(z**2) < 2.2, np.mean(z**2)
+    assert abs(np.mean(z)) < 3 / np.sqrt(len(z)) + 0.2, np.mean(z)   # no bias beyond the noise
+    # a window starting at 1.2 t_c, before 1.5 t_c: not diffusive, in every block (with noise,
+    # blocks near the threshold would split; any NaN block makes the component NaN)
+    early = ob.crossover_time_blocks(np.cumsum(u * dt, axis=0), u, dt, (1.2 * exact, 3.0), blocks=8)
+    assert np.all(np.isnan(early.value)) and np.all(np.isnan(early.error))
+    with pytest.raises(ValueError, match="cannot hold lag"):
+        ob.crossover_time_blocks(np.cumsum(u * dt, axis=0), u, dt, (20.0, 40.0), blocks=8)
+    with pytest.raises(ValueError, match="same shape"):
+        ob.crossover_time_blocks(np.cumsum(u * dt, axis=0), u[:, :10], dt, (4.0, 8.0), blocks=2)
+    with pytest.raises(ValueError, match="blocks"):
+        ob.crossover_time_blocks(np.cumsum(u * dt, axis=0), u, dt, (4.0, 8.0), blocks=0)
 
 def test_relaxation_time_of_noisy_damped_oscillation():
     tau, omega = 2.0, 2.0

@@ -6,7 +6,8 @@
                 slab_box (pair sums without pairs across walls), wall_contact_forces and wall_contact_stress (sphere-wall forces and their virial)
     structure   pair_distribution (sgn(x) r, z), radial_distribution, angular_distribution,
                 shannon_entropy, normalized_entropy_deviation; histogram_accumulator
-    dynamics    msd, velocity_autocorrelation, relaxation_time, crossover_time, nearest_neighbor_distance,
+    dynamics    msd, velocity_autocorrelation, relaxation_time, crossover_time,
+                crossover_time_blocks (over a fixed window, with block errors), nearest_neighbor_distance,
                 mean_gap;
                 correlator_accumulator
     statistics  mean_error (Sokal's integrated autocorrelation time, with a converged flag),
@@ -38,7 +39,8 @@ from dipjax.observables._common import PAIR_CHUNK_ELEMENTS, PAIR_CHUNK_ELEMENTS_
 from dipjax.observables._common import _pair_chunk as pair_chunk
 from dipjax.observables._common import run_pair_parts
 from dipjax.observables.dynamics import (CORRELATOR_KINDS, CROSSOVER_FIT, CROSSOVER_FIT_START, CorrelatorState,
-                                         correlator_accumulator, correlator_lag_zero, crossover_time, mean_gap, msd,
+                                         CrossoverBlocks, correlator_accumulator, correlator_lag_zero,
+                                         crossover_time, crossover_time_blocks, mean_gap, msd,
                                          nearest_neighbor_distance, relaxation_time, velocity_autocorrelation)
 from dipjax.observables.statistics import (BLOCK_TAU_FACTOR, LEVELS, MIN_BLOCKS, MIN_REPLICAS_SPREAD, MIN_TAUS,
                                            SOKAL_C, BlockEstimate, BlockState, ReplicaEstimate, SeriesEstimate,

@@ -166,15 +166,18 @@ CROSSOVER_FIT = (0.25, 0.5)
 CROSSOVER_FIT_START = 1.5
 
 
-def crossover_time(t, msd_component, mean_square_velocity):
+def crossover_time(t, msd_component, mean_square_velocity, *, fit_window=None):
     """Crossover time t_c = 2 D / <u^2> of one component: where the ballistic asymptote <u^2> t^2 of
     the MSD meets its diffusive one 2 D t (the paper's "relaxation time (also known as crossover
     time)", section III.A). It equals twice the integral of the normalised C_uu: 2 tau for
     C_uu = exp(-t / tau).
 
-    D is half the least-squares slope of the MSD over lags CROSSOVER_FIT of the largest lag with a
-    value (an intercept absorbs the MSD's offset). NaN when the MSD there is not yet diffusive (the
-    fit starts before CROSSOVER_FIT_START t_c: run longer, or keep more lags) or D <= 0.
+    D is half the least-squares slope of the MSD over the lags of fit_window (t_lo, t_hi), in time
+    units; by default lags CROSSOVER_FIT of the largest lag with a value, so the window grows with
+    the run (an intercept absorbs the MSD's offset). A fixed window compares runs of different
+    lengths and separates drift with the window from noise. NaN when the MSD there is not yet
+    diffusive (the fit starts before CROSSOVER_FIT_START t_c: run longer, or keep more lags), when
+    fewer than 3 reached lags lie in the window, or when D <= 0.
     t (L,) time; msd_component (L,) in a^2, NaN at lags not reached; mean_square_velocity scalar
     <u_i^2> (eps a E0^2 / eta)^2 -> scalar time (eta / (eps E0^2)).
     """
@@ -182,14 +185,26 @@ def crossover_time(t, msd_component, mean_square_velocity):
     m = jnp.asarray(msd_component, t.dtype)
     if t.ndim != 1 or m.shape != t.shape or t.shape[0] < 8:
         raise ValueError(f"t and msd_component must be 1-D of the same length >= 8, got {t.shape} and {m.shape}")
-    return _crossover_core(t, m, jnp.asarray(mean_square_velocity, t.dtype))
+    if fit_window is None:
+        fractions = jnp.asarray(CROSSOVER_FIT, t.dtype)
+        window = jnp.asarray([jnp.nan, jnp.nan], t.dtype)
+    else:
+        lo, hi = (float(v) for v in fit_window)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise ValueError(f"fit_window={tuple(fit_window)!r}: two times 0 <= t_lo < t_hi are required")
+        fractions = jnp.asarray([jnp.nan, jnp.nan], t.dtype)
+        window = jnp.asarray([lo, hi], t.dtype)
+    return _crossover_core(t, m, jnp.asarray(mean_square_velocity, t.dtype), fractions, window)
 
 
 @jax.jit
-def _crossover_core(t, m, u2):
+def _crossover_core(t, m, u2, fractions, window):
+    """fractions (2,) of the largest reached lag, or NaN to use window (2,) in time units."""
     reached = jnp.isfinite(m)
     t_max = jnp.max(jnp.where(reached, t, -jnp.inf))
-    lo, hi = CROSSOVER_FIT[0] * t_max, CROSSOVER_FIT[1] * t_max
+    relative = jnp.isfinite(fractions[0])
+    lo = jnp.where(relative, fractions[0] * t_max, window[0])
+    hi = jnp.where(relative, fractions[1] * t_max, window[1])
     w = (reached & (t >= lo) & (t <= hi)).astype(t.dtype)
     count = jnp.sum(w)
     mean_t = jnp.sum(w * t) / jnp.maximum(count, 1.0)
@@ -199,6 +214,49 @@ def _crossover_core(t, m, u2):
     t_c = slope / u2                                            # 2 D / <u^2>, with 2 D the slope
     ok = (count >= 3) & (slope > 0) & (u2 > 0) & (lo >= CROSSOVER_FIT_START * t_c)
     return jnp.where(ok, t_c, jnp.nan)
+
+
+class CrossoverBlocks(NamedTuple):
+    """crossover_time_blocks' result: value (3,) the mean over blocks, error (3,) their standard error
+    (NaN with one block, or where any block is NaN), per_block (B, 3), fit_window (t_lo, t_hi)."""
+    value: jax.Array
+    error: jax.Array
+    per_block: jax.Array
+    fit_window: tuple
+
+
+def crossover_time_blocks(unwrapped_positions_frames, velocities_frames, dt_frame, fit_window, *, blocks):
+    """Crossover time (x, y, z) over a fixed fit_window (t_lo, t_hi) with an error bar: the frames are
+    cut into `blocks` consecutive, disjoint stretches, each gives its own MSD, <u^2> and t_c, and
+    the error is the standard error of the block values. Each block must hold lag t_hi; at least two
+    times t_hi per block keeps half or more of its frames as time origins at every fitted lag, and
+    blocks much longer than t_c are nearly independent.
+
+    unwrapped_positions_frames, velocities_frames (T, N, 3); dt_frame the time between frames.
+    A component with any NaN block (not diffusive in the window there) is NaN: averaging the other
+    blocks would keep only the low values.
+    """
+    x = _check_frames(unwrapped_positions_frames, "unwrapped_positions_frames")
+    u = _check_frames(velocities_frames, "velocities_frames")
+    if u.shape != x.shape:
+        raise ValueError(f"positions {x.shape} and velocities {u.shape} must have the same shape")
+    if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1:
+        raise ValueError(f"blocks={blocks!r}: a positive int is required")
+    length = x.shape[0] // blocks
+    lag_frames = math.ceil(float(fit_window[1]) / float(dt_frame))
+    if length < lag_frames + 8:
+        raise ValueError(f"{blocks} blocks of {length} frames cannot hold lag {fit_window[1]} "
+                         f"({lag_frames} frames of {dt_frame}): use fewer blocks or a shorter window")
+    per_block = []
+    for b in range(blocks):
+        xb, ub = x[b * length:(b + 1) * length], u[b * length:(b + 1) * length]
+        t, m = msd(xb, dt_frame, max_lag=lag_frames + 1)
+        u2 = jnp.mean(ub * ub, axis=(0, 1))
+        per_block.append(jnp.stack([crossover_time(t, m[:, d], u2[d], fit_window=fit_window) for d in range(3)]))
+    per_block = jnp.stack(per_block)
+    value = jnp.mean(per_block, axis=0)
+    error = jnp.std(per_block, axis=0, ddof=1) / math.sqrt(blocks) if blocks >= 2 else jnp.full(3, jnp.nan)
+    return CrossoverBlocks(value, error, per_block, (float(fit_window[0]), float(fit_window[1])))
 
 
 @functools.partial(jax.jit, static_argnames=("chunk",))
