@@ -363,12 +363,27 @@ def near_series_tail(tol):
     return NEAR_SERIES_FLOOR if tol is None else max(NEAR_SERIES_FLOOR, NEAR_SERIES_TOL_FRACTION * float(tol))
 
 
-def _unrolled_clenshaw(c, r, r_min, s0, s1):
-    """[sum_k c[k, j] T_k(t(r))] for every column j of the NumPy coefficients c (K, J), t the map of
-    log(max(r, r_min) - 2) onto [-1, 1]; unrolled with constant coefficients so XLA fuses it."""
+def _unrolled_series(c, r, r_min, s0, s1, budget):
+    """[sum_k c[k, j] T_k(t(r))] for every column j of the NumPy Chebyshev coefficients c (K, J), t the
+    map of log(max(r, r_min) - 2) onto [-1, 1]; unrolled with constant coefficients so XLA fuses it.
+
+    Horner's rule on the monomial coefficients (one multiply-add per term, half of Clenshaw's work)
+    where its rounding bound, 2 K eps sum_k |a_k| (Higham, Accuracy and Stability, eq. 5.3), stays
+    within `budget` (the series' own truncation bound, absolute) in r's dtype: float64 at every
+    tolerance the mobility uses. Otherwise (float32) Clenshaw's recurrence, which has no such
+    growth. Both are tested against the reference series in each dtype.
+    """
     t = jnp.clip((2.0 * jnp.log(jnp.maximum(r, r_min) - 2.0) - (s0 + s1)) / (s1 - s0), -1.0, 1.0)
+    monomial = np.stack([np.polynomial.chebyshev.cheb2poly(c[:, j]) for j in range(c.shape[1])], axis=1)
+    rounding = 2 * c.shape[0] * float(jnp.finfo(t.dtype).eps) * float(np.abs(monomial).sum(axis=0).max())
     out = []
     for j in range(c.shape[1]):
+        if rounding <= budget:
+            acc = jnp.full_like(t, float(monomial[-1, j]))
+            for a in monomial[-2::-1, j]:
+                acc = acc * t + float(a)
+            out.append(acc)
+            continue
         b1 = b2 = jnp.zeros_like(t)
         for ck in c[:0:-1, j]:
             b1, b2 = 2.0 * t * b1 - b2 + float(ck), b1
@@ -377,14 +392,19 @@ def _unrolled_clenshaw(c, r, r_min, s0, s1):
 
 
 def _near_functions(r, dep, icep, tol=None):
-    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled Clenshaw sum
+    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled series sum (_unrolled_series)
     that XLA fuses into one elementwise kernel; tol: the scene tolerance the series is cut for."""
-    (r_min, s0, s1), all_series = _near_series(near_series_tail(tol))
-    return _unrolled_clenshaw(all_series[(dep, icep)], r, r_min, s0, s1)
+    tail = near_series_tail(tol)
+    (r_min, s0, s1), all_series = _near_series(tail)
+    return _unrolled_series(all_series[(dep, icep)], r, r_min, s0, s1, tail)
+
+
+#: Relative truncation of the observables' near-field stresslet series (of its largest coefficient).
+NEAR_STRESSLET_REL_TOL = 1e-10
 
 
 @functools.cache
-def _near_stresslet_series(mechanisms, max_degree=64, rel_tol=1e-10):
+def _near_stresslet_series(mechanisms, max_degree=64, rel_tol=NEAR_STRESSLET_REL_TOL):
     """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the six pair-stresslet components
     summed over `mechanisms` (a tuple), re-fitted from the table series and truncated where the
     coefficients fall below rel_tol of the largest: for the observables' pair loop. Built on first
@@ -413,10 +433,11 @@ def _check_mechanisms(mechanisms):
 
 def near_stresslet_components(r, mechanisms):
     """Pair-stresslet components (..., 6) summed over `mechanisms` (a name or a tuple of names) for
-    R_MIN <= r < CUTOFF (held at R_MIN below; r must be below CUTOFF): an unrolled Clenshaw sum
+    R_MIN <= r < CUTOFF (held at R_MIN below; r must be below CUTOFF): an unrolled series sum (_unrolled_series)
     that XLA fuses into elementwise kernels."""
     (r_min, s0, s1), c = _near_stresslet_series(_check_mechanisms(mechanisms))
-    return jnp.stack(_unrolled_clenshaw(c, r, r_min, s0, s1), axis=-1)
+    budget = NEAR_STRESSLET_REL_TOL * float(np.abs(c).max())
+    return jnp.stack(_unrolled_series(c, r, r_min, s0, s1, budget), axis=-1)
 
 
 def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool, tol=None):

@@ -186,6 +186,32 @@ def test_bad_mechanism():
         nf.two_sphere_velocity(jnp.array([0.0, 0.0, 3.0]), jnp.array(E), "DEP")
 
 
+@pytest.mark.parametrize("tol", [1e-4, 1e-6, None])
+def test_unrolled_series_against_the_reference_sum(tol):
+    """The hot loop's series (Horner on monomial coefficients where its rounding bound allows, else
+    Clenshaw) against NumPy's float64 Chebyshev sum of the same coefficients at 4001 separations.
+    float64 must stay within the series' own truncation budget (measured 1e-15 to 1e-13 against
+    budgets of 1e-7 to 1e-10). float32 is limited by its map t = log(r - 2) (rounding of 1e-7 in t,
+    times dC/dt near contact: 3.2e-5 measured in C, with either evaluation); 1e-4 is 3x that."""
+    r = np.linspace(nf.R_MIN, 3.999, 4001)
+    tail = nf.near_series_tail(tol)
+    (r_min, s0, s1), series = nf._near_series(tail)
+    for dep, icep in ((True, False), (False, True), (True, True)):
+        t = np.clip((2 * np.log(np.maximum(r, r_min) - 2) - (s0 + s1)) / (s1 - s0), -1, 1)
+        reference = np.polynomial.chebyshev.chebval(t, series[(dep, icep)])
+        for dtype, bound in ((jnp.float64, tail), (jnp.float32, 1e-4)):
+            got = np.array(jnp.stack(nf._near_functions(jnp.asarray(r, dtype), dep, icep, tol)))
+            assert got.dtype == dtype
+            assert np.abs(got - reference).max() <= bound, (dep, icep, dtype)
+    # the observables' stresslet series: Horner for icep alone, Clenshaw for the sums (bound exceeded)
+    for mechanisms in (("icep",), ("icep", "h", "dep")):
+        (r_min, s0, s1), c = nf._near_stresslet_series(mechanisms)
+        t = np.clip((2 * np.log(np.maximum(r, r_min) - 2) - (s0 + s1)) / (s1 - s0), -1, 1)
+        got = np.array(nf.near_stresslet_components(jnp.asarray(r), mechanisms))
+        budget = nf.NEAR_STRESSLET_REL_TOL * np.abs(c).max()
+        assert np.abs(got - np.polynomial.chebyshev.chebval(t, c).T).max() <= budget, mechanisms
+
+
 @pytest.mark.parametrize("tol", [1e-4, 1e-6])
 def test_near_series_cut_for_the_scene_tolerance(tol):
     """The mobility's near field, with the series cut for the scene's tol, against the full-accuracy
