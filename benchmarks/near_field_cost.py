@@ -6,7 +6,9 @@ phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum); the near fie
 series at full (1e-10) accuracy rather than cut for the scene's tol (nearfield.NEAR_SERIES_TOL_FRACTION),
 the length every scene used before. The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
-contact.project on each frame's Euler move against that of mobility.velocity on the same frames.
+contact.project on each frame's Euler move, with the candidates a step gives it (the near field's
+pairs, integrate.contact_candidates) and from the full list, against that of mobility.velocity on
+the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
 Two phases in one process, as in spme_levers.py: glibc malloc's default, then
 dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets).
@@ -73,6 +75,7 @@ def _measure(programs, baseline_commit):
     extra = {str(phi): best[(phi, True)] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
     extra_full = {str(phi): best[(phi, "full_series")] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
     projection = {str(phi): dict(project_ms=1e3 * best[(phi, "contact")] / STEPS,
+                                 project_full_list_ms=1e3 * best[(phi, "contact_full_list")] / STEPS,
                                  velocity_ms=1e3 * best[(phi, "velocity")] / STEPS,
                                  step_ms=1e3 * best[(phi, True)] / STEPS,
                                  adds_to_velocity=best[(phi, "contact")] / best[(phi, "velocity")])
@@ -93,10 +96,20 @@ def _projection_programs(scene, state, baseline=None):
     frames = jax.jit(lambda s: integrate.advance_frames(s, scene, STEPS, 1))
     state, (pos, vel, _), *_ = frames(state)
     idx = state.nbrs.idx
-    modules = {"contact": contact} if baseline is None else {"contact": contact, "baseline": baseline}
-    programs = {name: jax.jit(lambda p, v, m=m: jax.lax.map(lambda f: m.project(f[0] + scene.dt * f[1], idx,
-                                                                               scene)[0], (p, v)))
-                for name, m in modules.items()}
+    # the step's candidates: the near field's pairs at each frame (free in a step: its near field made them)
+    pairs = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity_and_near_pairs(x, idx, scene)[1], p))(pos)
+
+    def with_candidates(f):
+        x, v, near = f
+        return contact.project(x + scene.dt * v, idx, scene,
+                               candidates=integrate.contact_candidates(near, scene.dt * v))[0]
+
+    programs = {"contact": jax.jit(lambda p, v: jax.lax.map(with_candidates, (p, v, pairs))),
+                "contact_full_list": jax.jit(lambda p, v: jax.lax.map(
+                    lambda f: contact.project(f[0] + scene.dt * f[1], idx, scene)[0], (p, v)))}
+    if baseline is not None:
+        programs["baseline"] = jax.jit(lambda p, v: jax.lax.map(
+            lambda f: baseline.project(f[0] + scene.dt * f[1], idx, scene)[0], (p, v)))
     velocity = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity(x, idx, scene), p))
     out = {}
     for name, program in programs.items():

@@ -108,19 +108,26 @@ def max_overlap(positions, idx, scene: Scene):
 
 
 def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SWEEPS, with_displacements=False,
-            autodiff="reverse"):
+            autodiff="reverse", candidates=None):
     """Move overlapping spheres back to contact (and inside the walls).
 
     positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M), M may be 0;
     overlap_tol the deepest overlap left (default 1e-10 in float64, 1e-5 in float32, whose
     positions in a box of ~20 resolve only ~2e-6); autodiff "reverse" (jax.grad/vjp) or "forward"
     (jax.jvp), see the module notes.
+    candidates: (sub (N, K), usable () bool), a narrower Dense list that holds every listed pair
+    that can touch whenever `usable` (integrate.step: the near field's pairs closer than 4 before
+    the move, usable when no sphere moved 0.95 and none was left out); the candidate selection
+    then reads K slots instead of M. Not with `with_displacements` (its slots are those of idx).
     Returns (new positions (N, 3), ContactInfo); with `with_displacements`, (positions, the total
     displacement (N, M, 3) of each sphere a caused by each listed neighbour b (for the contact
     forces), ContactInfo).
     """
     if autodiff not in AUTODIFF_MODES:
         raise ValueError(f"autodiff={autodiff!r} is not allowed: choose one of {AUTODIFF_MODES}")
+    if candidates is not None and with_displacements:
+        raise ValueError("candidates and with_displacements cannot be combined: the displacements are "
+                         "placed at the slots of idx")
     if overlap_tol is None:
         overlap_tol = 1e-10 if positions.dtype == jnp.float64 else 1e-5
     run = functools.partial(_sweeps_reverse if autodiff == "reverse" else _sweeps,
@@ -130,10 +137,18 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     if idx.shape[1] == 0:  # no pairs at all
         x, acc, sweeps, converged = full()
     else:
-        (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, scene.box)
-        near = valid & (Rx * Rx + Ry * Ry + Rz * Rz < (2.0 + CANDIDATE_MARGIN) ** 2)
         width = min(CANDIDATES, idx.shape[1])
-        close, overflow = neighbors.compact(idx, near, width)
+
+        def select(source):
+            (Rx, Ry, Rz), valid = neighbors.pair_components(positions, source, scene.box)
+            near = valid & (Rx * Rx + Ry * Ry + Rz * Rz < (2.0 + CANDIDATE_MARGIN) ** 2)
+            return (near,) + neighbors.compact(source, near, width)
+
+        if candidates is None:
+            near, close, overflow = select(idx)
+        else:
+            sub, usable = candidates
+            close, overflow = batching.member_cond(~usable, lambda: select(idx)[1:], lambda: select(sub)[1:])
 
         def on_candidates():
             x, acc, sweeps, converged = run(start, scene.box, close, with_displacements=with_displacements)

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from dipjax import contact, mobility, neighbors
-from dipjax.scene import Scene
+from dipjax.constants import CONTACT
+from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
 #: A step that moves a sphere farther than this (radii) is not resolved in time: the run is unstable
@@ -133,11 +134,24 @@ def step(state: State, scene: Scene, *, autodiff: str = "reverse"):
     """One AB2 step with contact projection. Returns (new state, velocity at the old positions,
     contact.ContactInfo). autodiff: "reverse" (jax.grad) or "forward" (jax.jvp), see contact.project."""
     nbrs = state.nbrs.update(state.positions, box=scene.box)  # box-scaled: see neighbors
-    u = mobility.velocity(state.positions, nbrs.idx, scene)
+    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene)
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
-    x, info = contact.project(moved, nbrs.idx, scene, autodiff=autodiff)
+    x, info = contact.project(moved, nbrs.idx, scene, autodiff=autodiff,
+                              candidates=contact_candidates(pairs, moved - state.positions))
     return State(x, u, nbrs, state.step + 1, state.key), u, info
+
+
+def contact_candidates(pairs, move):
+    """contact.project's candidates from the near field's pairs (mobility.NearPairs or None) before a
+    move (N, 3): a pair touching (closer than 2 + CANDIDATE_MARGIN) after the move was closer than 4
+    before it unless a sphere moved (4 - 2 - margin) / 2 or more, so the pairs suffice when none did
+    and none was left out of them. None without a near field."""
+    if pairs is None:
+        return None
+    reach = 0.5 * (NEAR_FIELD_CUTOFF - CONTACT - contact.CANDIDATE_MARGIN)
+    moved_far = jnp.max(jnp.sum(move * move, axis=-1)) >= reach**2
+    return pairs.idx, pairs.complete & ~moved_far
 
 
 def rollout(state: State, scene: Scene, n_steps: int, *, autodiff: str = "reverse", checkpoint: bool = True):

@@ -12,6 +12,7 @@ Every pair term is odd in R_ab, so the mean velocity is zero to round-off.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,20 +21,35 @@ from dipjax import batching, ewald, nearfield, neighbors
 from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
+class NearPairs(NamedTuple):
+    """The listed pairs closer than NEAR_FIELD_CUTOFF at the positions of a velocity evaluation:
+    idx (N, W) Dense indices (N marks an empty slot), complete () bool: False when some row had more
+    than W such pairs (then idx misses some, and only the full list is safe)."""
+    idx: jax.Array
+    complete: jax.Array
+
+
 def near_field_velocity(positions, idx, scene: Scene):
-    """Sum over listed pairs closer than 4 of the two-sphere correction M_TM - M_FF; (N, 3).
+    """Sum over listed pairs closer than 4 of the two-sphere correction M_TM - M_FF; (N, 3)."""
+    return _near_field(positions, idx, scene)[0]
+
+
+def _near_field(positions, idx, scene: Scene):
+    """near_field_velocity (N, 3) and its NearPairs.
 
     The pairs closer than 4 are first packed into a compact list (about (4 / list cutoff)^3 of the
     slots), so the tabulated functions are evaluated only where they act; a row with more such
     pairs than the compact width falls back to the full list (a branch, batching.member_cond), so none
     is dropped. Evaluated in blocks of neighbors.PAIR_ROW_BLOCK rows (memory).
     """
-    return neighbors.map_row_blocks(lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene),
-                                    positions, idx)
+    u, compact, overflow = neighbors.map_row_blocks(
+        lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene), positions, idx)
+    return u, NearPairs(compact, ~jnp.any(overflow))
 
 
 def _near_field_rows(positions, rows, idx, scene: Scene):
-    """near_field_velocity of the spheres at rows (b, 3), whose listed neighbours are idx (b, M)."""
+    """_near_field of the spheres at rows (b, 3), whose listed neighbours are idx (b, M): (u (b, 3),
+    compact (b, W), overflow (b,) the same flag in every row)."""
     n = positions.shape[0]
 
     def components(near_idx):
@@ -54,10 +70,12 @@ def _near_field_rows(positions, rows, idx, scene: Scene):
                                                  scene.tol)
         return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
 
+    no_overflow = jnp.zeros(idx.shape[0], bool)
     if width >= idx.shape[1]:
-        return summed(idx, close)
+        return summed(idx, close), jnp.where(close, idx, n), no_overflow
     compact, overflow = neighbors.compact(idx, close, width, n)
-    return batching.member_cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
+    u = batching.member_cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
+    return u, compact, no_overflow | overflow
 
 
 def velocity(positions, idx, scene: Scene):
@@ -65,23 +83,32 @@ def velocity(positions, idx, scene: Scene):
 
     idx: Dense neighbour indices (N, M) from neighbors.neighbor_fn(scene).
     """
-    return _combined(positions, idx, scene, ewald.velocity, near_field_velocity)
+    return velocity_and_near_pairs(positions, idx, scene)[0]
+
+
+def velocity_and_near_pairs(positions, idx, scene: Scene):
+    """`velocity` (N, 3) and the NearPairs its near field selected (None without a near field), which
+    contact.project can take as its candidates (integrate.step)."""
+    return _combined(positions, idx, scene, ewald.velocity, _near_field)
 
 
 def _combined(positions, idx, scene: Scene, far, near):
-    """The far field, plus the near-field correction where the scene has it (zero without a far field)."""
+    """The far field, plus the near-field correction where the scene has it (zero without a far
+    field); (u, NearPairs or None)."""
     u = jnp.zeros_like(positions)
+    pairs = None
     if scene.far_field:
         u = u + far(positions, idx, scene)
         if scene.near_field:
-            u = u + near(positions, idx, scene)
-    return u
+            u_near, pairs = near(positions, idx, scene)
+            u = u + u_near
+    return u, pairs
 
 
-_near_field_jit = jax.jit(near_field_velocity)
+_near_field_jit = jax.jit(_near_field)
 
 
 def evaluate(positions, idx, scene: Scene):
     """`velocity` on the host as two compiled programs, the far field (ewald's, which the driver's
     start-of-run check compiles anyway) and the near field; (N, 3)."""
-    return _combined(positions, idx, scene, ewald.jit_velocity, _near_field_jit)
+    return _combined(positions, idx, scene, ewald.jit_velocity, _near_field_jit)[0]

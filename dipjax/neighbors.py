@@ -333,10 +333,11 @@ PAIR_ROW_BLOCK = 16384
 
 
 def map_row_blocks(fn, positions, idx):
-    """fn(rows (b, 3), idx_rows (b, M)) -> (b, k), over blocks of PAIR_ROW_BLOCK rows; returns (N, k).
+    """fn(rows (b, 3), idx_rows (b, M)) -> (b, k) (or a pytree of (b, ...) arrays), over blocks of
+    PAIR_ROW_BLOCK rows; returns (N, k) (the same pytree with N rows).
 
     At most PAIR_ROW_BLOCK rows it is fn(positions, idx); beyond, a lax.map over blocks (the last
-    padded with empty rows)."""
+    padded with empty rows, whose outputs are dropped)."""
     n, m = idx.shape
     if n <= PAIR_ROW_BLOCK:
         return fn(positions, idx)
@@ -346,4 +347,4 @@ def map_row_blocks(fn, positions, idx):
     padded = jnp.concatenate([idx, jnp.full((pad, m), n, idx.dtype)])
     out = jax.lax.map(lambda a: fn(*a), (rows.reshape(blocks, PAIR_ROW_BLOCK, 3),
                                          padded.reshape(blocks, PAIR_ROW_BLOCK, m)))
-    return out.reshape(blocks * PAIR_ROW_BLOCK, -1)[:n]
+    return jax.tree_util.tree_map(lambda o: o.reshape((blocks * PAIR_ROW_BLOCK,) + o.shape[2:])[:n], out)

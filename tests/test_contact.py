@@ -190,3 +190,35 @@ def test_dense_projection_is_feasible_and_close_to_the_minimal_displacement():
 def test_jammed_projection_is_feasible_and_close_to_the_minimal_displacement():
     # N = 64, phi = 0.63: 17 sweeps, 1.21x the minimum (previous Jacobi sweeps: 1.15x); SLSQP takes ~30 s
     assert _check_dense_projection(64, 0.63, seed=1, ratio_limit=1.3) > 10
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_step_takes_its_contact_candidates_from_the_near_field_pairs(walls):
+    """integrate.step selects contact candidates from the near field's pairs closer than 4 (a
+    narrower list). The result must be the one the full list gives, bit for bit (the same pairs in
+    the same order), and the candidates must really be the ones used: a list missing the touching
+    pairs changes the result when marked usable, and is ignored when not."""
+    from dipjax import integrate, mobility, packing
+    scene = Scene.from_phi(200, 0.45, aspect=(1.0, 1.0, 0.8) if walls else (1.0, 1.0, 1.0), tol=1e-4, dt=0.01,
+                           walls=walls)
+    x = jnp.asarray(packing.pack(scene, seed=1))
+    state = integrate.init_state(scene, x)
+    for _ in range(3):
+        state, _, _ = integrate.step(state, scene)
+    nbrs = state.nbrs.update(state.positions, box=scene.box)
+    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene)
+    assert bool(pairs.complete) and pairs.idx.shape[1] < nbrs.idx.shape[1]
+    moved = state.positions + scene.dt * (1.5 * u - 0.5 * state.velocity)
+    expected, info_full = contact.project(moved, nbrs.idx, scene)
+    assert int(info_full.sweeps) >= 1 and float(contact.max_overlap(moved, nbrs.idx, scene)) > 1e-4
+    stepped, _, info = integrate.step(state, scene)
+    np.testing.assert_array_equal(np.asarray(stepped.positions), np.asarray(expected))
+    assert int(info.sweeps) == int(info_full.sweeps)
+    (Rx, Ry, Rz), _ = neighbors.pair_components(moved, pairs.idx, scene.box)
+    without_touching = jnp.where(Rx * Rx + Ry * Ry + Rz * Rz < 4.0, moved.shape[0], pairs.idx)
+    broken, _ = contact.project(moved, nbrs.idx, scene, candidates=(without_touching, jnp.asarray(True)))
+    assert float(jnp.max(jnp.abs(broken - expected))) > 1e-4
+    ignored, _ = contact.project(moved, nbrs.idx, scene, candidates=(without_touching, jnp.asarray(False)))
+    np.testing.assert_array_equal(np.asarray(ignored), np.asarray(expected))
+    with pytest.raises(ValueError, match="with_displacements"):
+        contact.project(moved, nbrs.idx, scene, candidates=(pairs.idx, jnp.asarray(True)), with_displacements=True)
