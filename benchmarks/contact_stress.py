@@ -48,18 +48,27 @@ def _two_body_velocity(R, scene: Scene):
     return u
 
 
-def _contact_record(state, scene: Scene, distance: float):
-    """One AB2 step with the contact projection to `distance`, and its contact bookkeeping."""
+def step_to_distance(state, scene: Scene, distance: float):
+    """One AB2 step whose contact projection puts touching pairs at `distance` (2: exact contact).
+    Returns (new state, dict(idx, u, increment, moved, disp (N, M, 3) the per-pair projection
+    displacements))."""
     nbrs = state.nbrs.update(integrate.wrap(state.positions, scene))
     idx = nbrs.idx
-    x = state.positions
-    u = mobility.velocity(x, idx, scene)
+    u = mobility.velocity(state.positions, idx, scene)
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
-    moved = x + scene.dt * increment
+    moved = state.positions + scene.dt * increment
     scale = 2.0 / distance
     scaled = scene.replace(box=scene.box * scale)
     projected = contact.project(moved * scale, idx, scaled, with_displacements=True)
-    x_new, disp = projected[0] / scale, projected[1] / scale
+    new = integrate.State(projected[0] / scale, u, nbrs, state.step + 1, state.key)
+    return new, dict(idx=idx, u=u, increment=increment, moved=moved, disp=projected[1] / scale)
+
+
+def _contact_record(state, scene: Scene, distance: float):
+    """One AB2 step with the contact projection to `distance`, and its contact bookkeeping."""
+    new, parts = step_to_distance(state, scene, distance)
+    x, x_new, nbrs = state.positions, new.positions, new.nbrs
+    idx, u, increment, moved, disp = (parts[k] for k in ("idx", "u", "increment", "moved", "disp"))
     sp = obs.contact_stresslet(moved, idx, disp, scene).sum(0)      # (3, 3), sum over spheres
     R, valid = neighbors.pair_displacements(moved, idx, scene.box)
     r = jnp.sqrt(jnp.maximum(jnp.sum(R * R, -1), 1e-30))
@@ -88,7 +97,6 @@ def _contact_record(state, scene: Scene, distance: float):
                   w_nf=jnp.sum(jnp.where(touching, w_nf, 0.0)) / 2,
                   w_nf_pair=jnp.sum(jnp.where(touching, w_nf_pair, 0.0)) / 2,
                   overlap=2.0 - jnp.min(jnp.where(valid, r, jnp.inf)))
-    new = integrate.State(x_new, u, nbrs, state.step + 1, state.key)
     return new, (record, nbrs.did_buffer_overflow)
 
 

@@ -1,0 +1,136 @@
+"""Is the exact-stresslet pressure determined once the contact model fixes the smallest gap?
+(issue 8: "from phi = 0.3 the exact Pi is not determined").
+
+With exact contact (d = 2) the projection holds touching pairs at gap 0, where the two-sphere
+stresslets diverge (the h part's trace grows like ln(1/gap): twosphere.solve at gaps 0.01, 0.003,
+0.001); the tables hold them at their R = 2.001 values below gap 1e-3, so Pi_exact then depends on
+the table's end, not on physics. A contact model with a finite target distance d > 2.001 (the
+paper's ~2.005) keeps every pair inside the tables. This runs the paper's method (near field on,
+dt 0.005) with the contact projection to d = 2, 2.002 and 2.005 (contact_stress.step_to_distance)
+at phi 0.3, 0.4, 0.5, and records on frames every FRAME_EVERY steps after a burn-in:
+  pressure_exact (observables.stress_exact, the paper's mechanisms icep + h), the paper-formula Pi
+  (observables.stress_comparison), and the pairs per sphere and Pi_exact share of gaps below 0.01
+  (observables.pressure_by_gap).
+Errors: observables.mean_error over the frames (Sokal window; `converged` says whether the series
+was long enough).
+
+    python benchmarks/exact_pressure_distance.py [--n 200] [--burn 2000] [--sample 8000]
+writes benchmarks/results/exact_pressure_distance.json and .png.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from contact_stress import step_to_distance  # noqa: E402
+from dipjax import Scene, integrate, observables as obs, packing  # noqa: E402
+from dipjax.observables import exact  # noqa: E402
+from environment import describe  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+FRAME_EVERY = 100
+PHIS = (0.3, 0.4, 0.5)
+DISTANCES = (2.0, 2.002, 2.005)
+
+
+@jax.jit
+def _frames(state, scene, distance):
+    """FRAME_EVERY steps to `distance`; returns (new state, overflow)."""
+    def body(s, _):
+        new, _ = step_to_distance(s, scene, distance)
+        return new, new.nbrs.did_buffer_overflow
+    new, overflow = jax.lax.scan(body, state, None, length=FRAME_EVERY)
+    return new, jnp.any(overflow)
+
+
+def run_case(n, phi, distance, burn, sample, dt=0.005, seed=0):
+    scene = Scene.from_phi(n, phi, dt=dt, near_field=True, tol=1e-4)
+    state = integrate.init_state(scene, packing.pack(scene, seed=seed))
+    t0 = time.perf_counter()
+    pi_exact, pi_paper, close_pairs, close_share = [], [], [], []
+    for k in range((burn + sample) // FRAME_EVERY):
+        state, overflow = _frames(state, scene, distance)
+        if bool(overflow):
+            raise RuntimeError("neighbour list overflowed: raise the capacity")
+        state = dataclasses.replace(state, nbrs=integrate.rebuild(
+            state.nbrs, integrate.wrap(state.positions, scene), scene.box))
+        if (k + 1) * FRAME_EVERY <= burn:
+            continue
+        x = integrate.wrap(state.positions, scene)
+        comparison = exact.stress_comparison(x, scene.box, scene.field)
+        pi_exact.append(comparison["exact"]["Pi"])
+        pi_paper.append(comparison["paper"]["Pi"])
+        by_gap = exact.pressure_by_gap(x, scene.box, scene.field, edges=(0.0, 0.01, 2.0))
+        close_pairs.append(float(by_gap["pairs"][0]))
+        close_share.append(float(by_gap["exact"][0]))
+    out = dict(n=n, phi=round(float(scene.phi), 4), dt=dt, contact_distance=distance, burn=burn, sample=sample,
+               frames=len(pi_exact), wall_s=round(time.perf_counter() - t0, 1))
+    for name, series in (("pressure_exact", pi_exact), ("pressure_paper", pi_paper),
+                         ("pressure_exact_from_gaps_below_0.01", close_share)):
+        est = obs.mean_error(jnp.asarray(series))
+        out[name] = float(est.mean)
+        out[name + "_error"] = float(est.error)
+        out[name + "_converged"] = bool(est.converged)
+    out["pairs_per_sphere_gap_below_0.01"] = float(np.mean(close_pairs))
+    return out
+
+
+def plot(results, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.3))
+    for d in DISTANCES:
+        rows = [r for r in results if r["contact_distance"] == d]
+        phis = [r["phi"] for r in rows]
+        axes[0].errorbar(phis, [r["pressure_exact"] for r in rows], yerr=[r["pressure_exact_error"] for r in rows],
+                         marker="o", capsize=2, label=f"exact, d = {d:g}")
+        axes[1].errorbar(phis, [r["pressure_paper"] for r in rows], yerr=[r["pressure_paper_error"] for r in rows],
+                         marker="s", capsize=2, label=f"paper's formulas, d = {d:g}")
+    for ax, title in zip(axes, ("Pi from the exact stresslets", "Pi from the paper's eqs. 11-12")):
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlabel("phi")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("Pi (eps E0^2)")
+    fig.suptitle("contact target distance d (N = %d, near field on, dt 0.005)" % results[0]["n"], fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--burn", type=int, default=2000, help="steps dropped (t = 10 at dt 0.005)")
+    ap.add_argument("--sample", type=int, default=8000, help="steps sampled, a frame every FRAME_EVERY")
+    ap.add_argument("--out", default=os.path.join(HERE, "results", "exact_pressure_distance.json"))
+    args = ap.parse_args()
+    for name in ("n", "burn", "sample"):
+        if getattr(args, name) < (1 if name == "n" else 0) or (name == "sample" and args.sample < 2 * FRAME_EVERY):
+            ap.error(f"--{name}={getattr(args, name)} is too small")
+    results = []
+    for phi in PHIS:
+        for d in DISTANCES:
+            results.append(run_case(args.n, phi, d, args.burn, args.sample))
+            print(json.dumps(results[-1]), flush=True)
+            payload = dict(environment=describe("float64"), frame_every=FRAME_EVERY, results=results,
+                           command=f"python benchmarks/exact_pressure_distance.py --n {args.n} --burn {args.burn} "
+                                   f"--sample {args.sample}")
+            with open(args.out, "w") as fh:
+                json.dump(payload, fh, indent=1)
+    plot(results, os.path.splitext(args.out)[0] + ".png")
+    print("written", args.out)
+
+
+if __name__ == "__main__":
+    main()
