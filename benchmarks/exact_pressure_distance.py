@@ -2,9 +2,10 @@
 (issue 8: "from phi = 0.3 the exact Pi is not determined").
 
 With exact contact (d = 2) the projection holds touching pairs at gap 0, where the two-sphere
-stresslets diverge (the h part's trace grows like ln(1/gap): twosphere.solve at gaps 0.01, 0.003,
-0.001); the tables hold them at their R = 2.001 values below gap 1e-3, so Pi_exact then depends on
-the table's end, not on physics. A contact model with a finite target distance d > 2.001 (the
+stresslets keep changing (`--gap-traces`: the h part's trace with the field normal to the line of
+centres rises without a limit in sight, from fresh two-sphere solves at gaps 0.01 down to 3e-4);
+the tables hold them at their R = 2.001 values below gap 1e-3, so Pi_exact then depends on the
+table's end, not on physics. A contact model with a finite target distance d > 2.001 (the
 paper's ~2.005) keeps every pair inside the tables. This runs the paper's method (near field on,
 dt 0.005) with the contact projection to d = 2, 2.002 and 2.005 (contact_stress.step_to_distance)
 at phi 0.3, 0.4, 0.5, and records on frames every FRAME_EVERY steps after a burn-in:
@@ -15,7 +16,9 @@ Errors: observables.mean_error over the frames (Sokal window; `converged` says w
 was long enough).
 
     python benchmarks/exact_pressure_distance.py [--n 200] [--burn 2000] [--sample 8000]
-writes benchmarks/results/exact_pressure_distance.json and .png.
+writes benchmarks/results/exact_pressure_distance.json and .png;
+    python benchmarks/exact_pressure_distance.py --gap-traces
+adds the stresslet traces of fresh two-sphere solves at gaps 0.01 to 3e-4 to that JSON (about a minute).
 """
 from __future__ import annotations
 
@@ -84,6 +87,27 @@ def run_case(n, phi, distance, burn, sample, dt=0.005, seed=0):
     return out
 
 
+GAPS = (0.01, 0.003, 0.001, 0.0003)
+
+
+def stresslet_traces_near_contact():
+    """tr S of one sphere of a pair, per mechanism, with the field along the line of centres (par)
+    and normal to it (perp), from fresh twosphere solves at GAPS: how the exact stresslets behave
+    as the gap closes (eps E0^2 a^3)."""
+    from dipjax import twosphere
+
+    rows = []
+    for gap in GAPS:
+        sol = twosphere.solve(2.0 + gap)
+        row = dict(gap=gap, L=sol["L"])
+        for m in twosphere.STRESSLET_MECHANISMS:
+            zz_par, xx_par, zz_perp, xx_perp, yy_perp, _ = (float(v) for v in sol["stresslet"][m][0])
+            row[f"{m}_trace_par"] = zz_par + 2.0 * xx_par
+            row[f"{m}_trace_perp"] = zz_perp + xx_perp + yy_perp
+        rows.append(row)
+    return rows
+
+
 def plot(results, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -114,7 +138,17 @@ def main():
     ap.add_argument("--burn", type=int, default=2000, help="steps dropped (t = 10 at dt 0.005)")
     ap.add_argument("--sample", type=int, default=8000, help="steps sampled, a frame every FRAME_EVERY")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "exact_pressure_distance.json"))
+    ap.add_argument("--gap-traces", action="store_true",
+                    help="only add stresslet_traces_near_contact to --out (about a minute)")
     args = ap.parse_args()
+    if args.gap_traces:
+        with open(args.out) as fh:
+            payload = json.load(fh)
+        payload["stresslet_traces_near_contact"] = stresslet_traces_near_contact()
+        with open(args.out, "w") as fh:
+            json.dump(payload, fh, indent=1)
+        print(json.dumps(payload["stresslet_traces_near_contact"], indent=1))
+        return
     for name in ("n", "burn", "sample"):
         if getattr(args, name) < (1 if name == "n" else 0) or (name == "sample" and args.sample < 2 * FRAME_EVERY):
             ap.error(f"--{name}={getattr(args, name)} is too small")
