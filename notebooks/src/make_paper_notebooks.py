@@ -59,7 +59,7 @@ pr.save("dynamics", dict(phi=phis, relaxation_time_xz=tau, mean_gap=gap, mean_ga
      ("md", "Crossover time t_c = 2D/<u^2>, where the MSD's ballistic and diffusive asymptotes meet (the paper's\n"
             "\"relaxation time (also known as crossover time)\"; `crossover_time`). The runs above are too short for it\n"
             "at low phi (C_uu is still 0.2-0.3 at t = 20 at phi = 0.1), so one longer run per phi gives it (the size's\n"
-            "`long_factors`: at the paper's size 24x, t = 1200, at phi 0.05-0.2 and 12x, t = 600, at 0.3-0.4;\n"
+            "`long_factors`: at the paper's size 24x, t = 1200, at phi 0.05-0.2 and 12x, t = 600, at 0.3-0.45;\n"
             "`python notebooks/paper_runs.py crossover PHI ... --factor F` makes them), over every lag it holds; open\n"
             "markers: the runs above, where their lags reach the diffusive regime. NaN: not reached."),
      ("code", """long_phis = np.array(S["long_phis"])
@@ -96,6 +96,32 @@ for name, v in (("transverse", tr), ("field", tz)):
         print(f"local slopes d ln t_c / d ln phi, {name}:",
               np.round(np.diff(np.log(v[good])) / np.diff(np.log(long_phis[good])), 2).tolist())
 pr.save("crossover", cross, fig4)"""),
+     ("md", "Does t_c converge? The same long runs fitted over fixed windows [T, 2T] in time units (`fixed_windows` of\n"
+            "`paper_runs.crossover`, `observables.crossover_time_blocks`): each window is fitted in up to 8 disjoint\n"
+            "blocks of at least 4T, and the error is the blocks' standard error. A t_c that stops moving from one window\n"
+            "to the next (twice as late) is converged; one that keeps rising has a slow tail of C_uu left beyond it."),
+     ("code", """fig5, axes = plt.subplots(1, 2, figsize=(8.4, 3.2), sharey=True)
+for ax, (name, key) in zip(axes, (("transverse (x, y)", "transverse"), ("field (z)", "field"))):
+    for i, (p, r) in enumerate(zip(long_phis, rows)):   # one colour per phi in both panels
+        w = [f for f in r["fixed_windows"] if np.isfinite(f[key])]
+        if w:
+            ax.errorbar([f["window"][0] for f in w], [f[key] for f in w], yerr=[f[key + "_error"] for f in w],
+                        marker="o", capsize=2, color=f"C{i}", label=f"phi = {p:g}")
+    ax.set_xscale("log"); ax.set_yscale("log"); ax.set_xlabel("fit window start T (window [T, 2T])")
+    starts = [w[0] for w in pr.CROSSOVER_WINDOWS]
+    ax.set_xticks(starts, [f"{t:g}" for t in starts]); ax.minorticks_off()
+    ax.set_title(name, fontsize=9)
+axes[0].set_ylabel("crossover time 2D/<u^2>")
+if axes[0].get_legend_handles_labels()[0]:
+    axes[0].legend(fontsize=7, ncol=2)
+else:   # small runs: no window is diffusive and held by two blocks
+    axes[0].text(0.5, 0.5, "no window resolved", transform=axes[0].transAxes, ha="center")
+fig5.tight_layout()
+for p, r in zip(long_phis, rows):
+    print(f"phi={p:5.3f}", "  ".join(f"[{f['window'][0]:g},{f['window'][1]:g}] ({f['blocks']} blocks): "
+                                     f"{f['transverse']:.3g} +- {f['transverse_error']:.2g} / {f['field']:.3g} +- {f['field_error']:.2g}"
+                                     for f in r["fixed_windows"] if np.isfinite(f["transverse"]) or np.isfinite(f["field"])))
+pr.save("crossover_windows", {f"phi{p:g}": r["fixed_windows"] for p, r in zip(long_phis, rows)}, fig5)"""),
      ("md", "The paper reports tau ~ phi^-0.5 (dilute), ~phi^-1 (semi-dilute), a rise between phi = 0.35 and 0.475, and\n"
             "h ~ phi^-1/3 in the dilute regime. Compare with the printed numbers: they are what dipjax measured.")])
 
