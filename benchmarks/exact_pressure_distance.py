@@ -9,9 +9,9 @@ table's end, not on physics. A contact model with a finite target distance d > 2
 paper's ~2.005) keeps every pair inside the tables. This runs the paper's method (near field on,
 dt 0.005) with the contact projection to d = 2, 2.002 and 2.005 (contact_stress.step_to_distance)
 at phi 0.3, 0.4, 0.5, and records on frames every FRAME_EVERY steps after a burn-in:
-  pressure_exact (observables.stress_exact, the paper's mechanisms icep + h), the paper-formula Pi
-  (observables.stress_comparison), and the pairs per sphere and Pi_exact share of gaps below 0.01
-  (observables.pressure_by_gap).
+  pressure_exact (the exact stresslets of the paper's mechanisms icep + h), the paper-formula Pi,
+  and the pairs per sphere and Pi_exact share of gaps below 0.01, all from one
+  observables.exact.pressure_by_gap per frame (its bins sum to stress_exact's total).
 Errors: observables.mean_error over the frames (Sokal window; `converged` says whether the series
 was long enough).
 
@@ -68,11 +68,11 @@ def run_case(n, phi, distance, burn, sample, dt=0.005, seed=0):
             state.nbrs, integrate.wrap(state.positions, scene), scene.box))
         if (k + 1) * FRAME_EVERY <= burn:
             continue
-        x = integrate.wrap(state.positions, scene)
-        comparison = exact.stress_comparison(x, scene.box, scene.field)
-        pi_exact.append(comparison["exact"]["Pi"])
-        pi_paper.append(comparison["paper"]["Pi"])
-        by_gap = exact.pressure_by_gap(x, scene.box, scene.field, edges=(0.0, 0.01, 2.0))
+        # the bins sum to stress_exact's and the paper formulas' totals (equal to round-off)
+        by_gap = exact.pressure_by_gap(integrate.wrap(state.positions, scene), scene.box, scene.field,
+                                       edges=(0.0, 0.01, 2.0))
+        pi_exact.append(float(np.sum(by_gap["exact"])))
+        pi_paper.append(float(np.sum(by_gap["paper"])))
         close_pairs.append(float(by_gap["pairs"][0]))
         close_share.append(float(by_gap["exact"][0]))
     out = dict(n=n, phi=round(float(scene.phi), 4), dt=dt, contact_distance=distance, burn=burn, sample=sample,
@@ -149,9 +149,10 @@ def main():
             json.dump(payload, fh, indent=1)
         print(json.dumps(payload["stresslet_traces_near_contact"], indent=1))
         return
-    for name in ("n", "burn", "sample"):
-        if getattr(args, name) < (1 if name == "n" else 0) or (name == "sample" and args.sample < 2 * FRAME_EVERY):
-            ap.error(f"--{name}={getattr(args, name)} is too small")
+    if args.burn < 0:
+        ap.error(f"--burn={args.burn}: a number of steps >= 0 is required")
+    if args.sample < 2 * FRAME_EVERY:
+        ap.error(f"--sample={args.sample}: at least {2 * FRAME_EVERY} steps (two frames) are required")
     results = []
     for phi in PHIS:
         for d in DISTANCES:

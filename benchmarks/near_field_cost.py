@@ -104,12 +104,14 @@ def _projection_programs(scene, state, baseline=None):
         return contact.project(x + scene.dt * v, idx, scene,
                                candidates=integrate.contact_candidates(near, scene.dt * v))[0]
 
+    def from_full_list(module):
+        return jax.jit(lambda p, v: jax.lax.map(lambda f: module.project(f[0] + scene.dt * f[1], idx, scene)[0],
+                                                (p, v)))
+
     programs = {"contact": jax.jit(lambda p, v: jax.lax.map(with_candidates, (p, v, pairs))),
-                "contact_full_list": jax.jit(lambda p, v: jax.lax.map(
-                    lambda f: contact.project(f[0] + scene.dt * f[1], idx, scene)[0], (p, v)))}
+                "contact_full_list": from_full_list(contact)}
     if baseline is not None:
-        programs["baseline"] = jax.jit(lambda p, v: jax.lax.map(
-            lambda f: baseline.project(f[0] + scene.dt * f[1], idx, scene)[0], (p, v)))
+        programs["baseline"] = from_full_list(baseline)
     velocity = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity(x, idx, scene), p))
     out = {}
     for name, program in programs.items():

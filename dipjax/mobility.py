@@ -70,12 +70,11 @@ def _near_field_rows(positions, rows, idx, scene: Scene):
                                                  scene.tol)
         return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
 
-    no_overflow = jnp.zeros(idx.shape[0], bool)
     if width >= idx.shape[1]:
-        return summed(idx, close), jnp.where(close, idx, n), no_overflow
+        return summed(idx, close), jnp.where(close, idx, n), jnp.zeros(idx.shape[0], bool)
     compact, overflow = neighbors.compact(idx, close, width, n)
     u = batching.member_cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
-    return u, compact, no_overflow | overflow
+    return u, compact, jnp.broadcast_to(overflow, (idx.shape[0],))
 
 
 def velocity(positions, idx, scene: Scene):

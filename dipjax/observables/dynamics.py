@@ -186,25 +186,23 @@ def crossover_time(t, msd_component, mean_square_velocity, *, fit_window=None):
     if t.ndim != 1 or m.shape != t.shape or t.shape[0] < 8:
         raise ValueError(f"t and msd_component must be 1-D of the same length >= 8, got {t.shape} and {m.shape}")
     if fit_window is None:
-        fractions = jnp.asarray(CROSSOVER_FIT, t.dtype)
-        window = jnp.asarray([jnp.nan, jnp.nan], t.dtype)
+        window, relative = CROSSOVER_FIT, True
     else:
-        lo, hi = (float(v) for v in fit_window)
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+        window, relative = tuple(float(v) for v in fit_window), False
+        if not (math.isfinite(window[0]) and math.isfinite(window[1]) and 0 <= window[0] < window[1]):
             raise ValueError(f"fit_window={tuple(fit_window)!r}: two times 0 <= t_lo < t_hi are required")
-        fractions = jnp.asarray([jnp.nan, jnp.nan], t.dtype)
-        window = jnp.asarray([lo, hi], t.dtype)
-    return _crossover_core(t, m, jnp.asarray(mean_square_velocity, t.dtype), fractions, window)
+    return _crossover_core(t, m, jnp.asarray(mean_square_velocity, t.dtype), jnp.asarray(window, t.dtype),
+                           relative=relative)
 
 
-@jax.jit
-def _crossover_core(t, m, u2, fractions, window):
-    """fractions (2,) of the largest reached lag, or NaN to use window (2,) in time units."""
+@functools.partial(jax.jit, static_argnames=("relative",))
+def _crossover_core(t, m, u2, window, relative):
+    """window (2,): fractions of the largest reached lag if `relative`, else times."""
     reached = jnp.isfinite(m)
-    t_max = jnp.max(jnp.where(reached, t, -jnp.inf))
-    relative = jnp.isfinite(fractions[0])
-    lo = jnp.where(relative, fractions[0] * t_max, window[0])
-    hi = jnp.where(relative, fractions[1] * t_max, window[1])
+    lo, hi = window[0], window[1]
+    if relative:
+        t_max = jnp.max(jnp.where(reached, t, -jnp.inf))
+        lo, hi = lo * t_max, hi * t_max
     w = (reached & (t >= lo) & (t <= hi)).astype(t.dtype)
     count = jnp.sum(w)
     mean_t = jnp.sum(w * t) / jnp.maximum(count, 1.0)
