@@ -15,8 +15,9 @@ at phi 0.3, 0.4, 0.5, and records on frames every FRAME_EVERY steps after a burn
 Errors: observables.mean_error over the frames (Sokal window; `converged` says whether the series
 was long enough).
 
-    python benchmarks/exact_pressure_distance.py [--n 200] [--burn 2000] [--sample 8000]
-writes benchmarks/results/exact_pressure_distance.json and .png;
+    python benchmarks/exact_pressure_distance.py [--n 200 ...] [--phis ...] [--distances ...] [--seeds K]
+        [--burn 2000] [--sample 8000] [--out PATH]
+writes benchmarks/results/exact_pressure_distance.json and .png (a summary per (N, phi, d) over the seeds);
     python benchmarks/exact_pressure_distance.py --gap-traces
 adds the stresslet traces of fresh two-sphere solves at gaps 0.01 to 3e-4 to that JSON (about a minute).
 """
@@ -75,7 +76,8 @@ def run_case(n, phi, distance, burn, sample, dt=0.005, seed=0):
         pi_paper.append(float(np.sum(by_gap["paper"])))
         close_pairs.append(float(by_gap["pairs"][0]))
         close_share.append(float(by_gap["exact"][0]))
-    out = dict(n=n, phi=round(float(scene.phi), 4), dt=dt, contact_distance=distance, burn=burn, sample=sample,
+    out = dict(n=n, phi=round(float(scene.phi), 4), dt=dt, contact_distance=distance, seed=seed, burn=burn,
+               sample=sample,
                frames=len(pi_exact), wall_s=round(time.perf_counter() - t0, 1))
     for name, series in (("pressure_exact", pi_exact), ("pressure_paper", pi_paper),
                          ("pressure_exact_from_gaps_below_0.01", close_share)):
@@ -108,33 +110,64 @@ def stresslet_traces_near_contact():
     return rows
 
 
-def plot(results, path):
+def summarise(results):
+    """Per (n, phi, contact distance): Pi_exact and the paper-formula Pi averaged over the seeds, with
+    the single-run errors combined (sqrt(sum e^2) / K; lower bounds, see the module notes) and, from
+    two seeds on, the error from the spread of the seeds (std / sqrt K)."""
+    groups = {}
+    for r in results:
+        groups.setdefault((r["n"], r["phi"], r["contact_distance"]), []).append(r)
+    rows = []
+    for (n, phi, d), rs in sorted(groups.items()):
+        row = dict(n=n, phi=phi, contact_distance=d, seeds=len(rs))
+        for name in ("pressure_exact", "pressure_paper"):
+            v = np.array([r[name] for r in rs])
+            e = np.array([r[name + "_error"] for r in rs])
+            row[name] = float(v.mean())
+            row[name + "_error"] = float(np.sqrt(np.sum(e ** 2)) / len(rs))
+            if len(rs) > 1:
+                row[name + "_spread_error"] = float(v.std(ddof=1) / np.sqrt(len(rs)))
+        rows.append(row)
+    return rows
+
+
+def _error(row, name):
+    return max(row[name + "_error"], row.get(name + "_spread_error", 0.0))
+
+
+def plot(summary, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.3))
-    for d in DISTANCES:
-        rows = [r for r in results if r["contact_distance"] == d]
+    for n, d in sorted({(r["n"], r["contact_distance"]) for r in summary}):
+        rows = [r for r in summary if r["contact_distance"] == d and r["n"] == n]
         phis = [r["phi"] for r in rows]
-        axes[0].errorbar(phis, [r["pressure_exact"] for r in rows], yerr=[r["pressure_exact_error"] for r in rows],
-                         marker="o", capsize=2, label=f"exact, d = {d:g}")
-        axes[1].errorbar(phis, [r["pressure_paper"] for r in rows], yerr=[r["pressure_paper_error"] for r in rows],
-                         marker="s", capsize=2, label=f"paper's formulas, d = {d:g}")
+        label = f"N = {n}, d = {d:g}"
+        axes[0].errorbar(phis, [r["pressure_exact"] for r in rows],
+                         yerr=[_error(r, "pressure_exact") for r in rows], marker="o", capsize=2, label=label)
+        axes[1].errorbar(phis, [r["pressure_paper"] for r in rows],
+                         yerr=[_error(r, "pressure_paper") for r in rows], marker="s", capsize=2, label=label)
     for ax, title in zip(axes, ("Pi from the exact stresslets", "Pi from the paper's eqs. 11-12")):
         ax.axhline(0, color="k", lw=0.5)
         ax.set_xlabel("phi")
         ax.set_title(title, fontsize=9)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("Pi (eps E0^2)")
-    fig.suptitle("contact target distance d (N = %d, near field on, dt 0.005)" % results[0]["n"], fontsize=9)
+    fig.suptitle("contact target distance d (near field on, dt 0.005; errors: the larger of the single-run "
+                 "and the seeds' spread)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--n", type=int, nargs="+", default=[200], help="sphere numbers (the box follows from phi)")
+    ap.add_argument("--phis", type=float, nargs="+", default=list(PHIS))
+    ap.add_argument("--distances", type=float, nargs="+", default=list(DISTANCES),
+                    help="contact target distances d (>= 2, lengths a)")
+    ap.add_argument("--seeds", type=int, default=1, help="independent packings per case (seeds 0 .. K-1)")
     ap.add_argument("--burn", type=int, default=2000, help="steps dropped (t = 10 at dt 0.005)")
     ap.add_argument("--sample", type=int, default=8000, help="steps sampled, a frame every FRAME_EVERY")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "exact_pressure_distance.json"))
@@ -153,17 +186,31 @@ def main():
         ap.error(f"--burn={args.burn}: a number of steps >= 0 is required")
     if args.sample < 2 * FRAME_EVERY:
         ap.error(f"--sample={args.sample}: at least {2 * FRAME_EVERY} steps (two frames) are required")
+    if args.seeds < 1:
+        ap.error(f"--seeds={args.seeds}: at least one packing is required")
+    if min(args.n) < 2:
+        ap.error(f"--n {min(args.n)}: at least two spheres are required")
+    if not all(0.0 < p < 0.64 for p in args.phis):
+        ap.error(f"--phis {args.phis}: volume fractions in (0, 0.64) are required")
+    if min(args.distances) < 2.0:
+        ap.error(f"--distances {args.distances}: contact distances >= 2 (touching spheres) are required")
+    command = (f"python benchmarks/exact_pressure_distance.py --n {' '.join(map(str, args.n))} "
+               f"--phis {' '.join(f'{p:g}' for p in args.phis)} --distances {' '.join(f'{d:g}' for d in args.distances)} "
+               f"--seeds {args.seeds} --burn {args.burn} --sample {args.sample}")
+    if args.out != ap.get_default("out"):
+        command += f" --out {os.path.relpath(args.out)}"
     results = []
-    for phi in PHIS:
-        for d in DISTANCES:
-            results.append(run_case(args.n, phi, d, args.burn, args.sample))
-            print(json.dumps(results[-1]), flush=True)
-            payload = dict(environment=describe("float64"), frame_every=FRAME_EVERY, results=results,
-                           command=f"python benchmarks/exact_pressure_distance.py --n {args.n} --burn {args.burn} "
-                                   f"--sample {args.sample}")
-            with open(args.out, "w") as fh:
-                json.dump(payload, fh, indent=1)
-    plot(results, os.path.splitext(args.out)[0] + ".png")
+    for n in args.n:
+        for phi in args.phis:
+            for d in args.distances:
+                for seed in range(args.seeds):
+                    results.append(run_case(n, phi, d, args.burn, args.sample, seed=seed))
+                    print(json.dumps(results[-1]), flush=True)
+                    payload = dict(environment=describe("float64"), frame_every=FRAME_EVERY, results=results,
+                                   summary=summarise(results), command=command)
+                    with open(args.out, "w") as fh:
+                        json.dump(payload, fh, indent=1)
+    plot(summarise(results), os.path.splitext(args.out)[0] + ".png")
     print("written", args.out)
 
 

@@ -18,6 +18,7 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import time
 
 import jax
@@ -85,12 +86,46 @@ def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None =
     for stale in (path, pathlib.Path(str(path) + ".ckpt")):
         if stale.exists():
             stale.unlink()
+    parameters = dict(seed=seed, phi=phi, chi=-1.0 if chi is None else chi)
+    shorter = _shorter_run(tag, s["steps"])
     t0 = time.perf_counter()
-    dipjax.simulate(scene, packing.pack(scene, seed=seed), s["steps"], save_every=s["save_every"], out=str(path),
-                    parameters=dict(seed=seed, phi=phi, chi=-1.0 if chi is None else chi))
-    done.write_text(json.dumps(dict(phi=phi, chi=chi, seed=seed, n=scene.n, steps=s["steps"], dt=DT,
-                                    wall_s=round(time.perf_counter() - t0, 1))))
+    record = dict(phi=phi, chi=chi, seed=seed, n=scene.n, steps=s["steps"], dt=DT)
+    if shorter is None:
+        dipjax.simulate(scene, packing.pack(scene, seed=seed), s["steps"], save_every=s["save_every"], out=str(path),
+                        parameters=parameters)
+        record["wall_s"] = round(time.perf_counter() - t0, 1)
+    else:
+        earlier = json.loads(shorter.with_suffix(".json").read_text())
+        partial = path.with_name(path.name + ".extending")  # a copy interrupted half-way is never taken as done
+        if not pathlib.Path(str(partial) + ".ckpt").exists():  # else an interrupted extension goes on
+            for src, dst in ((shorter, partial), (pathlib.Path(str(shorter) + ".ckpt"),
+                                                  pathlib.Path(str(partial) + ".ckpt"))):
+                shutil.copyfile(src, dst)
+        dipjax.simulate(scene, None, s["steps"], save_every=s["save_every"], out=str(partial), resume=True,
+                        parameters=parameters)
+        partial.rename(path)
+        pathlib.Path(str(partial) + ".ckpt").rename(pathlib.Path(str(path) + ".ckpt"))
+        record.update(wall_s=round(earlier["wall_s"] + time.perf_counter() - t0, 1), extended_from=shorter.name)
+    done.write_text(json.dumps(record))
     return path
+
+
+def _shorter_run(tag: str, steps: int) -> pathlib.Path | None:
+    """The longest finished cached run that differs from `tag` only in its step count (fewer than
+    `steps`) and still has its checkpoint, or None. `run` extends it by resuming (driver.simulate: steps
+    may grow): the same trajectory continued, not bit for bit a run made at full length in one go (the
+    last chunk of the shorter run was cut short, which moves the later neighbour-list rebuilds)."""
+    head, tail = tag.split("_steps")
+    rest = tail.split("_", 1)[1]
+    best = None
+    for h5 in CACHE.glob(f"{head}_steps*_{rest}.h5"):
+        count = h5.name[len(head) + len("_steps"):].split("_", 1)[0]
+        if not count.isdigit() or int(count) >= steps or f"{head}_steps{count}_{rest}.h5" != h5.name:
+            continue
+        if h5.with_suffix(".json").exists() and pathlib.Path(str(h5) + ".ckpt").exists():
+            if best is None or int(count) > best[0]:
+                best = (int(count), h5)
+    return None if best is None else best[1]
 
 
 #: The runs of `crossover`, by default 6x the size's length (t = 300 at the paper's size): the MSD must

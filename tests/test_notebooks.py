@@ -56,3 +56,31 @@ def test_committed_notebooks_carry_their_outputs():
 
 def test_there_are_notebooks():
     assert NOTEBOOKS, "notebooks/ holds no notebook"
+
+
+def test_paper_runs_extends_a_shorter_cached_run(tmp_path, monkeypatch):
+    """A longer run of the same (phi, seed) continues the cached shorter one (resume with more steps):
+    its first frames are the shorter run's, bit for bit, and the record names where it came from."""
+    import importlib
+    import json
+    import sys
+
+    import numpy as np
+
+    from dipjax import io
+
+    monkeypatch.setenv("DIPJAX_CACHE", str(tmp_path))
+    monkeypatch.setenv("DIPJAX_SIZE", "small")
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).parents[1] / "notebooks"))
+    sys.modules.pop("paper_runs", None)
+    pr = importlib.import_module("paper_runs")
+    short = pr.run(0.1, steps=20, save_every=10)
+    extended = pr.run(0.1, steps=40, save_every=10)
+    a, b = io.read_trajectory(short), io.read_trajectory(extended)
+    assert list(b["steps"]) == [0, 10, 20, 30, 40]
+    np.testing.assert_array_equal(b["positions"][:3], a["positions"])
+    assert np.all(np.isfinite(b["positions"])) and np.any(b["positions"][4] != b["positions"][2])
+    record = json.loads(extended.with_suffix(".json").read_text())
+    assert record["extended_from"] == short.name and record["steps"] == 40
+    assert not list(tmp_path.glob("*.extending*"))
+    sys.modules.pop("paper_runs", None)
