@@ -67,6 +67,7 @@ def test_paper_runs_extends_a_shorter_cached_run(tmp_path, monkeypatch):
 
     import numpy as np
 
+    import dipjax
     from dipjax import io
 
     monkeypatch.setenv("DIPJAX_CACHE", str(tmp_path))
@@ -75,7 +76,9 @@ def test_paper_runs_extends_a_shorter_cached_run(tmp_path, monkeypatch):
     sys.modules.pop("paper_runs", None)
     pr = importlib.import_module("paper_runs")
     short = pr.run(0.1, steps=20, save_every=10)
+    dipjax.analyze(str(short), observables=("msd",), skip=0)   # written into the short run's file
     extended = pr.run(0.1, steps=40, save_every=10)
+    assert "msd" in io.read_observables(short) and "msd" not in io.read_observables(extended)
     a, b = io.read_trajectory(short), io.read_trajectory(extended)
     assert list(b["steps"]) == [0, 10, 20, 30, 40]
     np.testing.assert_array_equal(b["positions"][:3], a["positions"])
