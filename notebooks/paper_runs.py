@@ -36,7 +36,8 @@ SIZES = {
                    chi_phis=(0.05, 0.1, 0.2), save_every=10, long_phis=(0.1, 0.3), long_factors=(6, 6)),
     "paper": dict(n=None, steps=10000, phis=(0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6),
                   chis=(0.05, 0.1, 0.15, 0.2, 0.25), chi_phis=(0.05, 0.1, 0.15, 0.2, 0.25), save_every=10,
-                  long_phis=(0.05, 0.1, 0.2, 0.3, 0.35, 0.4, 0.45), long_factors=(24, 24, 24, 12, 12, 12, 12)),
+                  long_phis=(0.05, 0.1, 0.2, 0.3, 0.35, 0.4, 0.45, 0.475, 0.5),
+                  long_factors=(24, 24, 24, 12, 24, 24, 12, 12, 12)),
 }
 DT = 0.005
 PAPER_BOX = 20.0
@@ -144,7 +145,8 @@ def _shorter_run(tag: str, steps: int) -> pathlib.Path | None:
 #: turn diffusive well inside the lag window (at phi 0.1, C_uu is still 0.2-0.3 at t = 20), and the
 #: crossover time's fit starts at a quarter of the largest lag. Each size's long_factors give the
 #: factor per long_phis: at the paper's size 24 (t = 1200) at phi 0.05-0.2, where t = 300 does not
-#: resolve t_c,z > 40 and the transverse t_c still drifts with the fit window, and 12 (t = 600) at 0.3-0.45.
+#: resolve t_c,z > 40 and the transverse t_c still drifts with the fit window, and at 0.35-0.4, where t_c
+#: still rose with the window at t = 600 (those runs extended, see `run`); 12 (t = 600) at 0.3 and 0.45-0.5.
 LONG_RUN = dict(factor=6, save_every=50)
 
 

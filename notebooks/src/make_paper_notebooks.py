@@ -59,7 +59,8 @@ pr.save("dynamics", dict(phi=phis, relaxation_time_xz=tau, mean_gap=gap, mean_ga
      ("md", "Crossover time t_c = 2D/<u^2>, where the MSD's ballistic and diffusive asymptotes meet (the paper's\n"
             "\"relaxation time (also known as crossover time)\"; `crossover_time`). The runs above are too short for it\n"
             "at low phi (C_uu is still 0.2-0.3 at t = 20 at phi = 0.1), so one longer run per phi gives it (the size's\n"
-            "`long_factors`: at the paper's size 24x, t = 1200, at phi 0.05-0.2 and 12x, t = 600, at 0.3-0.45;\n"
+            "`long_factors`: at the paper's size 24x, t = 1200, at phi 0.05-0.2 and 0.35-0.4, 12x, t = 600, at 0.3 and\n"
+            "0.45-0.5;\n"
             "`python notebooks/paper_runs.py crossover PHI ... --factor F` makes them), over every lag it holds; open\n"
             "markers: the runs above, where their lags reach the diffusive regime. NaN: not reached."),
      ("code", """long_phis = np.array(S["long_phis"])
