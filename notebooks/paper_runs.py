@@ -70,7 +70,8 @@ def scene_for(phi: float, chi: float | None = None) -> Scene:
 
 def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None = None,
         save_every: int | None = None) -> pathlib.Path:
-    """Path of the cached run at (phi, chi, seed), simulated first if it is not in the cache; steps and
+    """Path of the cached run at (phi, chi, seed), simulated first if it is not in the cache (or
+    continued from a shorter cached run of the same phi, chi and seed, see `_shorter_run`); steps and
     save_every default to the size's."""
     s = dict(settings())
     s["steps"] = s["steps"] if steps is None else int(steps)
