@@ -111,9 +111,10 @@ def stresslet_traces_near_contact():
 
 
 def summarise(results):
-    """Per (n, phi, contact distance): Pi_exact and the paper-formula Pi averaged over the seeds, with
-    the single-run errors combined (sqrt(sum e^2) / K; lower bounds, see the module notes) and, from
-    two seeds on, the error from the spread of the seeds (std / sqrt K)."""
+    """Per (n, phi, contact distance): Pi_exact and the paper-formula Pi averaged over the seeds
+    (observables.combine_replicas from two seeds on): `_error` the single-run errors combined
+    (sqrt(sum e^2) / K; lower bounds, see the module notes), `_spread_error` the seeds' spread
+    (std / sqrt K), `_combined_error` the error combine_replicas uses (the single-run error for one seed)."""
     groups = {}
     for r in results:
         groups.setdefault((r["n"], r["phi"], r["contact_distance"]), []).append(r)
@@ -121,18 +122,15 @@ def summarise(results):
     for (n, phi, d), rs in sorted(groups.items()):
         row = dict(n=n, phi=phi, contact_distance=d, seeds=len(rs))
         for name in ("pressure_exact", "pressure_paper"):
-            v = np.array([r[name] for r in rs])
-            e = np.array([r[name + "_error"] for r in rs])
-            row[name] = float(v.mean())
-            row[name + "_error"] = float(np.sqrt(np.sum(e ** 2)) / len(rs))
-            if len(rs) > 1:
-                row[name + "_spread_error"] = float(v.std(ddof=1) / np.sqrt(len(rs)))
+            means, errors = [r[name] for r in rs], [r[name + "_error"] for r in rs]
+            if len(rs) == 1:
+                row.update({name: means[0], name + "_error": errors[0], name + "_combined_error": errors[0]})
+                continue
+            est = obs.combine_replicas(means, errors)
+            row.update({name: float(est.mean), name + "_error": float(est.single_error),
+                        name + "_spread_error": float(est.spread_error), name + "_combined_error": float(est.error)})
         rows.append(row)
     return rows
-
-
-def _error(row, name):
-    return max(row[name + "_error"], row.get(name + "_spread_error", 0.0))
 
 
 def plot(summary, path):
@@ -146,17 +144,17 @@ def plot(summary, path):
         phis = [r["phi"] for r in rows]
         label = f"N = {n}, d = {d:g}"
         axes[0].errorbar(phis, [r["pressure_exact"] for r in rows],
-                         yerr=[_error(r, "pressure_exact") for r in rows], marker="o", capsize=2, label=label)
+                         yerr=[r["pressure_exact_combined_error"] for r in rows], marker="o", capsize=2, label=label)
         axes[1].errorbar(phis, [r["pressure_paper"] for r in rows],
-                         yerr=[_error(r, "pressure_paper") for r in rows], marker="s", capsize=2, label=label)
+                         yerr=[r["pressure_paper_combined_error"] for r in rows], marker="s", capsize=2, label=label)
     for ax, title in zip(axes, ("Pi from the exact stresslets", "Pi from the paper's eqs. 11-12")):
         ax.axhline(0, color="k", lw=0.5)
         ax.set_xlabel("phi")
         ax.set_title(title, fontsize=9)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("Pi (eps E0^2)")
-    fig.suptitle("contact target distance d (near field on, dt 0.005; errors: the larger of the single-run "
-                 "and the seeds' spread)", fontsize=8)
+    fig.suptitle("contact target distance d (near field on, dt 0.005; errors: observables.combine_replicas "
+                 "over the seeds)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
 
