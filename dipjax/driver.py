@@ -6,7 +6,8 @@ unstable step, and stops cleanly on SIGINT/SIGTERM, keeping the last good state.
 Nothing is lost on an interrupt or a kill. Per chunk, the frames are appended to the H5MD file and
 flushed *before* the checkpoint (state at the end of the chunk) atomically replaces the previous
 one, so the file always holds every frame up to the checkpoint; `resume` truncates frames beyond
-it and continues bit for bit. A run id (uuid) stored in both the file and its checkpoint ties them
+it, drops the results `analyze` wrote into the file (they describe fewer frames), and continues bit
+for bit. A run id (uuid) stored in both the file and its checkpoint ties them
 together: a new run removes the old checkpoint, and a checkpoint of another run is refused.
 
 Pieces a batch driver reuses: `stop_on_signals` (a context manager installing SIGINT/SIGTERM
@@ -623,6 +624,7 @@ def _resume(out, checkpoint, scene: Scene, nf, save_every, chunk_steps, params):
     state = _restore(arrays, scene, nf, int(attrs["capacity"]))
     step = int(state.step)
     io.truncate_to_step(out, step - 1)  # frame `step` is written again by the next chunk
+    io.drop_analysis(out)  # analyze's results describe the frames before this resume
     last = io.last_step(out)
     expected = step - save_every if step > 0 else None
     if last != expected:

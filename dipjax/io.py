@@ -406,7 +406,7 @@ def read_observables(path) -> dict[str, dict[str, Any]]:
 
 def truncate_to_step(path, step: int) -> int:
     """Drop every trajectory frame with step > `step` (all time-dependent elements under
-    /particles and the in-scan samples). Observables, written whole, are left alone. Returns the
+    /particles and the in-scan samples). Observables, written whole, are left alone (see drop_analysis). Returns the
     number of frames kept."""
     step = int(step)
     kept = None
@@ -429,6 +429,18 @@ def truncate_to_step(path, step: int) -> int:
                 kept = keep if kept is None else min(kept, keep)
         f.flush()
     return 0 if kept is None else kept
+
+
+def drop_analysis(path) -> list[str]:
+    """Remove the /observables that `analyze` wrote (not the in-scan samples, which are frames):
+    after a resume appends frames they would describe fewer frames than the file holds. Returns the
+    names removed."""
+    with open_h5(path, "r+") as f:
+        _require_run(f, path)
+        names = [k for k in f.get("observables", {}) if f"observables/{k}" != IN_SCAN_GROUP]
+        for k in names:
+            del f["observables"][k]
+    return names
 
 
 # ----------------------------------------------------------------------------- checkpoints

@@ -102,8 +102,7 @@ def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None =
         if not pathlib.Path(str(partial) + ".ckpt").exists():  # else an interrupted extension goes on
             for src, dst in ((shorter, partial), (pathlib.Path(str(shorter) + ".ckpt"),
                                                   pathlib.Path(str(partial) + ".ckpt"))):
-                shutil.copyfile(src, dst)
-            _drop_analysis(partial)
+                shutil.copyfile(src, dst)   # the resume drops what analyze wrote into the copy
         dipjax.simulate(scene, None, s["steps"], save_every=s["save_every"], out=str(partial), resume=True,
                         parameters=parameters)
         partial.rename(path)
@@ -111,17 +110,6 @@ def run(phi: float, chi: float | None = None, seed: int = 0, steps: int | None =
         record.update(wall_s=round(earlier["wall_s"] + time.perf_counter() - t0, 1), extended_from=shorter.name)
     done.write_text(json.dumps(record))
     return path
-
-
-def _drop_analysis(path: pathlib.Path) -> None:
-    """Remove the /observables that `analyze` wrote into a copied shorter run: they describe its
-    frames, not the extended run's (the in-scan samples are frames and stay)."""
-    from dipjax import io
-
-    with io.open_h5(path, "r+") as f:
-        for name in list(f.get("observables", {})):
-            if f"observables/{name}" != io.IN_SCAN_GROUP:
-                del f["observables"][name]
 
 
 def _shorter_run(tag: str, steps: int) -> pathlib.Path | None:

@@ -210,3 +210,16 @@ def test_resume_of_a_corrupted_run_file_is_one_clear_error(scene, start, tmp_pat
         f["something"] = 1
     with pytest.raises(ValueError, match="is not a dipjax H5MD trajectory"):
         driver.simulate(scene, None, STEPS, save_every=SAVE, out=path, resume=True, parameters=dict(seed=5))
+
+
+def test_resume_with_more_steps_drops_what_analyze_wrote(scene, start, tmp_path):
+    """A file analysed and then continued to more steps must not keep the shorter run's results."""
+    import dipjax
+
+    path = tmp_path / "run.h5"
+    driver.simulate(scene, start, 2 * SAVE, save_every=SAVE, out=path, parameters=dict(seed=5))
+    dipjax.analyze(str(path), observables=("msd",), skip=0)
+    assert "msd" in io.read_observables(path)
+    driver.simulate(scene, None, 4 * SAVE, save_every=SAVE, out=path, resume=True, parameters=dict(seed=5))
+    assert "msd" not in io.read_observables(path)
+    assert list(io.read_trajectory(path)["steps"]) == [0, SAVE, 2 * SAVE, 3 * SAVE, 4 * SAVE]
