@@ -4,7 +4,8 @@
 Steps/s of integrate.rollout at N = 1000, float64, tol 1e-4, with and without the near field, at
 phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum); the near field also with its
 series at full (1e-10) accuracy rather than cut for the scene's tol (nearfield.NEAR_SERIES_TOL_FRACTION),
-the length every scene used before. The contact projection's share:
+the length every scene used before; and the near-field rollout with the opt-in float32 mesh
+(Scene.create's mesh_dtype). The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
 contact.project on each frame's Euler move, with the candidates a step gives it (the near field's
 pairs, integrate.contact_candidates) and from the full list, against that of mobility.velocity on
@@ -50,6 +51,10 @@ def main():
             jax.block_until_ready(run(state))
             programs[(phi, near)] = (run, state)
             if near:
+                mesh32 = Scene.create(N, (L, L, L), tol=1e-4, near_field=True, mesh_dtype="float32")
+                programs[(phi, "float32_mesh")] = (jax.jit(lambda s, scene=mesh32: integrate.rollout(s, scene, STEPS)),
+                                                   integrate.init_state(mesh32, x))
+                jax.block_until_ready(programs[(phi, "float32_mesh")][0](programs[(phi, "float32_mesh")][1]))
                 full = dataclasses.replace(scene, tol=1e-12)  # tol enters the rollout only through the series
                 programs[(phi, "full_series")] = (jax.jit(lambda s, scene=full: integrate.rollout(s, scene, STEPS)),
                                                   state)
@@ -74,6 +79,8 @@ def _measure(programs, baseline_commit):
             if isinstance(near, bool)]
     extra = {str(phi): best[(phi, True)] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
     extra_full = {str(phi): best[(phi, "full_series")] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
+    mesh32 = {str(phi): dict(steps_per_s=STEPS / best[(phi, "float32_mesh")],
+                             speedup=best[(phi, True)] / best[(phi, "float32_mesh")]) for phi in (0.3, 0.6)}
     projection = {str(phi): dict(project_ms=1e3 * best[(phi, "contact")] / STEPS,
                                  project_full_list_ms=1e3 * best[(phi, "contact_full_list")] / STEPS,
                                  velocity_ms=1e3 * best[(phi, "velocity")] / STEPS,
@@ -86,7 +93,7 @@ def _measure(programs, baseline_commit):
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
     return dict(rows=rows, near_field_adds=extra, near_field_adds_full_series=extra_full,
-                contact_projection=projection)
+                float32_mesh_with_near_field=mesh32, contact_projection=projection)
 
 
 def _projection_programs(scene, state, baseline=None):

@@ -20,6 +20,9 @@ PLATFORM = {"cpu": "cpu", "gpu": "cuda"}
 SUITE = [
     ("ewald_time_vs_error.py", ["--quick-a"], []),
     ("periodic_sums.py", [], []),
+    ("spme_levers.py", [], []),
+    ("near_field_cost.py", [], []),
+    ("analytic_differentiation.py", [], []),
     ("accuracy_unusual.py", [], []),
     ("step.py", ["--quick"], []),
     ("calibrate_costs.py", [], []),

@@ -84,6 +84,9 @@ def _common_options() -> argparse.ArgumentParser:
     c.add_argument("--no-dep", action="store_true", help="switch dielectrophoresis off")
     c.add_argument("--no-icep", action="store_true", help="switch induced-charge electrophoresis off")
     c.add_argument("--float32", action="store_true", help="single precision")
+    c.add_argument("--float32-mesh", action="store_true",
+                   help="run the SPME mesh in float32 inside float64 sums: 1.3x faster far field on a CPU, relative "
+                        "round-off about 4e-6, so it needs --tol >= 1e-5 (see Scene.create's mesh_dtype)")
     c.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     return c
@@ -130,18 +133,27 @@ def sweep(args) -> int:
     res = sweeps.run(args.out, members, args.steps, n=args.n, save_every=args.save_every,
                      chunk_steps=args.checkpoint_every, tol=args.tol, walls=args.walls, near_field=args.near_field,
                      dep=not args.no_dep, icep=not args.no_icep, dt=args.dt,
-                     dtype="float32" if args.float32 else "float64", resume=args.resume, force=args.force,
+                     dtype="float32" if args.float32 else "float64", mesh_dtype=_mesh_dtype(args),
+                     resume=args.resume, force=args.force,
                      progress=not args.quiet, command=" ".join(sys.argv), layout_ratio=args.layout_ratio,
                      member_loop=args.member_loop)
     print(sweeps.format_result(res, time.perf_counter() - t0, args.out))
     return 0
 
 
+def _mesh_dtype(args):
+    """Scene.create's mesh_dtype from --float32-mesh (None: the scene's dtype)."""
+    if args.float32_mesh and args.float32:
+        raise ValueError("--float32-mesh is not allowed with --float32: a single-precision run's mesh is float32 "
+                         "already; give one of them")
+    return "float32" if args.float32_mesh else None
+
+
 def _scene(args):
     from dipjax import Scene
 
     common = dict(tol=args.tol, dt=args.dt, dep=not args.no_dep, icep=not args.no_icep, near_field=args.near_field,
-                  walls=args.walls, dtype="float32" if args.float32 else "float64")
+                  walls=args.walls, dtype="float32" if args.float32 else "float64", mesh_dtype=_mesh_dtype(args))
     if args.chi is not None and not args.walls:
         raise ValueError("--chi is only meaningful with --walls")
     if args.walls and args.chi is not None:

@@ -239,7 +239,7 @@ def velocity(positions, idx, scene: Scene):
         return jnp.zeros_like(positions)
     c_s, c_t = scene.kernel_coefficients
     return ewald_sum(positions, idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid, scene.order,
-                     c_s, c_t)
+                     c_s, c_t, jnp.float32 if scene.mesh_dtype == "float32" else None)
 
 
 #: Neighbour-list skin of periodic_sums_fn: positions may move this much / 2 between calls

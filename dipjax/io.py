@@ -65,6 +65,8 @@ def scene_from_dict(d: dict[str, Any]) -> Scene:
     types of the dataclass (int, float, bool, str; grid to a tuple of ints).
     """
     names = {f.name for f in dataclasses.fields(Scene)}
+    if "mesh_dtype" not in d and "dtype" in d:  # written before scenes had it: the mesh ran in the scene's dtype
+        d = {**d, "mesh_dtype": d["dtype"]}
     missing, extra = names - set(d), set(d) - names
     if missing or extra:
         raise ValueError(f"scene dict does not match the Scene fields: missing {sorted(missing)}, "
@@ -215,6 +217,7 @@ class TrajectoryWriter:
         except KeyError:
             self._file.close()
             raise ValueError(f"{self.path!r} is not a dipjax H5MD trajectory; mode='a' needs one") from None
+        stored.setdefault("mesh_dtype", stored.get("dtype"))  # written before scenes had it (scene_from_dict)
         shape = value.shape  # read before closing: a closed file's datasets cannot be read
         if shape[1:] != (self.n, 3):
             self._file.close()

@@ -87,7 +87,8 @@ class Scene:
     Traced: box (3,) box lengths; field (3,) unit field direction; dt time step; xi Ewald splitting
     parameter (1/length). Static: n, order (B-spline order), grid (mesh shape), r_cut (Ewald
     real-space cutoff), skin (neighbour-list skin), switches dep / icep / near_field / walls, dtype,
-    tol (the Ewald tolerance the parameters were chosen for), predicted_error.
+    tol (the Ewald tolerance the parameters were chosen for), predicted_error, mesh_dtype (the
+    dtype of the SPME mesh: dtype, or "float32" inside a float64 scene, see `Scene.create`).
     """
 
     box: jax.Array
@@ -106,6 +107,7 @@ class Scene:
     dtype: str = dataclasses.field(metadata=dict(static=True))
     tol: float = dataclasses.field(metadata=dict(static=True))
     predicted_error: float = dataclasses.field(metadata=dict(static=True))
+    mesh_dtype: str = dataclasses.field(default="float64", metadata=dict(static=True))
 
     # ----- derived, static -----
     @property
@@ -155,11 +157,17 @@ class Scene:
     def create(cls, n: int, box, *, tol: float = 1e-4, dep: bool = True, icep: bool = True,
                near_field: bool = True, walls: bool = False, dt: float = 0.005, field=(0.0, 0.0, 1.0),
                dtype: str = "float64", order: int | None = None, grid=None, xi: float | None = None,
-               r_cut: float | None = None, skin: float = 0.5) -> "Scene":
+               r_cut: float | None = None, skin: float = 0.5, mesh_dtype: str | None = None) -> "Scene":
         """Validated Scene for n spheres in box (Lx, Ly, Lz), Ewald parameters chosen from `tol`.
 
         Pass `xi`, `r_cut`, `grid` and `order` together to fix the Ewald parameters by hand; the
-        predicted error is then checked against `tol`.
+        predicted error is then checked against `tol`. mesh_dtype: None (the scene's dtype) or
+        "float32" in a float64 scene: the SPME mesh (spreading, FFTs, interpolation) then runs in
+        float32 and the rest in float64, 1.3x faster per far-field evaluation on a CPU
+        (benchmarks/spme_levers.py) for a relative round-off of ~4e-6, so it needs tol >= FLOAT32_TOL.
+        Opt-in: it gives up float64's round-off identities (zero mean velocity to 1e-13, vmapped
+        runs equal to single ones bit for bit) and makes finite-difference checks of gradients
+        noisy at the 1e-6 level.
         """
         n = _check_n(n)
         box_np = _reals("box", box).reshape(-1)
@@ -177,6 +185,13 @@ class Scene:
         if dtype == "float32" and tol < FLOAT32_TOL:
             _fail("tol", tol, f"float32 reaches relative errors of about {FLOAT32_TOL:g} (round-off of the mesh "
                               f"sums: 3e-6 measured); use tol >= {FLOAT32_TOL:g} or float64")
+        mesh_dtype = dtype if mesh_dtype is None else mesh_dtype
+        if mesh_dtype not in (dtype, "float32"):
+            _fail("mesh_dtype", mesh_dtype, f"choose None (the scene's dtype) or 'float32' (a float32 mesh in a "
+                                            f"float64 scene); this scene's dtype is {dtype!r}")
+        if mesh_dtype == "float32" and dtype == "float64" and tol < FLOAT32_TOL:
+            _fail("tol", tol, f"a float32 mesh reaches relative errors of about {FLOAT32_TOL:g} (its round-off: 4e-6 "
+                              f"measured); use tol >= {FLOAT32_TOL:g} or mesh_dtype=None")
         dt = _finite_positive("dt", dt)
         skin = _real("skin", skin)
         if not math.isfinite(skin) or skin < 0:
@@ -233,7 +248,8 @@ class Scene:
         return cls(box=jnp.asarray(box_np, real), field=jnp.asarray(field_np, real), dt=jnp.asarray(dt, real),
                    xi=jnp.asarray(choice.xi, real), n=n, order=choice.order, grid=choice.grid,
                    r_cut=choice.r_cut, skin=skin, dep=bool(dep), icep=bool(icep), near_field=bool(near_field),
-                   walls=bool(walls), dtype=dtype, tol=tol, predicted_error=choice.predicted_error)
+                   walls=bool(walls), dtype=dtype, tol=tol, predicted_error=choice.predicted_error,
+                   mesh_dtype=mesh_dtype)
 
     @classmethod
     def from_phi(cls, n: int, phi: float, *, aspect=(1.0, 1.0, 1.0), **kwargs) -> "Scene":

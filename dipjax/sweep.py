@@ -139,7 +139,8 @@ def stack_scenes(scenes) -> Scene:
 
 def batch_scene(n: int, boxes, *, tol: float = 1e-4, walls: bool = False, near_field: bool = True,
                 dep: bool = True, icep: bool = True, dt: float = 0.005, field=(0.0, 0.0, 1.0),
-                dtype: str = "float64", skin: float = 0.5, order: int | None = None) -> BatchScene:
+                dtype: str = "float64", skin: float = 0.5, order: int | None = None,
+                mesh_dtype: str | None = None) -> BatchScene:
     """Ewald parameters that hold for every box: one grid, spline order and real-space cutoff, a
     splitting parameter xi per member; every member's predicted relative error is <= tol.
 
@@ -149,7 +150,7 @@ def batch_scene(n: int, boxes, *, tol: float = 1e-4, walls: bool = False, near_f
     whose mesh error is within the other half (tuning's grid search); the batch grid is the
     per-axis maximum. The cheapest candidate by tuning.cost_model summed over members wins, and
     every member's error is re-evaluated (tuning.evaluate_choice, via Scene.create) before use.
-    boxes (B, 3) in radii; the rest as for Scene.create.
+    boxes (B, 3) in radii; the rest (mesh_dtype too) as for Scene.create.
     """
     from dipjax import neighbors
 
@@ -157,7 +158,7 @@ def batch_scene(n: int, boxes, *, tol: float = 1e-4, walls: bool = False, near_f
     if len(boxes) == 0:
         raise ValueError("the batch is empty: give at least one box")
     common = dict(tol=tol, dep=dep, icep=icep, near_field=near_field, walls=walls, dt=dt, field=field,
-                  dtype=dtype, skin=skin)
+                  dtype=dtype, skin=skin, mesh_dtype=mesh_dtype)
     c_s, c_t = tensors.kernel_coefficients(dep, icep)
     if not (dep or icep):
         scenes = [Scene.create(n, b, **common) for b in boxes]
@@ -374,7 +375,7 @@ def shard(tree, devices=None):
 # ---------------------------------------------------------------------------------------------- run
 #: The run parameters every group of a sweep shares: a sweep directory holding other values is a
 #: different sweep. (steps may grow on resume; chunk_steps is each group's own.)
-STATIC_PARAMETERS = ("n", "save_every", "tol", "walls", "near_field", "dep", "icep", "dt", "dtype")
+STATIC_PARAMETERS = ("n", "save_every", "tol", "walls", "near_field", "dep", "icep", "dt", "dtype", "mesh_dtype")
 
 
 def _check_layout_ratio(ratio):
@@ -430,7 +431,8 @@ class SweepResult:
 
 def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_steps: int | None = None,
         tol: float = 1e-4, walls: bool = False, near_field: bool = True, dep: bool = True, icep: bool = True,
-        dt: float = 0.005, dtype: str = "float64", resume: bool = False, force: bool = False, progress: bool = False,
+        dt: float = 0.005, dtype: str = "float64", mesh_dtype: str | None = None, resume: bool = False,
+        force: bool = False, progress: bool = False,
         shard_devices: bool = True, handle_signals: bool = True, command: str | None = None,
         layout_ratio: float | None = None, member_loop: str | None = None) -> SweepResult:
     """Run every member of `members` (from `plan`) for `steps` steps into out_dir, as batches.
@@ -471,7 +473,8 @@ def run(out_dir, members, steps: int, *, n: int, save_every: int = 50, chunk_ste
         raise ValueError(f"member {next(x for x in names if names.count(x) > 1)} appears twice")
     out_dir = os.fspath(out_dir)
     config = dict(n=int(n), save_every=save_every, tol=float(tol), walls=bool(walls), near_field=bool(near_field),
-                  dep=bool(dep), icep=bool(icep), dt=float(dt), dtype=dtype)
+                  dep=bool(dep), icep=bool(icep), dt=float(dt), dtype=dtype,
+                  mesh_dtype=dtype if mesh_dtype is None else mesh_dtype)
     description = _existing_sweep(out_dir, config, names, resume, force)
     t0 = _time.perf_counter()
     if description is None:
@@ -538,7 +541,8 @@ def _run_group(out_dir, description, group, members, steps, config, bar, shard_d
 
     def tuned(tol):
         return batch_scene(n, [m.box for m in members], tol=tol, walls=config["walls"], near_field=config["near_field"],
-                           dep=config["dep"], icep=config["icep"], dt=config["dt"], dtype=config["dtype"])
+                           dep=config["dep"], icep=config["icep"], dt=config["dt"], dtype=config["dtype"],
+                           mesh_dtype=config["mesh_dtype"])
 
     batch = tuned(group.get("ewald_tol", config["tol"]))   # a resumed group: the tolerance its check chose
     paths = [os.path.join(out_dir, m.name + ".h5") for m in members]
@@ -723,6 +727,7 @@ def _existing_sweep(out_dir, config, names, resume, force):
         return None
     with open(path) as fh:
         old = json.load(fh)
+    old.setdefault("mesh_dtype", old.get("dtype"))  # written before sweeps had it: the mesh ran in the dtype
     config = json.loads(json.dumps(config))
     changed = [k for k in STATIC_PARAMETERS if old.get(k) != config[k]]
     missing = [e.get("name") for e in old.get("members", []) if e.get("name") not in names]

@@ -174,6 +174,25 @@ def test_too_large_dt_stops_naming_the_step_and_a_dt(tmp_path, cache_env):
     _one_error_line(res, "unstable at step", "use dt <=")
 
 
+def test_float32_mesh_runs_is_recorded_and_is_checked_on_resume(tmp_path, cache_env):
+    """--float32-mesh: a run whose file records mesh_dtype float32; a resume without the flag is
+    refused in one line naming it; bad combinations get one line and exit 2."""
+    from dipjax import io
+
+    short = [a if a != "300" else "50" for a in RUN]
+    path = tmp_path / "mesh32.h5"
+    res = _dipjax(*short, "--float32-mesh", "--out", path)
+    assert res.returncode == 0, res.stderr
+    assert io.read_trajectory(path)["scene"].mesh_dtype == "float32"
+    _one_error_line(_dipjax(*[a if a != "50" else "100" for a in short], "--out", path, "--resume"),
+                    "mesh_dtype is 'float32' there and 'float64' here")
+    _one_error_line(_dipjax(*short, "--float32-mesh", "--float32", "--out", tmp_path / "both.h5"),
+                    "--float32-mesh is not allowed with --float32")
+    _one_error_line(_dipjax(*[a if a != "1e-2" else "1e-6" for a in short], "--float32-mesh", "--out",
+                            tmp_path / "tight.h5"), "tol=1e-06 is not allowed", "float32 mesh")
+    assert not os.path.exists(tmp_path / "both.h5") and not os.path.exists(tmp_path / "tight.h5")
+
+
 def test_memory_estimate_refuses_a_billion_spheres(tmp_path):
     _one_error_line(_dipjax("run", "--n", "1000000000", "--out", tmp_path / "huge.h5"),
                     "n=1000000000 needs about", "GB of memory is available")

@@ -13,6 +13,7 @@ import pytest
 
 import dipjax  # noqa: F401
 from dipjax import Scene, ewald, neighbors, packing
+from dipjax.scene import FLOAT32_TOL
 from ewald_reference import UNUSUAL_CASES, brute_force_images, ewald_reference
 
 L = 20.0
@@ -140,16 +141,23 @@ def test_float32_reaches_1e5():
     assert rel_rms(u, reference(0.3)) <= 1e-5
 
 
-def test_float32_mesh_in_a_float64_sum_reaches_1e4():
-    """The opt-in float32 mesh: its round-off (~4e-6 relative) fits a 1e-4 budget; output stays float64."""
+def test_float32_mesh_in_a_float64_scene_reaches_1e4():
+    """The opt-in float32 mesh (Scene mesh_dtype), on the path a run takes (ewald.velocity): its
+    round-off fits a 1e-4 budget, the output and the gradient stay float64, and both differ from the
+    float64 mesh by no more than FLOAT32_TOL, the floor the Scene admits (measured: 3e-6)."""
     x = configuration(0.3)
-    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4)
-    xj = jnp.asarray(x)
-    idx = neighbors.neighbor_fn(scene).allocate(xj).idx
-    u = jax.jit(lambda p: ewald.ewald_sum(p, idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid,
-                                          scene.order, *scene.kernel_coefficients, jnp.float32))(xj)
+    scene = Scene.create(x.shape[0], (L, L, L), tol=1e-4, mesh_dtype="float32")
+    full = scene.replace(mesh_dtype="float64")
+    assert scene.mesh_dtype == "float32" and Scene.create(x.shape[0], (L, L, L), tol=1e-4).mesh_dtype == "float64"
+    u, u64 = spme(x, scene), spme(x, full)
     assert u.dtype == jnp.float64
     assert rel_rms(u, reference(0.3)) <= 1e-4
+    assert 0 < rel_rms(u, u64) <= FLOAT32_TOL  # > 0: the float32 mesh really ran
+    xj = jnp.asarray(x)
+    idx = neighbors.neighbor_fn(scene).allocate(xj).idx
+    grads = [jax.grad(lambda p, s=s: jnp.sum(ewald.velocity(p, idx, s)[:, 2] ** 2))(xj) for s in (scene, full)]
+    assert grads[0].dtype == jnp.float64
+    assert 0 < float(jnp.linalg.norm(grads[0] - grads[1]) / jnp.linalg.norm(grads[1])) <= FLOAT32_TOL
 
 
 def test_switches_change_kernel():

@@ -50,6 +50,27 @@ def test_scene_dict_round_trip(which, request):
     assert jax.tree_util.tree_structure(s) == jax.tree_util.tree_structure(back)
 
 
+@pytest.mark.parametrize("which", ["scene", "wall_scene"])
+def test_scene_written_before_mesh_dtype_reads_with_the_mesh_in_its_dtype(which, request, tmp_path):
+    """Files and checkpoints from before Scene.mesh_dtype: the mesh ran in the scene's dtype. A run
+    file without the key, read back, gives that scene (so a resume of such a run matches)."""
+    s = request.getfixturevalue(which)
+    old = io.scene_to_dict(s)
+    del old["mesh_dtype"]
+    assert_scene_equal(io.scene_from_dict(old), s)
+    assert io.scene_from_dict(old).mesh_dtype == s.dtype
+    with io.TrajectoryWriter(tmp_path / "old.h5", s):
+        pass
+    with h5py.File(tmp_path / "old.h5", "a") as f:
+        del f["parameters/scene"].attrs["mesh_dtype"]
+    assert_scene_equal(io.read_trajectory(tmp_path / "old.h5")["scene"], s)
+    with io.TrajectoryWriter(tmp_path / "old.h5", s, mode="a"):  # appending (a resume) takes it as the same scene
+        pass
+    mixed = s.replace(mesh_dtype="float32") if s.dtype == "float64" else None
+    if mixed is not None:  # and a float32 mesh survives the round trip
+        assert io.scene_from_dict(io.scene_to_dict(mixed)).mesh_dtype == "float32"
+
+
 def test_scene_from_dict_rejects_wrong_keys(scene):
     d = io.scene_to_dict(scene)
     del d["xi"]
