@@ -391,6 +391,7 @@ def test_sweep_grows_from_the_command_line_without_rerunning_its_members(batch_r
     (["--dt", "0.01"], "its dt is 0.005, not 0.01"),
     (["--steps", "20"], "steps=20 is not allowed"),
     (["--phi", "0.05", "0.1"], "its member phi0.15_seed0 is not in this one"),
+    (["--float32-mesh"], "its mesh_dtype is 'float64', not 'float32'"),
 ])
 def test_growing_refuses_a_directory_of_another_sweep_in_one_line(batch_run, tmp_path, capsys, change, fragment):
     import shutil
@@ -404,6 +405,32 @@ def test_growing_refuses_a_directory_of_another_sweep_in_one_line(batch_run, tmp
     err = capsys.readouterr().err.strip()
     assert fragment in err and len(err.splitlines()) == 1
     assert sorted(p.name for p in d.iterdir()) == ["sweep.json"]
+
+
+def test_a_sweep_described_before_mesh_dtype_is_the_same_sweep(batch_run, tmp_path, capsys):
+    """sweep.json from before sweeps recorded mesh_dtype: its mesh ran in its dtype, so growing it
+    with the same options is not refused for mesh_dtype (only for what really differs)."""
+    import json
+
+    from dipjax import cli
+
+    d = tmp_path / "old"
+    d.mkdir()
+    description = json.loads((batch_run[0] / "sweep.json").read_text())
+    assert description.pop("mesh_dtype") == "float64"
+    (d / "sweep.json").write_text(json.dumps(description))
+    assert cli.main([*_grow_argv(d)[:-3], "--phi", "0.05", "0.1", "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "its member phi0.15_seed0 is not in this one" in err and "mesh_dtype" not in err
+
+
+def test_batch_tuner_passes_a_float32_mesh_to_every_member():
+    from dipjax import sweep
+
+    batch = sweep.batch_scene(N, [m.box for m in sweep.plan(N, PHIS)], tol=TOL, near_field=False, mesh_dtype="float32")
+    assert batch.scene.mesh_dtype == "float32" and {m.mesh_dtype for m in batch.members} == {"float32"}
+    with pytest.raises(ValueError, match="tol=1e-06 is not allowed"):
+        sweep.batch_scene(N, [m.box for m in sweep.plan(N, PHIS)], tol=1e-6, near_field=False, mesh_dtype="float32")
 
 
 def test_nan_in_one_member_names_it_and_keeps_every_file(batch_run, tmp_path, monkeypatch):
