@@ -182,16 +182,14 @@ class Scene:
             raise ValueError("dtype='float64' needs JAX's x64 mode, which is off: call "
                              "jax.config.update('jax_enable_x64', True) at the start of the program, "
                              "or pass dtype='float32'")
-        if dtype == "float32" and tol < FLOAT32_TOL:
-            _fail("tol", tol, f"float32 reaches relative errors of about {FLOAT32_TOL:g} (round-off of the mesh "
-                              f"sums: 3e-6 measured); use tol >= {FLOAT32_TOL:g} or float64")
         mesh_dtype = dtype if mesh_dtype is None else mesh_dtype
         if mesh_dtype not in (dtype, "float32"):
             _fail("mesh_dtype", mesh_dtype, f"choose None (the scene's dtype) or 'float32' (a float32 mesh in a "
                                             f"float64 scene); this scene's dtype is {dtype!r}")
-        if mesh_dtype == "float32" and dtype == "float64" and tol < FLOAT32_TOL:
-            _fail("tol", tol, f"a float32 mesh reaches relative errors of about {FLOAT32_TOL:g} (its round-off: 4e-6 "
-                              f"measured); use tol >= {FLOAT32_TOL:g} or mesh_dtype=None")
+        if mesh_dtype == "float32" and tol < FLOAT32_TOL:
+            what, instead = ("float32", "float64") if dtype == "float32" else ("a float32 mesh", "mesh_dtype=None")
+            _fail("tol", tol, f"{what} reaches relative errors of about {FLOAT32_TOL:g} (round-off of the mesh sums: "
+                              f"3e-6 to 4e-6 measured); use tol >= {FLOAT32_TOL:g} or {instead}")
         dt = _finite_positive("dt", dt)
         skin = _real("skin", skin)
         if not math.isfinite(skin) or skin < 0:
