@@ -14,15 +14,14 @@ Writes benchmarks/results/analytic_differentiation.json. Run: python benchmarks/
 """
 import json
 import pathlib
-import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from dipjax import Scene, ewald, hostmemory, integrate, neighbors, packing  # noqa: E402
-from environment import describe  # noqa: E402
+from dipjax import Scene, ewald, hostmemory, integrate, neighbors, packing, tensors  # noqa: E402
+from environment import describe, interleaved_minimum, write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, L, TOL, ROUNDS = 1000, 20.0, 1e-4, 60
@@ -55,15 +54,7 @@ def analytic_reciprocal(positions, box, xi, field, grid, order, c_s, c_t):
     kx, ky, kz = ewald._wave_numbers(grid, box)
     bx, by, bz = (jnp.asarray(b, dtype) for b in ewald._mesh_constants(tuple(grid), order))
     euler = bx[:, None, None] * by[None, :, None] * bz[None, None, :]
-    k2 = kx * kx + ky * ky + kz * kz
-    nonzero = k2 > 0
-    inv_k2 = 1.0 / jnp.where(nonzero, k2, 1.0)
-    q = -0.25 / (xi * xi)
-    pref = jnp.where(nonzero, 8.0 * jnp.pi * jnp.exp(q * k2) * inv_k2, 0.0) * euler
-    k_e = kx * field[0] + ky * field[1] + kz * field[2]
-    s_part = c_s * k_e * (1.0 - q * k2)
-    along_k = (c_t * k_e * k_e - s_part * k_e * inv_k2) * pref
-    along_e = s_part * pref
+    along_k, along_e = (part * euler for part in tensors.fourier_parts(kx, ky, kz, field, xi, c_s, c_t))
     # -i B S = e (-i along_e S) + (i k)(-along_k S): psi and phi
     influence = jnp.stack([jnp.broadcast_to(-1j * along_e, euler.shape), jnp.broadcast_to(-along_k + 0j, euler.shape)])
     fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3))
@@ -113,19 +104,12 @@ def main():
                 "analytic": jax.jit(lambda p: analytic_reciprocal(p, *args, scene.grid, scene.order, c_s, c_t)),
                 f"analytic at grid {matched} (its error <= ik's at the tuned grid)":
                     jax.jit(lambda p: analytic_reciprocal(p, *args, (matched,) * 3, scene.order, c_s, c_t))}
-    best = {k: float("inf") for k in programs}
-    for f in programs.values():
-        jax.block_until_ready(f(x))
-    for _ in range(ROUNDS):
-        for name, f in programs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(x))
-            best[name] = min(best[name], time.perf_counter() - t)
+    best = interleaved_minimum({k: (f, (x,)) for k, f in programs.items()}, ROUNDS)
     out = dict(environment=describe("float64"), n=N, L=L, tol=TOL, xi=float(scene.xi), tuned_grid=scene.grid,
                tuned_order=scene.order, reference_grid=fine, velocity_rms=rms, errors=rows,
                reciprocal_ms={k: 1e3 * v for k, v in best.items()})
     print(json.dumps(out["reciprocal_ms"]))
-    (ROOT / "benchmarks" / "results" / "analytic_differentiation.json").write_text(json.dumps(out, indent=1))
+    write_json(ROOT / "benchmarks" / "results" / "analytic_differentiation.json", out)
 
 
 if __name__ == "__main__":

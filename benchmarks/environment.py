@@ -72,6 +72,24 @@ def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
     return best
 
 
+def interleaved_minimum(programs, rounds):
+    """Best seconds of each program, name -> (function, args tuple), over `rounds` rounds that call
+    every program once in turn (after one warm-up call each), so slow minutes hit all alike."""
+    import time
+
+    import jax
+
+    best = {k: float("inf") for k in programs}
+    for f, args in programs.values():
+        jax.block_until_ready(f(*args))
+    for _ in range(rounds):
+        for k, (f, args) in programs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            best[k] = min(best[k], time.perf_counter() - t)
+    return best
+
+
 def write_json(path, result, indent=1):
     """Write a benchmark's results to `path` (its folder made if missing)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

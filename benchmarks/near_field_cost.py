@@ -22,14 +22,13 @@ import dataclasses
 import json
 import math
 import pathlib
-import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
 from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
-from environment import describe, module_at_commit, under_both_malloc_settings  # noqa: E402
+from environment import describe, interleaved_minimum, module_at_commit, under_both_malloc_settings  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, STEPS, REPEATS = 1000, 20, 5
@@ -69,12 +68,7 @@ def main():
 
 def _measure(programs, baseline_commit):
     """Interleaved minimum over REPEATS of every program; the rows and shares of the JSON."""
-    best = {k: float("inf") for k in programs}
-    for _ in range(REPEATS):
-        for k, (run, state) in programs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(run(state))
-            best[k] = min(best[k], time.perf_counter() - t)
+    best = interleaved_minimum({k: (run, (state,)) for k, (run, state) in programs.items()}, REPEATS)
     rows = [dict(phi=phi, near_field=near, steps_per_s=STEPS / best[(phi, near)]) for phi, near in programs
             if isinstance(near, bool)]
     extra = {str(phi): best[(phi, True)] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}

@@ -12,7 +12,6 @@ Run: python benchmarks/near_list.py
 import json
 import math
 import pathlib
-import time
 
 import jax
 
@@ -21,7 +20,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from dipjax import Scene, hostmemory, integrate, mobility, nearfield, neighbors, packing  # noqa: E402
 from dipjax.scene import NEAR_FIELD_CUTOFF  # noqa: E402
-from environment import describe  # noqa: E402
+from environment import describe, interleaved_minimum, write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, STEPS, ROUNDS = 1000, 20, 8
@@ -60,24 +59,19 @@ def main():
         shipped = mobility._near_field
         mobility._near_field = _over_list(near_idx)  # traced into the next program only
         try:
-            programs["near field over a near list"] = (jax.jit(lambda s: integrate.rollout(s, near, STEPS)), s_near)
-            for f, s in programs.values():
-                jax.block_until_ready(f(s))
+            over_list = jax.jit(lambda s: integrate.rollout(s, near, STEPS))
+            jax.block_until_ready(over_list(s_near))  # traced now, while the stand-in is in place
+            programs["near field over a near list"] = (over_list, s_near)
         finally:
             mobility._near_field = shipped
-        best = {k: float("inf") for k in programs}
-        for _ in range(ROUNDS):
-            for k, (f, s) in programs.items():
-                t = time.perf_counter()
-                jax.block_until_ready(f(s))
-                best[k] = min(best[k], time.perf_counter() - t)
+        best = interleaved_minimum({k: (f, (s,)) for k, (f, s) in programs.items()}, ROUNDS)
         base = best["far field + contact"]
         rows.append(dict(phi=phi, near_list_width=int(near_idx.shape[1]),
                          steps_per_s={k: STEPS / v for k, v in best.items()},
                          near_field_adds={k: v / base - 1 for k, v in best.items() if k != "far field + contact"}))
         print(json.dumps(rows[-1]))
     out = dict(environment=describe("float64"), n=N, steps=STEPS, rounds=ROUNDS, rows=rows)
-    (ROOT / "benchmarks" / "results" / "near_list.json").write_text(json.dumps(out, indent=1))
+    write_json(ROOT / "benchmarks" / "results" / "near_list.json", out)
 
 
 if __name__ == "__main__":

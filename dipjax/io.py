@@ -58,6 +58,12 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     return out
 
 
+def _with_mesh_dtype(d) -> dict[str, Any]:
+    """A stored scene dict with mesh_dtype: scenes written before the field existed ran their mesh in
+    their dtype."""
+    return dict(d) if "mesh_dtype" in d or "dtype" not in d else {**d, "mesh_dtype": d["dtype"]}
+
+
 def scene_from_dict(d: dict[str, Any]) -> Scene:
     """Rebuild the Scene from `scene_to_dict` output (or what HDF5 gives back), without re-tuning.
 
@@ -65,8 +71,7 @@ def scene_from_dict(d: dict[str, Any]) -> Scene:
     types of the dataclass (int, float, bool, str; grid to a tuple of ints).
     """
     names = {f.name for f in dataclasses.fields(Scene)}
-    if "mesh_dtype" not in d and "dtype" in d:  # written before scenes had it: the mesh ran in the scene's dtype
-        d = {**d, "mesh_dtype": d["dtype"]}
+    d = _with_mesh_dtype(d)
     missing, extra = names - set(d), set(d) - names
     if missing or extra:
         raise ValueError(f"scene dict does not match the Scene fields: missing {sorted(missing)}, "
@@ -217,7 +222,7 @@ class TrajectoryWriter:
         except KeyError:
             self._file.close()
             raise ValueError(f"{self.path!r} is not a dipjax H5MD trajectory; mode='a' needs one") from None
-        stored.setdefault("mesh_dtype", stored.get("dtype"))  # written before scenes had it (scene_from_dict)
+        stored = _with_mesh_dtype(stored)
         shape = value.shape  # read before closing: a closed file's datasets cannot be read
         if shape[1:] != (self.n, 3):
             self._file.close()

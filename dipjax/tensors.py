@@ -136,6 +136,12 @@ def fourier_components(kx, ky, kz, e, xi, c_s, c_t):
     rho(k) = sum_b exp(i k.x_b). At k = 0 it returns 0 (the mode is removed: zero mean velocity).
     The Gaussian is evaluated as a product of three 1-D exponentials (separable in k).
     """
+    along_k, along_e = fourier_parts(kx, ky, kz, e, xi, c_s, c_t)
+    return along_k * kx + along_e * e[0], along_k * ky + along_e * e[1], along_k * kz + along_e * e[2]
+
+
+def fourier_parts(kx, ky, kz, e, xi, c_s, c_t):
+    """fourier_components as B(k) = along_k k + along_e e: the two scalar multipliers (broadcasting)."""
     k2 = kx * kx + ky * ky + kz * kz
     nonzero = k2 > 0
     inv_k2 = 1.0 / jnp.where(nonzero, k2, 1.0)
@@ -145,9 +151,7 @@ def fourier_components(kx, ky, kz, e, xi, c_s, c_t):
     pref = jnp.where(nonzero, 8.0 * jnp.pi * gauss * inv_k2, 0.0)
     s_part = c_s * kz_e * (1.0 - q * k2)  # (1 + k^2 / (4 xi^2)) = 1 - q k^2
     t_part = c_t * kz_e * kz_e
-    along_k = (t_part - s_part * kz_e * inv_k2) * pref
-    along_e = s_part * pref
-    return along_k * kx + along_e * e[0], along_k * ky + along_e * e[1], along_k * kz + along_e * e[2]
+    return (t_part - s_part * kz_e * inv_k2) * pref, s_part * pref
 
 
 def fourier_ee(k, e, xi, c_s, c_t):
