@@ -1,14 +1,18 @@
-"""A lever measured and not kept (issue 14): the near field over a list of its own.
+"""The near list (issue 14): the near field and contact over the pairs kept with the neighbour list.
 
-Each step the near field finds the listed pairs closer than 4 and packs them (neighbors.compact)
-before it evaluates them (mobility._near_field). Would a near list built with the main list (pairs
-closer than 4 + skin, packed once, 1.25x its fullest row) make the step cheaper? For a 20-step
-rollout from a fresh list the near list built at the start stays complete, so a rollout whose near
-field reads it is an upper bound of what such a list saves. Rollouts at N = 1000, phi 0.3 and 0.6,
-tol 1e-4, float64: far field + contact, with the near field as shipped, and with the near field
-over the fixed near list; interleaved minimum. Writes benchmarks/results/near_list.json.
-Run: python benchmarks/near_list.py
+A scene with a near field keeps, with each build of its list, the pairs closer than 4 + skin
+(neighbors, `near_idx`). Without it each step finds the listed pairs closer than 4 and packs them
+(mobility._near_field's search). Measured at N = 1000, phi 0.3 and 0.6, tol 1e-4, float64,
+interleaved minimum over rounds in one process:
+
+* rollouts of STEPS steps: far field + contact; the near field searched per step (the same state
+  with its near list dropped, so mobility takes the search); the near field over the near list;
+* one list build with and without the near list (what each rebuild pays for it), and the steps
+  between rebuilds in a run from the packing (the rollouts' rebuilds are counted in them too).
+
+Writes benchmarks/results/near_list.json. Run: python benchmarks/near_list.py
 """
+import dataclasses
 import json
 import math
 import pathlib
@@ -18,30 +22,25 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from dipjax import Scene, hostmemory, integrate, mobility, nearfield, neighbors, packing  # noqa: E402
-from dipjax.scene import NEAR_FIELD_CUTOFF  # noqa: E402
+from dipjax import Scene, hostmemory, integrate, packing  # noqa: E402
 from environment import describe, interleaved_minimum, write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, STEPS, ROUNDS = 1000, 20, 8
+N, STEPS, ROUNDS, REBUILD_STEPS = 1000, 40, 8, 400
 
 
-def _near_list(state, scene):
-    """The pairs of the state's list closer than 4 + skin, packed into 1.25x its fullest row."""
-    (rx, ry, rz), valid = neighbors.pair_components(state.positions, state.nbrs.idx, scene.box)
-    within = valid & (rx * rx + ry * ry + rz * rz < (NEAR_FIELD_CUTOFF + scene.skin) ** 2)
-    width = math.ceil(1.25 * int(within.sum(1).max()))
-    return neighbors.compact(state.nbrs.idx, within, width)[0]
+def without_near_list(state):
+    """The state with its list's near list dropped (the step then searches its rows per step)."""
+    nbrs = state.nbrs
+    return dataclasses.replace(state, nbrs=dataclasses.replace(nbrs, near_idx=jnp.zeros((N, 0), jnp.int32)))
 
 
-def _over_list(near_idx):
-    """A stand-in for mobility._near_field that evaluates the pairs of near_idx (N, W)."""
-    def near_field(positions, idx, scene):
-        (x, y, z), ok = neighbors.pair_components(positions, near_idx, scene.box)
-        u = nearfield.pair_correction_components(jnp.where(ok, x, 0.0), jnp.where(ok, y, 0.0), jnp.where(ok, z, 0.0),
-                                                 scene.field, scene.dep, scene.icep, scene.tol)
-        return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1), mobility.NearPairs(near_idx, jnp.asarray(True))
-    return near_field
+def rebuilds_in(state, scene, steps):
+    """Rebuilds of the list in `steps` steps from `state` (a count, independent of the load)."""
+    def body(s, _):
+        new = integrate.step(s, scene)[0]
+        return new, jnp.any(new.nbrs.reference_position != s.nbrs.reference_position)
+    return int(jnp.sum(jax.jit(lambda s: jax.lax.scan(body, s, None, length=steps)[1])(state)))
 
 
 def main():
@@ -53,22 +52,31 @@ def main():
         far = Scene.create(N, (L, L, L), tol=1e-4, near_field=False)
         near = Scene.create(N, (L, L, L), tol=1e-4, near_field=True)
         s_far, s_near = integrate.init_state(far, x), integrate.init_state(near, x)
-        near_idx = _near_list(s_near, near)
-        programs = {"far field + contact": (jax.jit(lambda s: integrate.rollout(s, far, STEPS)), s_far),
-                    "near field as shipped": (jax.jit(lambda s: integrate.rollout(s, near, STEPS)), s_near)}
-        shipped = mobility._near_field
-        mobility._near_field = _over_list(near_idx)  # traced into the next program only
-        try:
-            over_list = jax.jit(lambda s: integrate.rollout(s, near, STEPS))
-            jax.block_until_ready(over_list(s_near))  # traced now, while the stand-in is in place
-            programs["near field over a near list"] = (over_list, s_near)
-        finally:
-            mobility._near_field = shipped
-        best = interleaved_minimum({k: (f, (s,)) for k, (f, s) in programs.items()}, ROUNDS)
+        s_search = without_near_list(s_near)
+        far_rollout = jax.jit(lambda s: integrate.rollout(s, far, STEPS))
+        near_rollout = jax.jit(lambda s: integrate.rollout(s, near, STEPS))  # traced once per list shape
+        build = jax.jit(lambda nb, p: nb.update(p, box=near.box, rebuild=True))
+        wrapped = integrate.wrap(s_near.positions, near)
+        programs = {"far field + contact": (far_rollout, (s_far,)),
+                    "near field searched per step": (near_rollout, (s_search,)),
+                    "near field over the near list": (near_rollout, (s_near,)),
+                    "build without near list": (build, (s_search.nbrs, wrapped)),
+                    "build with near list": (build, (s_near.nbrs, wrapped))}
+        best = interleaved_minimum(programs, ROUNDS)
+        for name in ("far field + contact", "near field searched per step", "near field over the near list"):
+            assert not bool(programs[name][0](*programs[name][1])[1].overflow), name
         base = best["far field + contact"]
-        rows.append(dict(phi=phi, near_list_width=int(near_idx.shape[1]),
-                         steps_per_s={k: STEPS / v for k, v in best.items()},
-                         near_field_adds={k: v / base - 1 for k, v in best.items() if k != "far field + contact"}))
+        rollouts = [k for k in best if not k.startswith("build")]
+        rebuilds = rebuilds_in(s_near, near, REBUILD_STEPS)
+        rows.append(dict(phi=phi, list_slots=int(s_near.nbrs.max_occupancy),
+                         near_list_width=int(s_near.nbrs.near_idx.shape[1]),
+                         steps_per_s={k: STEPS / best[k] for k in rollouts},
+                         near_field_adds={k: best[k] / base - 1 for k in rollouts if k != "far field + contact"},
+                         build_ms={k: 1e3 * best[k] for k in best if k.startswith("build")},
+                         rebuilds_in_steps=[rebuilds, REBUILD_STEPS],
+                         near_list_build_cost_per_step_ms=1e3 * (best["build with near list"]
+                                                                 - best["build without near list"])
+                         * rebuilds / REBUILD_STEPS))
         print(json.dumps(rows[-1]))
     out = dict(environment=describe("float64"), n=N, steps=STEPS, rounds=ROUNDS, rows=rows)
     write_json(ROOT / "benchmarks" / "results" / "near_list.json", out)

@@ -409,7 +409,7 @@ def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames
             if not bool(overflow):
                 break
             # a frame denser than the list was sized for: more room, and the chunk again
-            nbrs = integrate.allocate(nf, wrapped, int(nbrs.max_occupancy * 1.5) + 1, scene.box)
+            nbrs = integrate.allocate(nf, wrapped, neighbors.capacity_of(nbrs).grown(new_carry[0].error), scene.box)
         nbrs, states = new_carry
         q = {k: np.asarray(v)[:c][finite] for k, v in q.items()}
         out.append(q)

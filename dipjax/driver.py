@@ -397,7 +397,7 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
         x = _checked_coordinates(scene, positions)
         check_dt(scene)
         fresh = init_state(scene, x, key, nf)
-        state = _restore(_state_arrays(fresh), scene, nf, int(fresh.nbrs.max_occupancy))
+        state = _restore(_state_arrays(fresh), scene, nf, neighbors.capacity_of(fresh.nbrs))
         if check_ewald:
             scene, nf, state = _checked_ewald(scene, x, key, nf, state)
         _check_overlap(scene, x, state.nbrs)
@@ -415,7 +415,7 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
     frames_pos, frames_vel, frames_step = [], [], []
     bar = _Progress(steps, start, progress)
     chunk_frames = max(1, chunk_steps // save_every)
-    capacity = int(state.nbrs.max_occupancy)
+    capacity = neighbors.capacity_of(state.nbrs)
     dt = float(scene.dt)
     health = dict(max_displacement=0.0, max_overlap=0.0, max_sweeps=0, contact_capped_chunks=0)
     guard = stop_on_signals() if handle_signals else contextlib.nullcontext(StopFlag())
@@ -428,7 +428,7 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                 new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every,
                                                                           sampler, sample_every or 1)
                 while bool(wait(overflow)):  # rebuild with more room and recompute the chunk
-                    capacity = int(math.ceil(capacity * 1.5)) + 1
+                    capacity = capacity.grown(new.nbrs.error)
                     state = dataclasses.replace(state, nbrs=allocate(nf, wrap(state.positions, scene), capacity,
                                                                      scene.box))
                     new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every,
@@ -537,8 +537,8 @@ def _state_arrays(state: State) -> dict[str, np.ndarray]:
                 step=np.asarray(state.step), key=np.asarray(state.key))
 
 
-def _restore(arrays, scene: Scene, nf, capacity: int) -> State:
-    """The State from checkpoint arrays; the list is rebuilt with `capacity` slots, so a fresh run
+def _restore(arrays, scene: Scene, nf, capacity: neighbors.Capacity) -> State:
+    """The State from checkpoint arrays; the list is rebuilt with `capacity`'s slots, so a fresh run
     and a resumed one start from bit-identical states."""
     positions = jnp.asarray(arrays["positions"])
     nbrs = allocate(nf, wrap(positions, scene), capacity, scene.box)
@@ -546,10 +546,10 @@ def _restore(arrays, scene: Scene, nf, capacity: int) -> State:
                  jnp.asarray(arrays["key"]))
 
 
-def _save_state(path, state: State, scene: Scene, capacity: int, meta: dict):
+def _save_state(path, state: State, scene: Scene, capacity: neighbors.Capacity, meta: dict):
     from dipjax import io
 
-    attrs = dict(capacity=capacity, scene=io.scene_to_dict(scene),
+    attrs = dict(capacity.to_attrs(), scene=io.scene_to_dict(scene),
                  **{k: v for k, v in meta.items() if v is not None})
     io.save_checkpoint(path, _state_arrays(state), attrs)
 
@@ -566,7 +566,7 @@ def _checked_ewald(scene: Scene, x, key, nf, state: State):
     warnings.warn(note, stacklevel=3)
     nf = neighbors.neighbor_fn(checked)
     fresh = init_state(checked, x, key, nf)
-    return checked, nf, _restore(_state_arrays(fresh), checked, nf, int(fresh.nbrs.max_occupancy))
+    return checked, nf, _restore(_state_arrays(fresh), checked, nf, neighbors.capacity_of(fresh.nbrs))
 
 
 def _ewald_of_checkpoint(checkpoint, scene: Scene, nf):
@@ -621,7 +621,7 @@ def _resume(out, checkpoint, scene: Scene, nf, save_every, chunk_steps, params):
     for k, v in _resume_parameters(params).items():
         if k in stored and not np.array_equal(np.asarray(stored[k]), np.asarray(v)):
             raise ValueError(f"{k}={v!r} differs from the run's {k}={stored[k]!r}: resume with the same value")
-    state = _restore(arrays, scene, nf, int(attrs["capacity"]))
+    state = _restore(arrays, scene, nf, neighbors.Capacity.from_attrs(attrs))
     step = int(state.step)
     io.truncate_to_step(out, step - 1)  # frame `step` is written again by the next chunk
     io.drop_analysis(out)  # analyze's results describe the frames before this resume

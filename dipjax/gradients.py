@@ -290,7 +290,7 @@ def _run_batch(batch, positions, fn):
         out = fn(state, batch.scene)
         if not bool(np.any(np.asarray(out[-1].overflow))):
             return out
-        capacity = int(math.ceil(capacity * 1.5)) + 1
+        capacity = capacity.grown()  # the overflowed list is fn's: grow both
 
 
 def _fold(flags):

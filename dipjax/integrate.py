@@ -48,8 +48,8 @@ def wrap(positions, scene: Scene):
     return jnp.mod(positions, scene.box)
 
 
-def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity: int | None = None) -> State:
-    """A fresh state at step 0 (host side: allocates the neighbour list)."""
+def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity=None) -> State:
+    """A fresh state at step 0 (host side: allocates the neighbour list; capacity as `allocate`)."""
     positions = jnp.asarray(positions, scene.real_dtype)
     nf = neighbor_fn or neighbors.neighbor_fn(scene)
     nbrs = allocate(nf, wrap(positions, scene), capacity, scene.box)
@@ -57,17 +57,11 @@ def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity: in
     return State(positions, jnp.zeros_like(positions), nbrs, jnp.asarray(0, jnp.int32), key)
 
 
-def allocate(nf, wrapped, capacity: int | None = None, box=None):
-    """Allocate a Dense neighbour list; with `capacity` (and the box), exactly that many slots per
-    sphere, rebuilt from the positions (so its content is a pure function of them)."""
-    nbrs = nf.allocate(wrapped, box=box)
-    if capacity is None:
-        return nbrs
-    if nbrs.max_occupancy < capacity:
-        nbrs = nf.allocate(wrapped, extra_capacity=capacity - nbrs.max_occupancy, box=box)
-    if nbrs.max_occupancy != capacity:
-        nbrs = dataclasses.replace(nbrs, idx=nbrs.idx[:, :capacity], max_occupancy=capacity)
-    return rebuild(nbrs, wrapped, jnp.asarray(box, wrapped.dtype))
+def allocate(nf, wrapped, capacity=None, box=None):
+    """Allocate a Dense neighbour list; with `capacity` (a neighbors.Capacity, or an int: the slots)
+    and the box, exactly that many slots per sphere, built from the positions (so its content is a
+    pure function of them)."""
+    return nf.allocate(wrapped, box=box, capacity=capacity)
 
 
 def init_batch(scene: Scene, positions_batch, keys=None) -> State:
@@ -134,7 +128,7 @@ def step(state: State, scene: Scene, *, autodiff: str = "reverse"):
     """One AB2 step with contact projection. Returns (new state, velocity at the old positions,
     contact.ContactInfo). autodiff: "reverse" (jax.grad) or "forward" (jax.jvp), see contact.project."""
     nbrs = state.nbrs.update(state.positions, box=scene.box)  # box-scaled: see neighbors
-    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene)
+    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene, mobility.near_list(nbrs))
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
     x, info = contact.project(moved, nbrs.idx, scene, autodiff=autodiff,
@@ -143,10 +137,10 @@ def step(state: State, scene: Scene, *, autodiff: str = "reverse"):
 
 
 def contact_candidates(pairs, move):
-    """contact.project's candidates from the near field's pairs (mobility.NearPairs or None) before a
-    move (N, 3): a pair touching (closer than 2 + CANDIDATE_MARGIN) after the move was closer than 4
-    before it unless a sphere moved (4 - 2 - margin) / 2 or more, so the pairs suffice when none did
-    and none was left out of them. None without a near field."""
+    """contact.project's candidates from the near field's pairs (mobility.NearPairs or None: the near
+    list) before a move (N, 3): a pair touching (closer than 2 + CANDIDATE_MARGIN) after the move was
+    closer than 4 before it unless a sphere moved (4 - 2 - margin) / 2 or more, so the pairs suffice
+    when none did and none was left out of them. None without a near field."""
     if pairs is None:
         return None
     reach = 0.5 * (NEAR_FIELD_CUTOFF - CONTACT - contact.CANDIDATE_MARGIN)

@@ -11,7 +11,7 @@ Every pair term is odd in R_ab, so the mean velocity is zero to round-off.
 """
 from __future__ import annotations
 
-import math
+import functools
 from typing import NamedTuple
 
 import jax
@@ -22,11 +22,18 @@ from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
 class NearPairs(NamedTuple):
-    """The listed pairs closer than NEAR_FIELD_CUTOFF at the positions of a velocity evaluation:
-    idx (N, W) Dense indices (N marks an empty slot), complete () bool: False when some row had more
-    than W such pairs (then idx misses some, and only the full list is safe)."""
+    """Pairs that hold every listed pair closer than NEAR_FIELD_CUTOFF at the positions of a velocity
+    evaluation (and maybe farther ones): idx (N, W) Dense indices (N marks an empty slot), complete
+    () bool: False when some row had more such pairs than W (then idx misses some, and only the full
+    list is safe). Built per evaluation (`_near_field`) or kept with the neighbour list (`near_list`)."""
     idx: jax.Array
     complete: jax.Array
+
+
+def near_list(nbrs) -> NearPairs | None:
+    """The near list kept with a neighbour list (neighbors.NeighborList), None where it keeps none.
+    Complete while the list has not overflowed."""
+    return NearPairs(nbrs.near_idx, nbrs.error == 0) if nbrs.has_near_list else None
 
 
 def near_field_velocity(positions, idx, scene: Scene):
@@ -34,46 +41,59 @@ def near_field_velocity(positions, idx, scene: Scene):
     return _near_field(positions, idx, scene)[0]
 
 
-def _near_field(positions, idx, scene: Scene):
+def _near_field(positions, idx, scene: Scene, near: NearPairs | None = None):
     """near_field_velocity (N, 3) and its NearPairs.
 
-    The pairs closer than 4 are first packed into a compact list (about (4 / list cutoff)^3 of the
-    slots), so the tabulated functions are evaluated only where they act; a row with more such
-    pairs than the compact width falls back to the full list (a branch, batching.member_cond), so none
-    is dropped. Evaluated in blocks of neighbors.PAIR_ROW_BLOCK rows (memory).
+    With `near` (the near list, whose rows hold every pair closer than 4 unless the list overflowed)
+    the pairs are read from it. Without, the pairs closer than 4 are first packed into a compact list
+    (about (4 / list cutoff)^3 of the slots), so the tabulated functions are evaluated only where
+    they act; a row with more such pairs than the compact width falls back to the full list (a
+    branch, batching.member_cond), so none is dropped. Evaluated in blocks of
+    neighbors.PAIR_ROW_BLOCK rows (memory).
     """
+    if near is not None:
+        u = neighbors.map_row_blocks(lambda rows, rows_idx: _summed(positions, rows, rows_idx, scene),
+                                     positions, near.idx)
+        return u, near  # incomplete only when the list overflowed: then every pair sum is flagged invalid
     u, compact, overflow = neighbors.map_row_blocks(
         lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene), positions, idx)
     return u, NearPairs(compact, ~jnp.any(overflow))
+
+
+def _components(positions, rows, idx, scene: Scene):
+    """Pair separations (X, Y, Z) (b, M) of the spheres at rows (b, 3) from their listed neighbours
+    idx (b, M), and valid (b, M); with walls the direct z separation (z is not periodic for
+    short-range physics)."""
+    n = positions.shape[0]
+    (X, Y, Z), valid = neighbors.pair_components(positions, idx, scene.box, rows)
+    if scene.walls:
+        Z = positions[jnp.minimum(idx, n - 1), 2] - rows[:, None, 2]
+    return (X, Y, Z), valid
+
+
+def _summed(positions, rows, idx, scene: Scene, mask=None):
+    """Near-field velocity (b, 3) of the spheres at rows (b, 3) from the pairs of idx (b, M) closer
+    than 4 (and where `mask` (b, M) holds)."""
+    (X, Y, Z), ok = _components(positions, rows, idx, scene)
+    ok = ok & (X * X + Y * Y + Z * Z < NEAR_FIELD_CUTOFF**2)
+    ok = ok if mask is None else ok & mask
+    u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0), jnp.where(ok, Z, 0.0),
+                                             scene.field, scene.dep, scene.icep, scene.tol)
+    return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
 
 
 def _near_field_rows(positions, rows, idx, scene: Scene):
     """_near_field of the spheres at rows (b, 3), whose listed neighbours are idx (b, M): (u (b, 3),
     compact (b, W), overflow (b,) the same flag in every row)."""
     n = positions.shape[0]
-
-    def components(near_idx):
-        (X, Y, Z), ok = neighbors.pair_components(positions, near_idx, scene.box, rows)
-        if scene.walls:  # z is not periodic for short-range physics: the direct z separation
-            Z = positions[jnp.minimum(near_idx, n - 1), 2] - rows[:, None, 2]
-        return (X, Y, Z), ok
-
-    (Rx, Ry, Rz), valid = components(idx)
+    (Rx, Ry, Rz), valid = _components(positions, rows, idx, scene)
     close = valid & (Rx * Rx + Ry * Ry + Rz * Rz < NEAR_FIELD_CUTOFF**2)
-    width = min(idx.shape[1], math.ceil(1.3 * idx.shape[1] * (NEAR_FIELD_CUTOFF / scene.list_cutoff) ** 3) + 4)
-
-    def summed(near_idx, mask):
-        (X, Y, Z), ok = components(near_idx)
-        ok = ok & mask
-        u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0),
-                                                 jnp.where(ok, Z, 0.0), scene.field, scene.dep, scene.icep,
-                                                 scene.tol)
-        return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
-
+    width = neighbors.sub_list_width(idx.shape[1], NEAR_FIELD_CUTOFF, scene.list_cutoff)
     if width >= idx.shape[1]:
-        return summed(idx, close), jnp.where(close, idx, n), jnp.zeros(idx.shape[0], bool)
+        return _summed(positions, rows, idx, scene), jnp.where(close, idx, n), jnp.zeros(idx.shape[0], bool)
     compact, overflow = neighbors.compact(idx, close, width, n)
-    u = batching.member_cond(overflow, lambda: summed(idx, close), lambda: summed(compact, compact < n))
+    u = batching.member_cond(overflow, lambda: _summed(positions, rows, idx, scene),
+                             lambda: _summed(positions, rows, compact, scene))
     return u, compact, jnp.broadcast_to(overflow, (idx.shape[0],))
 
 
@@ -85,10 +105,11 @@ def velocity(positions, idx, scene: Scene):
     return velocity_and_near_pairs(positions, idx, scene)[0]
 
 
-def velocity_and_near_pairs(positions, idx, scene: Scene):
-    """`velocity` (N, 3) and the NearPairs its near field selected (None without a near field), which
-    contact.project can take as its candidates (integrate.step)."""
-    return _combined(positions, idx, scene, ewald.velocity, _near_field)
+def velocity_and_near_pairs(positions, idx, scene: Scene, near: NearPairs | None = None):
+    """`velocity` (N, 3) and the NearPairs its near field read (None without a near field), which
+    contact.project can take as its candidates (integrate.step). near: the near list
+    (`near_list(nbrs)`), read instead of searching idx for the pairs closer than 4."""
+    return _combined(positions, idx, scene, ewald.velocity, functools.partial(_near_field, near=near))
 
 
 def _combined(positions, idx, scene: Scene, far, near):

@@ -21,6 +21,14 @@ from the sorted order with a fixed per-cell capacity, and rows are built in bloc
 BUILD_BLOCK_ENTRIES candidates, so no (N, 27 x capacity) array is ever held. (jax-md's Dense cell
 list, used before, held several such arrays: 5.3 GB at N = 1e5.) A full cell or row sets the
 overflow flag; nothing is dropped silently.
+
+The near list. A scene with a near field (scene.near_list_cutoff, NEAR_FIELD_CUTOFF + skin) keeps,
+with every build, the listed pairs closer than that cutoff packed into near_idx (N, W): the near
+field and contact read it, so no step searches or packs the full rows for them. The update's
+invariant holds for it as for the list (no pair closer than 4 is ever missing). Its width W is
+sized from its own fullest row at allocation (a width derived from the list's would be 1.3-1.6x
+wider, and the near field's cost is its slots: benchmarks/near_list.py); a full near row sets
+NEAR_OVERFLOW. `Capacity` (slots, near) is what checkpoints record and reallocation grows.
 """
 from __future__ import annotations
 
@@ -38,29 +46,79 @@ import numpy as np
 from dipjax import batching
 from dipjax.scene import Scene
 
-#: Overflow bits of NeighborList.error (the values jax-md uses).
+#: Overflow bits of NeighborList.error (the first two are jax-md's values).
 NEIGHBOR_OVERFLOW = 1
 CELL_OVERFLOW = 2
+NEAR_OVERFLOW = 4
+
+#: A sub-list's slots per slot of its list, beyond the volume share (sub_list_width): row counts
+#: within the smaller sphere fluctuate more, relative to their mean, than within the list cutoff.
+SUB_LIST_MARGIN = 1.3
+SUB_LIST_EXTRA = 4
 
 #: Candidate entries (rows x candidates per row) built at once: bounds the build's working memory
 #: (a few arrays of this many 8-byte entries) independently of N.
 BUILD_BLOCK_ENTRIES = 1 << 21
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=["idx", "reference_position", "error"],
+def sub_list_width(capacity: int, cutoff: float, list_cutoff: float) -> int:
+    """Slots (static) for the pairs closer than `cutoff` out of rows with `capacity` slots for the
+    pairs closer than list_cutoff: the volume share with a margin, at most `capacity`."""
+    share = (cutoff / list_cutoff) ** 3
+    return min(int(capacity), math.ceil(SUB_LIST_MARGIN * capacity * share) + SUB_LIST_EXTRA)
+
+
+class Capacity(NamedTuple):
+    """Slots per row of a list (slots) and of its near list (near; 0 without one, None: sized from
+    the occupancy at allocation). A checkpoint records it, so a resumed run rebuilds the same shapes."""
+    slots: int
+    near: int | None = None
+
+    def grown(self, error=None) -> Capacity:
+        """More room after an overflow: 1.5x + 1 for the rows whose bits are set in `error` (the
+        list's, ORed over members; NEIGHBOR_OVERFLOW or CELL_OVERFLOW the list, NEAR_OVERFLOW the
+        near list); None or no bits: both."""
+        bits = (NEIGHBOR_OVERFLOW | NEAR_OVERFLOW) if error is None or not int(error) else int(error)
+        slots = _grown(self.slots) if bits & (NEIGHBOR_OVERFLOW | CELL_OVERFLOW) else self.slots
+        near = _grown(self.near) if bits & NEAR_OVERFLOW and self.near else self.near
+        return Capacity(slots, near)
+
+    def to_attrs(self) -> dict:
+        """The checkpoint attributes (capacity, near_capacity)."""
+        return dict(capacity=int(self.slots), near_capacity=-1 if self.near is None else int(self.near))
+
+    @classmethod
+    def from_attrs(cls, attrs) -> Capacity:
+        """From checkpoint attributes (a checkpoint without near_capacity sizes the near list anew)."""
+        near = int(attrs.get("near_capacity", -1))
+        return cls(int(attrs["capacity"]), None if near < 0 else near)
+
+
+def _grown(slots: int) -> int:
+    return int(math.ceil(slots * 1.5)) + 1
+
+
+def capacity_of(nbrs) -> Capacity:
+    """The Capacity of a (possibly batched) list."""
+    return Capacity(int(nbrs.max_occupancy), int(nbrs.near_idx.shape[-1]))
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["idx", "reference_position", "error", "near_idx"],
                    meta_fields=["max_occupancy", "cell_list_capacity", "update_fn"])
 @dataclasses.dataclass(frozen=True)
 class NeighborList:
     """A Dense neighbour list (a pytree).
 
     idx (N, max_occupancy) int32, N marking an empty slot; reference_position (N, 3) the layout
-    coordinates of its last build; error () uint8 overflow bits (NEIGHBOR_OVERFLOW | CELL_OVERFLOW),
-    sticky until the list is reallocated. Static: max_occupancy, cell_list_capacity (spheres per
-    cell; None: all-pairs build), update_fn.
+    coordinates of its last build; error () uint8 overflow bits (NEIGHBOR_OVERFLOW | CELL_OVERFLOW |
+    NEAR_OVERFLOW), sticky until the list is reallocated; near_idx (N, W) int32 the near list (W = 0
+    without one). Static: max_occupancy, cell_list_capacity (spheres per cell; None: all-pairs
+    build), update_fn.
     """
     idx: jax.Array
     reference_position: jax.Array
     error: jax.Array
+    near_idx: jax.Array
     max_occupancy: int
     cell_list_capacity: int | None
     update_fn: Callable
@@ -71,8 +129,13 @@ class NeighborList:
 
     @property
     def did_buffer_overflow(self):
-        """() bool: a row or a cell was full at some build since allocation."""
+        """() bool: a row, a near row or a cell was full at some build since allocation."""
         return self.error != 0
+
+    @property
+    def has_near_list(self) -> bool:
+        """Whether the list keeps a near list (static)."""
+        return self.near_idx.shape[-1] > 0
 
 
 class NeighborListFns(NamedTuple):
@@ -98,11 +161,16 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) ->
     (a member's, possibly traced, box (3,)) any positions, mapped to u = mod(x / box, 1) B; without
     it, positions already wrapped into the layout box (u = x). The list lists every pair closer than
     the list cutoff at its build; update rebuilds it once a sphere has moved skin / 2 (or now, with
-    `rebuild=True`), so no pair closer than list_cutoff - skin is ever missing.
+    `rebuild=True`), so no pair closer than list_cutoff - skin is ever missing. With `capacity`
+    (a Capacity, or an int: the slots), allocate gives exactly that many slots (a checkpoint's or a
+    reallocation's); without, the occupancy at allocation times the multiplier, the near list's
+    likewise.
     """
     layout = scene.box if layout is None else layout
     layout = tuple(float(b) for b in np.asarray(layout, dtype=float))
-    return _neighbor_fn(layout, float(scene.list_cutoff), float(scene.skin), float(capacity_multiplier))
+    near = scene.near_list_cutoff
+    return _neighbor_fn(layout, float(scene.list_cutoff), float(scene.skin), float(capacity_multiplier),
+                        None if near is None else float(near))
 
 
 def layout_box(boxes) -> np.ndarray:
@@ -146,9 +214,11 @@ def _stencil(cells):
     return np.asarray(list(itertools.product(*per_axis)), np.int32)
 
 
-def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy):
+def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, near_cutoff=None, near_width=0):
     """Rows of the list from layout coordinates u (N, 3); returns (idx (N, M) int32, occupancy (),
-    cell overflow ()). max_occupancy None: count only (idx is None). Blocked over rows."""
+    cell overflow (), near_idx (N, near_width) int32, near occupancy ()), the near list holding the
+    pairs closer than near_cutoff (None: no near list, occupancy 0). max_occupancy None: count only
+    (idx and near_idx are None). Blocked over rows."""
     n = u.shape[0]
     all_pairs = cell_capacity is None
     if all_pairs:
@@ -182,23 +252,30 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy):
             ok = (slot < count[flat][..., None]).reshape(rows, width)
             cand = order[jnp.minimum(start[flat][..., None] + slot, n - 1)].reshape(rows, width)
         d = _displacement(u[a][:, None, :], u[cand], layout, member_box)
-        ok = ok & (cand != a[:, None]) & (jnp.sum(d * d, axis=-1) < cut2)
+        d2 = jnp.sum(d * d, axis=-1)
+        ok = ok & (cand != a[:, None]) & (d2 < cut2)
         occupancy = jnp.max(jnp.sum(ok, axis=1))
+        near = ok & (d2 < near_cutoff * near_cutoff) if near_cutoff is not None else None
+        near_occupancy = jnp.zeros((), occupancy.dtype) if near is None else jnp.max(jnp.sum(near, axis=1))
         if max_occupancy is None:
-            return None, occupancy
-        return compact(cand.astype(jnp.int32), ok, max_occupancy, n)[0], occupancy
+            return (None, None), (occupancy, near_occupancy)
+        cand = cand.astype(jnp.int32)
+        near_idx = (compact(cand, near, near_width, n)[0] if near is not None and near_width
+                    else jnp.zeros((rows, 0), jnp.int32))
+        return (compact(cand, ok, max_occupancy, n)[0], near_idx), (occupancy, near_occupancy)
 
     if blocks == 1:
-        idx, occupancy = block(0)
+        (idx, near_idx), (occupancy, near_occupancy) = block(0)
     else:
-        idx, occupancy = jax.lax.map(block, jnp.arange(blocks))
-        occupancy = jnp.max(occupancy)
-        idx = None if idx is None else idx.reshape(blocks * rows, -1)[:n]
-    return idx, occupancy, cell_full
+        (idx, near_idx), (occupancy, near_occupancy) = jax.lax.map(block, jnp.arange(blocks))
+        occupancy, near_occupancy = jnp.max(occupancy), jnp.max(near_occupancy)
+        if idx is not None:
+            idx, near_idx = (a.reshape(blocks * rows, -1)[:n] for a in (idx, near_idx))
+    return idx, occupancy, cell_full, near_idx, near_occupancy
 
 
 @functools.lru_cache(maxsize=32)
-def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
+def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=None):
     cells = cells_per_axis(layout, list_cutoff)
     threshold2 = (0.5 * skin) ** 2
 
@@ -206,11 +283,14 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
         return (positions, None) if box is None else (to_layout(positions, box, layout), box)
 
     def build(u, member_box, nbrs):
-        idx, occupancy, cell_full = _build(u, member_box, layout, cells, list_cutoff, nbrs.cell_list_capacity,
-                                           nbrs.max_occupancy)
+        width = nbrs.near_idx.shape[1]
+        idx, occupancy, cell_full, near_idx, near_occupancy = _build(
+            u, member_box, layout, cells, list_cutoff, nbrs.cell_list_capacity, nbrs.max_occupancy,
+            near_cutoff if width else None, width)
         bits = (jnp.where(occupancy > nbrs.max_occupancy, NEIGHBOR_OVERFLOW, 0)
-                | jnp.where(cell_full, CELL_OVERFLOW, 0)).astype(jnp.uint8)
-        return dataclasses.replace(nbrs, idx=idx, reference_position=u, error=nbrs.error | bits)
+                | jnp.where(cell_full, CELL_OVERFLOW, 0)
+                | jnp.where(near_occupancy > width, NEAR_OVERFLOW, 0)).astype(jnp.uint8)
+        return dataclasses.replace(nbrs, idx=idx, reference_position=u, error=nbrs.error | bits, near_idx=near_idx)
 
     def update(positions, nbrs, box=None, rebuild=False):
         u, member_box = scaled(positions, box)
@@ -221,8 +301,10 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
         return batching.member_cond(stale, lambda: build(u, member_box, nbrs), lambda: nbrs)  # a branch in a batch too
 
     @functools.partial(jax.jit, static_argnums=(2,))
-    def occupancy_of(u, member_box, cell_capacity):
-        return _build(u, member_box, layout, cells, list_cutoff, cell_capacity, None)[1]
+    def occupancies(u, member_box, cell_capacity):
+        _, occupancy, _, _, near_occupancy = _build(u, member_box, layout, cells, list_cutoff, cell_capacity, None,
+                                                    near_cutoff)
+        return occupancy, near_occupancy
 
     jit_build = jax.jit(build)
 
@@ -234,38 +316,63 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier):
         capacity = int(fullest * capacity_multiplier) + 1 + int(extra_capacity)
         return None if len(_stencil(cells)) * capacity >= u.shape[0] else capacity  # the stencil covers ~all
 
-    def built(u, member_box, max_occupancy, cell_capacity):
-        empty = NeighborList(jnp.zeros((u.shape[0], max_occupancy), jnp.int32), u, jnp.zeros((), jnp.uint8),
-                             max_occupancy, cell_capacity, update)
+    def slots_for(occupancy, extra_capacity, n):
+        """Slots per row for this occupancy: the multiplier's margin plus extra_capacity, at most n - 1."""
+        return min(int(occupancy * capacity_multiplier + extra_capacity), max(n - 1, 0))
+
+    def near_width(near_occupancy, near, n):
+        """The near list's slots: `near` where given, else its occupancy's (at least 1); 0 without one."""
+        if near_cutoff is None:
+            return 0
+        return min(int(near) if near is not None else int(near_occupancy * capacity_multiplier) + 1, max(n - 1, 0))
+
+    def built(u, member_box, max_occupancy, cell_capacity, width):
+        n = u.shape[0]
+        empty = NeighborList(jnp.zeros((n, max_occupancy), jnp.int32), u, jnp.zeros((), jnp.uint8),
+                             jnp.zeros((n, width), jnp.int32), max_occupancy, cell_capacity, update)
         return jit_build(u, member_box, empty)
 
-    def allocate(positions, extra_capacity: int = 0, box=None):
+    def allocate(positions, extra_capacity: int = 0, box=None, capacity=None):
         u, member_box = scaled(jnp.asarray(positions), box)
+        n = u.shape[0]
+        capacity = _as_capacity(capacity)
         cell_capacity = cell_capacity_for(u, extra_capacity)
-        occupancy = int(occupancy_of(u, member_box, cell_capacity))
-        max_occupancy = min(int(occupancy * capacity_multiplier + extra_capacity), max(u.shape[0] - 1, 0))
-        return built(u, member_box, max_occupancy, cell_capacity)
+        occupancy, near_occupancy = (int(o) for o in occupancies(u, member_box, cell_capacity))
+        slots = slots_for(occupancy, extra_capacity, n)
+        if capacity is not None:
+            if slots < capacity.slots:  # more room than needed: the cells grow alike (as with extra_capacity)
+                cell_capacity = cell_capacity_for(u, int(extra_capacity) + int(capacity.slots) - slots)
+            slots = min(int(capacity.slots), max(n - 1, 0))
+        return built(u, member_box, slots, cell_capacity,
+                     near_width(near_occupancy, None if capacity is None else capacity.near, n))
 
-    def allocate_batch(positions, boxes, capacity: int | None = None):
+    def allocate_batch(positions, boxes, capacity=None):
         """Lists of several members, positions (B, N, 3) in boxes (B, 3), that share their static
-        metadata (so they stack into one batched list): `capacity` slots each (default: what the
-        fullest member needs, times the multiplier) and one cell capacity, the largest any member
-        needs, grown by the slots added beyond that default (as `allocate`'s extra_capacity, so
-        a reallocation after a cell overflow gets more room). Two compilations for any B."""
+        metadata (so they stack into one batched list): `capacity` slots each (a Capacity or an int;
+        default: what the fullest member needs, times the multiplier, for the list and its near list)
+        and one cell capacity, the largest any member needs, grown by the slots added beyond that
+        default (as `allocate`'s extra_capacity, so a reallocation after a cell overflow gets more
+        room). Two compilations for any B."""
         xs = [jnp.asarray(x) for x in positions]
         scaled_all = [scaled(x, jnp.asarray(b, x.dtype)) for x, b in zip(xs, boxes)]
         own = [cell_capacity_for(u, 0) for u, _ in scaled_all]
         common = None if None in own else max(own)
         n = scaled_all[0][0].shape[0]
-        needed = max(int(occupancy_of(u, member_box, common)) for u, member_box in scaled_all)
-        needed = min(int(needed * capacity_multiplier), max(n - 1, 0))
-        capacity = needed if capacity is None else min(int(capacity), max(n - 1, 0))
-        if common is not None and capacity > needed:
-            common = common + capacity - needed
+        counts = [tuple(int(o) for o in occupancies(u, member_box, common)) for u, member_box in scaled_all]
+        needed = slots_for(max(c[0] for c in counts), 0, n)
+        capacity = _as_capacity(capacity)
+        slots = needed if capacity is None else min(int(capacity.slots), max(n - 1, 0))
+        if common is not None and slots > needed:
+            common = common + slots - needed
             common = None if len(_stencil(cells)) * common >= n else common
-        return [built(u, member_box, capacity, common) for u, member_box in scaled_all]
+        width = near_width(max(c[1] for c in counts), None if capacity is None else capacity.near, n)
+        return [built(u, member_box, slots, common, width) for u, member_box in scaled_all]
 
     return NeighborListFns(allocate, update, allocate_batch)
+
+
+def _as_capacity(capacity) -> Capacity | None:
+    return capacity if capacity is None or isinstance(capacity, Capacity) else Capacity(int(capacity))
 
 
 def minimum_image(dR, box):

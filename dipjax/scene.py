@@ -126,6 +126,12 @@ class Scene:
         return NEAR_FIELD_CUTOFF if (self.near_field and self.far_field) else CONTACT_CUTOFF
 
     @property
+    def near_list_cutoff(self) -> float | None:
+        """Cutoff of the near list kept with the neighbour list (the near field's and contact's pairs),
+        NEAR_FIELD_CUTOFF + skin; None without a near field."""
+        return NEAR_FIELD_CUTOFF + self.skin if self.short_range_cutoff == NEAR_FIELD_CUTOFF else None
+
+    @property
     def list_cutoff(self) -> float:
         """Cutoff of the one neighbour list shared by Ewald real space, near field and contact."""
         return max(self.r_cut if self.far_field else 0.0, self.short_range_cutoff) + self.skin

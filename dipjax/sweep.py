@@ -248,12 +248,13 @@ def checked_batch_tol(batch: BatchScene, positions, idx, tol: float) -> tuple[fl
 
 
 # ---------------------------------------------------------------------------------------------- batch state
-def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = None):
+def init_batch(batch: BatchScene, positions, keys=None, capacity=None):
     """A batched integrate.State for the batch: one list layout (batch.layout, one capacity, the
     largest any member needs unless given, and one cell capacity: neighbors' allocate_batch), each
     member's list built in its own box.
 
-    positions (B, N, 3). Returns (state, neighbour functions, capacity).
+    positions (B, N, 3); capacity a neighbors.Capacity (or an int: the slots). Returns (state,
+    neighbour functions, its neighbors.Capacity).
     """
     import jax
     import jax.numpy as jnp
@@ -264,7 +265,7 @@ def init_batch(batch: BatchScene, positions, keys=None, capacity: int | None = N
     nf = neighbors.neighbor_fn(scenes[0], layout=batch.layout)
     xs = [jnp.asarray(np.asarray(x, float), s.real_dtype) for x, s in zip(positions, scenes)]
     lists = nf.allocate_batch([integrate.wrap(x, s) for x, s in zip(xs, scenes)], [s.box for s in scenes], capacity)
-    capacity = lists[0].max_occupancy
+    capacity = neighbors.capacity_of(lists[0])
     nbrs = integrate.stack_lists(lists)
     x = jnp.stack(xs)
     b = x.shape[0]
@@ -622,7 +623,7 @@ def _loop(state, scene, batch, capacity, writers, members, steps, save_every, ch
             n_frames = min(chunk_frames, (steps - now) // save_every)
             new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
             while bool(np.any(driver.wait(overflow))):  # more room for every member, recompute the chunk
-                capacity = int(math.ceil(capacity * 1.5)) + 1
+                capacity = capacity.grown(np.bitwise_or.reduce(np.asarray(new.nbrs.error).reshape(-1)))
                 fresh, _, _ = init_batch(batch, np.asarray(state.positions), np.asarray(state.key), capacity)
                 state = dc.replace(state, nbrs=_like(fresh.nbrs, state.nbrs))
                 new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
@@ -656,12 +657,12 @@ def _like(new, old):
                                   new, old)
 
 
-def _save_batch(path, state, batch: BatchScene, capacity: int, meta: dict):
+def _save_batch(path, state, batch: BatchScene, capacity, meta: dict):
     from dipjax import io
 
     arrays = dict(positions=np.asarray(state.positions), velocity=np.asarray(state.velocity),
                   step=np.asarray(state.step), key=np.asarray(state.key))
-    attrs = dict(capacity=capacity, scene=io.scene_to_dict(batch.scene), sweep_id=meta["sweep_id"],
+    attrs = dict(capacity.to_attrs(), scene=io.scene_to_dict(batch.scene), sweep_id=meta["sweep_id"],
                  run_ids=",".join(meta["run_ids"]), save_every=meta["save_every"], chunk_steps=meta["chunk_steps"])
     io.save_checkpoint(path, arrays, attrs)
 
@@ -686,13 +687,16 @@ def _load_batch(path, batch: BatchScene, paths, config):
             raise FileNotFoundError(f"no member file {p} to resume")
         if io.read_run_id(p) != rid:
             raise ValueError(f"{p} belongs to another run than the checkpoint {path}")
-    state, _, _ = init_batch(batch, arrays["positions"], arrays["key"], int(attrs["capacity"]))
+    from dipjax import neighbors
+
+    capacity = neighbors.Capacity.from_attrs(attrs)
+    state, _, _ = init_batch(batch, arrays["positions"], arrays["key"], capacity)
     import dataclasses as dc
 
     import jax.numpy as jnp
 
     state = dc.replace(state, velocity=jnp.asarray(arrays["velocity"]), step=jnp.asarray(arrays["step"], jnp.int32))
-    return state, int(attrs["capacity"]), run_ids, str(attrs["sweep_id"])
+    return state, capacity, run_ids, str(attrs["sweep_id"])
 
 
 def _checkpoint_step(path) -> int:

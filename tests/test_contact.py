@@ -194,10 +194,11 @@ def test_jammed_projection_is_feasible_and_close_to_the_minimal_displacement():
 
 @pytest.mark.parametrize("walls", [False, True])
 def test_step_takes_its_contact_candidates_from_the_near_field_pairs(walls):
-    """integrate.step selects contact candidates from the near field's pairs closer than 4 (a
-    narrower list). The result must be the one the full list gives, bit for bit (the same pairs in
-    the same order), and the candidates must really be the ones used: a list missing the touching
-    pairs changes the result when marked usable, and is ignored when not."""
+    """integrate.step selects contact candidates from the near field's pairs: the near list kept
+    with the neighbour list (pairs closer than 4 + skin, a narrower list). The result must be the
+    one the full list gives, bit for bit (the same pairs in the same order), and the candidates must
+    really be the ones used: a list missing the touching pairs changes the result when marked
+    usable, and is ignored when not."""
     from dipjax import integrate, mobility, packing
     scene = Scene.from_phi(200, 0.45, aspect=(1.0, 1.0, 0.8) if walls else (1.0, 1.0, 1.0), tol=1e-4, dt=0.01,
                            walls=walls)
@@ -206,8 +207,9 @@ def test_step_takes_its_contact_candidates_from_the_near_field_pairs(walls):
     for _ in range(3):
         state, _, _ = integrate.step(state, scene)
     nbrs = state.nbrs.update(state.positions, box=scene.box)
-    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene)
+    u, pairs = mobility.velocity_and_near_pairs(state.positions, nbrs.idx, scene, mobility.near_list(nbrs))
     assert bool(pairs.complete) and pairs.idx.shape[1] < nbrs.idx.shape[1]
+    assert np.array_equal(np.asarray(pairs.idx), np.asarray(nbrs.near_idx))
     moved = state.positions + scene.dt * (1.5 * u - 0.5 * state.velocity)
     expected, info_full = contact.project(moved, nbrs.idx, scene)
     assert int(info_full.sweeps) >= 1 and float(contact.max_overlap(moved, nbrs.idx, scene)) > 1e-4

@@ -149,6 +149,19 @@ def test_resume_is_bit_identical(tmp_path):
     np.testing.assert_array_equal(resumed.velocities, full.velocities)
     with h5py.File(tmp_path / "part.h5", "r") as f:
         assert f["particles/all/position/value"].shape == (7, 60, 3)
+    # The checkpoint records both list widths (the near list's too), so the resume rebuilt the shapes
+    # of the uninterrupted run; a checkpoint from before the near list (no near_capacity) still
+    # resumes, sizing the near list from the positions.
+    from dipjax import io
+    arrays, attrs = io.load_checkpoint(str(tmp_path / "part.h5") + ".ckpt")
+    assert neighbors.Capacity.from_attrs(attrs) == neighbors.capacity_of(full.final_state.nbrs)
+    assert full.final_state.nbrs.has_near_list
+    del attrs["near_capacity"]
+    io.save_checkpoint(str(tmp_path / "part.h5") + ".ckpt", arrays, attrs)
+    older = dipjax.simulate(scene, None, 140, save_every=20, out=tmp_path / "part.h5", resume=True, chunk_steps=40)
+    assert older.final_state.nbrs.has_near_list and int(older.final_state.step) == 140
+    with h5py.File(tmp_path / "part.h5", "r") as f:
+        assert f["particles/all/position/value"].shape == (8, 60, 3)
 
 
 @pytest.mark.slow
@@ -194,12 +207,13 @@ def test_near_field_cost_is_zero_when_off():
     assert len(jaxpr_on) > len(jaxpr) and " log " in jaxpr_on and " log " not in jaxpr
 
 
-def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch):
+@pytest.mark.parametrize("near_field", [False, True])
+def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch, near_field):
     """A list allocated too small overflows on the first step; simulate must grow it and recompute the
-    chunk, giving the same trajectory as a run whose list was large enough (no pair dropped). The
-    far field alone at a loose tol keeps the compilations (one per capacity) cheap: the list and
-    its regrowth are the same with the near field."""
-    scene = Scene.from_phi(80, 0.3, tol=1e-3, near_field=False)
+    chunk, giving the same trajectory as a run whose list was large enough (no pair dropped). A
+    loose tol keeps the compilations (one per capacity) cheap. With the near field the near list
+    (whose width follows the capacity) is reallocated with the list."""
+    scene = Scene.from_phi(80, 0.3, tol=1e-3, near_field=near_field)
     x = packing.pack(scene, seed=4)
     good = dipjax.simulate(scene, x, 40, save_every=10)
     original = neighbors.neighbor_fn
@@ -207,5 +221,40 @@ def test_neighbour_overflow_is_rebuilt_and_recomputed(monkeypatch):
     monkeypatch.setattr(neighbors, "neighbor_fn", lambda s: original(s, capacity_multiplier=0.7))
     grown = dipjax.simulate(scene, x, 40, save_every=10)
     assert grown.final_state.nbrs.max_occupancy > 0.7 * good.final_state.nbrs.max_occupancy
+    assert grown.final_state.nbrs.has_near_list == near_field and not grown.final_state.nbrs.did_buffer_overflow
     # same pairs; only the padding (summation order) differs
     np.testing.assert_allclose(grown.positions, good.positions, rtol=0, atol=1e-11)
+
+
+def test_near_list_step_equals_the_per_step_search_and_survives_rebuilds():
+    """The step reads the near field's and contact's pairs from the near list kept with the
+    neighbour list; without it (the same state, its near list dropped) the step searches the rows
+    of the list each step. Along 40 steps (with rebuilds of the list, and the near list with it),
+    each step from the same state agrees on both paths to round-off: 1e-13, the same pair terms
+    summed in another order (velocities ~1, dt 0.05). Trajectories are not compared: contact
+    amplifies round-off into different active sets within ~30 steps at phi 0.35."""
+    import dataclasses
+
+    scene = Scene.from_phi(150, 0.35, tol=1e-3, dt=0.05)
+    state = integrate.init_state(scene, packing.pack(scene, seed=2))
+    assert state.nbrs.has_near_list
+
+    def searched(s):
+        return dataclasses.replace(s, nbrs=dataclasses.replace(s.nbrs, near_idx=jnp.zeros((150, 0), jnp.int32)))
+
+    def body(s, _):
+        new = integrate.step(s, scene)[0]
+        other = integrate.step(searched(s), scene)[0]
+        assert not other.nbrs.has_near_list
+        return new, (jnp.max(jnp.abs(new.positions - other.positions)), new.nbrs.error,
+                     jnp.any(new.nbrs.reference_position != s.nbrs.reference_position))
+
+    final, (gap, error, rebuilt) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=40))(state)
+    assert int(np.max(error)) == 0 and int(np.sum(rebuilt)) >= 1 and final.nbrs.has_near_list
+    assert float(np.max(gap)) < 1e-13
+    # a near list too narrow for its rows is flagged as an overflow of the run
+    narrow = dataclasses.replace(state.nbrs, near_idx=jnp.zeros((150, 3), jnp.int32))
+    narrow = jax.jit(lambda nb, p: nb.update(p, box=scene.box, rebuild=True))(narrow, integrate.wrap(state.positions,
+                                                                                                   scene))
+    assert int(narrow.error) == neighbors.NEAR_OVERFLOW
+    assert bool(jax.jit(lambda s: integrate.rollout(s, scene, 2))(dataclasses.replace(state, nbrs=narrow))[1].overflow)

@@ -10,9 +10,9 @@ from pair_sets import brute_force_pairs, listed_pairs
 from dipjax import neighbors
 
 
-def _builder(box, cutoff, multiplier=1.25):
-    return neighbors.neighbor_fn(SimpleNamespace(box=np.asarray(box, float), list_cutoff=cutoff, skin=0.5),
-                                 capacity_multiplier=multiplier)
+def _builder(box, cutoff, multiplier=1.25, near=None):
+    config = SimpleNamespace(box=np.asarray(box, float), list_cutoff=cutoff, skin=0.5, near_list_cutoff=near)
+    return neighbors.neighbor_fn(config, capacity_multiplier=multiplier)
 
 
 @pytest.mark.parametrize("box, n, cells", [
@@ -22,20 +22,26 @@ def _builder(box, cutoff, multiplier=1.25):
 ])
 def test_pairs_equal_brute_force_at_allocation_and_rebuild(box, n, cells):
     # Integer pair sets, compared exactly: every pair closer than the cutoff, each from both sides,
-    # nothing else; after moving every sphere past the skin the update must rebuild to the new set.
+    # nothing else, and in the near list every pair closer than its cutoff; after moving every
+    # sphere past the skin the update must rebuild both to the new sets.
     box = np.asarray(box)
     cutoff = 3.6 if cells == (5, 5, 5) else 3.1
+    near = 2.2
     assert neighbors.cells_per_axis(tuple(box), cutoff) == cells
-    nf = _builder(box, cutoff)
+    nf = _builder(box, cutoff, near=near)
     rng = np.random.default_rng(0)
     x = rng.uniform(size=(n, 3)) * box
     nbrs = nf.allocate(jnp.asarray(x))
+    assert nbrs.has_near_list and nbrs.near_idx.shape[1] < nbrs.max_occupancy
     assert not nbrs.did_buffer_overflow
     assert listed_pairs(np.asarray(nbrs.idx)) == brute_force_pairs(x, box, cutoff)
+    assert listed_pairs(np.asarray(nbrs.near_idx)) == brute_force_pairs(x, box, near)
     moved = np.mod(x + rng.normal(scale=0.4, size=x.shape), box)
     nbrs = jax.jit(lambda p, nb: nb.update(p))(jnp.asarray(moved), nbrs)
     assert not nbrs.did_buffer_overflow
     assert listed_pairs(np.asarray(nbrs.idx)) == brute_force_pairs(moved, box, cutoff)
+    assert listed_pairs(np.asarray(nbrs.near_idx)) == brute_force_pairs(moved, box, near)
+    assert not _builder(box, cutoff).allocate(jnp.asarray(x)).has_near_list  # none asked for: none kept
 
 
 def test_blocked_build_equals_one_block(monkeypatch):
@@ -43,12 +49,13 @@ def test_blocked_build_equals_one_block(monkeypatch):
     # (here 4 blocks, the last padded).
     box, cutoff = (20.0, 20.0, 20.0), 3.6
     u = jnp.asarray(np.random.default_rng(2).uniform(size=(400, 3)) * np.asarray(box))
-    args = (u, None, box, (5, 5, 5), cutoff, 12, 40)
-    whole, occupancy, _ = neighbors._build(*args)
+    args = (u, None, box, (5, 5, 5), cutoff, 12, 40, 2.2, 12)
+    whole, occupancy, _, near, near_occupancy = neighbors._build(*args)
     monkeypatch.setattr(neighbors, "BUILD_BLOCK_ENTRIES", 27 * 12 * 110)  # 110 rows a block
-    blocked, occupancy_blocked, _ = neighbors._build(*args)
-    assert int(occupancy_blocked) == int(occupancy)
+    blocked, occupancy_blocked, _, near_blocked, near_occupancy_blocked = neighbors._build(*args)
+    assert int(occupancy_blocked) == int(occupancy) and int(near_occupancy_blocked) == int(near_occupancy) > 0
     np.testing.assert_array_equal(np.asarray(blocked), np.asarray(whole))
+    np.testing.assert_array_equal(np.asarray(near_blocked), np.asarray(near))
 
 
 def test_full_rows_and_full_cells_are_flagged():
@@ -68,6 +75,35 @@ def test_full_rows_and_full_cells_are_flagged():
     # The flag is sticky: a later build of a harmless configuration keeps it until reallocation.
     assert rebuild(jnp.asarray(x), crowded).did_buffer_overflow
     assert not rebuild(jnp.asarray(x), nbrs).did_buffer_overflow
+
+
+def test_full_near_rows_are_flagged_and_capacity_fixes_both_widths():
+    # A near row fuller than the near list's width sets NEAR_OVERFLOW alone (the list's rows have
+    # room): 20 spheres in a cube of side 1.2, all within 2.2 of each other (brute-force counts).
+    # A Capacity (what a checkpoint records) fixes both widths whatever the positions, and growing
+    # it after the overflow widens only the near list.
+    box = np.asarray((20.0, 20.0, 20.0))
+    nf = _builder(box, 3.6, near=2.2)
+    x = np.random.default_rng(3).uniform(size=(400, 3)) * box
+    x[:20] = 10.0 + 1.2 * np.random.default_rng(5).uniform(size=(20, 3))
+
+    def fullest(cut):
+        return max(sum(1 for p in brute_force_pairs(x, box, cut) if p[0] == a) for a in range(len(x)))
+
+    capacity = neighbors.Capacity(fullest(3.6) + 2, fullest(2.2) - 3)
+    tight = nf.allocate(jnp.asarray(x), capacity=capacity)
+    assert neighbors.capacity_of(tight) == capacity
+    assert int(tight.error) == neighbors.NEAR_OVERFLOW and tight.did_buffer_overflow
+    grown = capacity.grown(tight.error)
+    assert grown.slots == capacity.slots and grown.near > fullest(2.2)
+    assert neighbors.Capacity.from_attrs(grown.to_attrs()) == grown
+    assert not nf.allocate(jnp.asarray(x), capacity=grown).did_buffer_overflow
+    assert neighbors.Capacity(7, 3).grown(neighbors.CELL_OVERFLOW) == neighbors.Capacity(12, 3)
+    assert neighbors.Capacity.from_attrs(dict(capacity=9)) == neighbors.Capacity(9, None)  # an older checkpoint
+    # Allocation without a capacity sizes both from the occupancy, with room.
+    roomy = nf.allocate(jnp.asarray(x))
+    assert not roomy.did_buffer_overflow and roomy.near_idx.shape[1] > fullest(2.2)
+    assert listed_pairs(np.asarray(roomy.near_idx)) == brute_force_pairs(x, box, 2.2)
 
 
 def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):

@@ -22,7 +22,7 @@ def test_one_layout_lists_exactly_the_pairs_of_every_box(boxes):
     # cutoff: the comparison is of integer pair sets, so it is exact (no tolerance).
     boxes = np.asarray(boxes, float)
     layout = neighbors.layout_box(boxes)
-    config = SimpleNamespace(box=layout, list_cutoff=3.1, skin=0.5)
+    config = SimpleNamespace(box=layout, list_cutoff=3.1, skin=0.5, near_list_cutoff=2.3)
     nf = neighbors.neighbor_fn(config, layout=layout)
     s = np.random.default_rng(1).uniform(size=(3, 150, 3))
     xs = s * boxes[:, None, :]
@@ -33,6 +33,7 @@ def test_one_layout_lists_exactly_the_pairs_of_every_box(boxes):
     for k in range(len(boxes)):
         assert not lists.did_buffer_overflow[k]
         assert _listed_pairs(np.asarray(lists.idx[k])) == _brute_force_pairs(xs[k], boxes[k], 3.1)
+        assert _listed_pairs(np.asarray(lists.near_idx[k])) == _brute_force_pairs(xs[k], boxes[k], 2.3)
     # An affine deformation (same s, another box) leaves a list valid: no rebuild is triggered
     # (the reference is in layout coordinates u = s * layout, unchanged), and the pairs it lists
     # are the brute-force pairs of the new box within the physics cutoff (list cutoff - skin).
@@ -157,7 +158,7 @@ def test_members_with_different_cell_capacities_share_one_list_layout():
     from dipjax import integrate
 
     box = np.array([30.0, 30.0, 30.0])                  # 9 cells a side: a cell-list build
-    config = SimpleNamespace(box=box, list_cutoff=3.1, skin=0.5)
+    config = SimpleNamespace(box=box, list_cutoff=3.1, skin=0.5, near_list_cutoff=None)
     nf = neighbors.neighbor_fn(config, layout=box)
     rng = np.random.default_rng(2)
     sparse = rng.uniform(size=(1000, 3)) * box
