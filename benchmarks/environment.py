@@ -72,22 +72,37 @@ def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
     return best
 
 
-def interleaved_minimum(programs, rounds):
-    """Best seconds of each program, name -> (function, args tuple), over `rounds` rounds that call
-    every program once in turn (after one warm-up call each), so slow minutes hit all alike."""
+def interleaved_times(programs, rounds):
+    """Seconds of each call, name -> (rounds,) list, over `rounds` rounds that call every program,
+    name -> (function, args tuple), once in turn (after one warm-up call each; the order reversed
+    every other round), so slow minutes hit all alike."""
     import time
 
     import jax
 
-    best = {k: float("inf") for k in programs}
+    times = {k: [] for k in programs}
     for f, args in programs.values():
         jax.block_until_ready(f(*args))
-    for _ in range(rounds):
-        for k, (f, args) in programs.items():
+    order = list(programs.items())
+    for r in range(rounds):
+        for k, (f, args) in (order if r % 2 == 0 else order[::-1]):
             t = time.perf_counter()
             jax.block_until_ready(f(*args))
-            best[k] = min(best[k], time.perf_counter() - t)
-    return best
+            times[k].append(time.perf_counter() - t)
+    return times
+
+
+def interleaved_minimum(programs, rounds):
+    """Best seconds of each program over interleaved_times' rounds."""
+    return {k: min(v) for k, v in interleaved_times(programs, rounds).items()}
+
+
+def paired_median(times, a, b):
+    """Median over rounds of times[a] / times[b] (interleaved_times): a ratio each round's slow or
+    fast minute cancels from, steadier here than the ratio of minima."""
+    import statistics
+
+    return statistics.median(x / y for x, y in zip(times[a], times[b]))
 
 
 def write_json(path, result, indent=1):

@@ -2,14 +2,15 @@
 (issue 14 item 3).
 
 Steps/s of integrate.rollout at N = 1000, float64, tol 1e-4, with and without the near field, at
-phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum); the near field also with its
+phi = 0.3 and 0.6 (L from phi), interleaved and repeated (minimum, and the paired median of each
+round's ratio, which the machine's slow minutes cancel from); the near field also with its
 series at full (1e-10) accuracy rather than cut for the scene's tol (nearfield.NEAR_SERIES_TOL_FRACTION),
 the length every scene used before; and the near-field rollout with the opt-in float32 mesh
 (Scene.create's mesh_dtype). The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
-contact.project on each frame's Euler move, with the candidates a step gives it (the near field's
-pairs, integrate.contact_candidates) and from the full list, against that of mobility.velocity on
-the same frames.
+contact.project on each frame's Euler move, with the candidates a step gives it (the near list,
+integrate.contact_candidates) and from the full list, against that of the velocity a step
+evaluates (over the near list) on the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
 Two phases in one process, as in spme_levers.py: glibc malloc's default, then
 dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets).
@@ -28,10 +29,10 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
-from environment import describe, interleaved_minimum, module_at_commit, under_both_malloc_settings  # noqa: E402
+from environment import describe, interleaved_times, module_at_commit, paired_median, under_both_malloc_settings  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, STEPS, REPEATS = 1000, 20, 5
+N, STEPS, REPEATS = 1000, 20, 12
 
 
 def main():
@@ -68,10 +69,12 @@ def main():
 
 def _measure(programs, baseline_commit):
     """Interleaved minimum over REPEATS of every program; the rows and shares of the JSON."""
-    best = interleaved_minimum({k: (run, (state,)) for k, (run, state) in programs.items()}, REPEATS)
+    times = interleaved_times({k: (run, (state,)) for k, (run, state) in programs.items()}, REPEATS)
+    best = {k: min(v) for k, v in times.items()}
     rows = [dict(phi=phi, near_field=near, steps_per_s=STEPS / best[(phi, near)]) for phi, near in programs
             if isinstance(near, bool)]
     extra = {str(phi): best[(phi, True)] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
+    extra_paired = {str(phi): paired_median(times, (phi, True), (phi, False)) - 1 for phi in (0.3, 0.6)}
     extra_full = {str(phi): best[(phi, "full_series")] / best[(phi, False)] - 1 for phi in (0.3, 0.6)}
     mesh32 = {str(phi): dict(steps_per_s=STEPS / best[(phi, "float32_mesh")],
                              speedup=best[(phi, True)] / best[(phi, "float32_mesh")]) for phi in (0.3, 0.6)}
@@ -86,7 +89,8 @@ def _measure(programs, baseline_commit):
             projection[str(phi)].update(baseline_commit=baseline_commit,
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
-    return dict(rows=rows, near_field_adds=extra, near_field_adds_full_series=extra_full,
+    return dict(rows=rows, near_field_adds=extra, near_field_adds_paired_median=extra_paired,
+                near_field_adds_full_series=extra_full,
                 float32_mesh_with_near_field=mesh32, contact_projection=projection)
 
 
@@ -96,9 +100,9 @@ def _projection_programs(scene, state, baseline=None):
     velocity evaluation at each frame ("velocity"). Each maps a dummy argument to its timed call."""
     frames = jax.jit(lambda s: integrate.advance_frames(s, scene, STEPS, 1))
     state, (pos, vel, _), *_ = frames(state)
-    idx = state.nbrs.idx
-    # the step's candidates: the near field's pairs at each frame (free in a step: its near field made them)
-    pairs = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity_and_near_pairs(x, idx, scene)[1], p))(pos)
+    idx, near = state.nbrs.idx, mobility.near_list(state.nbrs)
+    # the step's candidates: the near list (kept with the neighbour list), the same at every frame
+    pairs = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (STEPS,) + a.shape), near)
 
     def with_candidates(f):
         x, v, near = f
@@ -113,7 +117,7 @@ def _projection_programs(scene, state, baseline=None):
                 "contact_full_list": from_full_list(contact)}
     if baseline is not None:
         programs["baseline"] = from_full_list(baseline)
-    velocity = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity(x, idx, scene), p))
+    velocity = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity_and_near_pairs(x, idx, scene, near)[0], p))
     out = {}
     for name, program in programs.items():
         jax.block_until_ready(program(pos, vel))

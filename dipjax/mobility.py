@@ -5,7 +5,8 @@
 * far field: periodic SPME sums (ewald.velocity), skipped when DEP and ICEP are off;
 * near field: for pairs closer than 4, the exact two-sphere velocity minus its far-field part
   (nearfield.pair_correction), skipped entirely when scene.near_field is False. It is a
-  short-range term: with walls it never acts across a wall.
+  short-range term: with walls it never acts across a wall. Its pairs come from the near list kept
+  with the neighbour list (integrate.step) or, given only the list, from a search of its rows.
 
 Every pair term is odd in R_ab, so the mean velocity is zero to round-off.
 """
@@ -71,12 +72,11 @@ def _components(positions, rows, idx, scene: Scene):
     return (X, Y, Z), valid
 
 
-def _summed(positions, rows, idx, scene: Scene, mask=None):
+def _summed(positions, rows, idx, scene: Scene):
     """Near-field velocity (b, 3) of the spheres at rows (b, 3) from the pairs of idx (b, M) closer
-    than 4 (and where `mask` (b, M) holds)."""
+    than 4."""
     (X, Y, Z), ok = _components(positions, rows, idx, scene)
     ok = ok & (X * X + Y * Y + Z * Z < NEAR_FIELD_CUTOFF**2)
-    ok = ok if mask is None else ok & mask
     u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0), jnp.where(ok, Z, 0.0),
                                              scene.field, scene.dep, scene.icep, scene.tol)
     return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)

@@ -259,10 +259,13 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
         near_occupancy = jnp.zeros((), occupancy.dtype) if near is None else jnp.max(jnp.sum(near, axis=1))
         if max_occupancy is None:
             return (None, None), (occupancy, near_occupancy)
-        cand = cand.astype(jnp.int32)
-        near_idx = (compact(cand, near, near_width, n)[0] if near is not None and near_width
-                    else jnp.zeros((rows, 0), jnp.int32))
-        return (compact(cand, ok, max_occupancy, n)[0], near_idx), (occupancy, near_occupancy)
+        idx = compact(cand.astype(jnp.int32), ok, max_occupancy, n)[0]
+        if near is None or not near_width:
+            return (idx, jnp.zeros((rows, 0), jnp.int32)), (occupancy, near_occupancy)
+        # from the packed rows, not the candidates: M slots instead of 27 cells' (or all N) per row
+        dn = _displacement(u[a][:, None, :], u[jnp.minimum(idx, n - 1)], layout, member_box)
+        close = (idx < n) & (jnp.sum(dn * dn, axis=-1) < near_cutoff * near_cutoff)
+        return (idx, compact(idx, close, near_width, n)[0]), (occupancy, near_occupancy)
 
     if blocks == 1:
         (idx, near_idx), (occupancy, near_occupancy) = block(0)
