@@ -371,7 +371,7 @@ def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames
     frames, final stream states, frames used, bad frames dropped)."""
     acc = streams.build()
     states = {k: a.init() for k, a in acc.items()}
-    nf = neighbors.neighbor_fn(scene) if needs & LIST_NEEDS else None
+    nf = neighbors.neighbor_fn(scene, near_list=False) if needs & LIST_NEEDS else None
     nbrs = None
     out, bad_frames, first_bad, seen = [], 0, None, 0
     for pos, vel, stp in _frames(trajectory, chunk):

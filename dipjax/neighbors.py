@@ -148,8 +148,13 @@ class NeighborListFns(NamedTuple):
 CELLS_PER_SIDE = 5
 
 
-def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) -> NeighborListFns:
+def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None,
+                near_list: bool = True) -> NeighborListFns:
     """Neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
+
+    near_list: keep the near list where the scene has a near field (scene.near_list_cutoff; the
+    step reads it); False for lists that serve only sums over idx (analysis), which need not pay
+    for it at every build.
 
     layout: the layout box B (3,), by default the scene's own (concrete) box; give the per-axis
     minimum of a batch's boxes (`layout_box`) to serve them all. The functions are cached per
@@ -168,7 +173,7 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None) ->
     """
     layout = scene.box if layout is None else layout
     layout = tuple(float(b) for b in np.asarray(layout, dtype=float))
-    near = scene.near_list_cutoff
+    near = scene.near_list_cutoff if near_list else None
     return _neighbor_fn(layout, float(scene.list_cutoff), float(scene.skin), float(capacity_multiplier),
                         None if near is None else float(near))
 

@@ -237,7 +237,8 @@ def test_near_list_step_equals_the_per_step_search_and_survives_rebuilds():
 
     scene = Scene.from_phi(150, 0.35, tol=1e-3, dt=0.05)
     state = integrate.init_state(scene, packing.pack(scene, seed=2))
-    assert state.nbrs.has_near_list
+    assert state.nbrs.has_near_list  # and analysis, which reads idx only, builds none:
+    assert not neighbors.neighbor_fn(scene, near_list=False).allocate(integrate.wrap(state.positions, scene)).has_near_list
 
     def searched(s):
         return dataclasses.replace(s, nbrs=dataclasses.replace(s.nbrs, near_idx=jnp.zeros((150, 0), jnp.int32)))
