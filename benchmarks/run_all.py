@@ -22,6 +22,7 @@ SUITE = [
     ("periodic_sums.py", [], []),
     ("spme_levers.py", [], []),
     ("near_field_cost.py", [], []),
+    ("near_list.py", [], []),
     ("analytic_differentiation.py", [], []),
     ("accuracy_unusual.py", [], []),
     ("step.py", ["--quick"], []),
