@@ -1,4 +1,5 @@
 """The memory-lean neighbour-list build (dipjax.neighbors): exact pair sets, blocking, overflow flags."""
+import collections
 from types import SimpleNamespace
 
 import jax
@@ -88,7 +89,7 @@ def test_full_near_rows_are_flagged_and_capacity_fixes_both_widths():
     x[:20] = 10.0 + 1.2 * np.random.default_rng(5).uniform(size=(20, 3))
 
     def fullest(cut):
-        return max(sum(1 for p in brute_force_pairs(x, box, cut) if p[0] == a) for a in range(len(x)))
+        return max(collections.Counter(a for a, _ in brute_force_pairs(x, box, cut)).values())
 
     capacity = neighbors.Capacity(fullest(3.6) + 2, fullest(2.2) - 3)
     tight = nf.allocate(jnp.asarray(x), capacity=capacity)
