@@ -20,7 +20,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from dipjax import Scene, ewald, hostmemory, integrate, neighbors, packing, tensors  # noqa: E402
+from dipjax import Scene, ewald, hostmemory, neighbors, packing, tensors  # noqa: E402
 from environment import describe, interleaved_minimum, write_json  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -80,7 +80,7 @@ def main():
     x = jnp.mod(jnp.asarray(packing.random_packing(N, (L, L, L), seed=0)), scene.box)
     c_s, c_t = scene.kernel_coefficients
     args = (scene.box, scene.xi, scene.field)
-    nbrs = integrate.allocate(neighbors.neighbor_fn(scene), x)
+    nbrs = neighbors.neighbor_fn(scene).allocate(x)
     u = jax.jit(lambda p: ewald.velocity(p, nbrs.idx, scene))(x)
     rms = float(jnp.sqrt(jnp.mean(jnp.sum(u**2, 1))))
     fine = tuple(2 * k for k in scene.grid)

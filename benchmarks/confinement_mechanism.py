@@ -87,7 +87,7 @@ def measure(path: pathlib.Path) -> dict:
         vel = f["particles/all/velocity/value"][()][keep]
     pressures, contacts = _frame_quantities(scene)
     nf = neighbors.neighbor_fn(scene)
-    nbrs = integrate.allocate(nf, integrate.wrap(jnp.asarray(pos[0]), scene), None, scene.box)
+    nbrs = nf.allocate(integrate.wrap(jnp.asarray(pos[0]), scene), box=scene.box)
     rows = []
     for x, u in zip(pos, vel):
         x, u = jnp.asarray(x), jnp.asarray(u)

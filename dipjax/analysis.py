@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dipjax import contact, integrate, neighbors, observables as obs
+from dipjax import contact, neighbors, observables as obs
 from dipjax.scene import Scene
 
 STRESS_UNITS = "eps E0^2"
@@ -409,7 +409,7 @@ def _scan_frames(trajectory, scene, needs, streams, skip, chunk, skip_bad_frames
             if not bool(overflow):
                 break
             # a frame denser than the list was sized for: more room, and the chunk again
-            nbrs = integrate.allocate(nf, wrapped, neighbors.capacity_of(nbrs).grown(new_carry[0].error), scene.box)
+            nbrs = nf.allocate(wrapped, box=scene.box, capacity=neighbors.capacity_of(nbrs).grown(new_carry[0].error))
         nbrs, states = new_carry
         q = {k: np.asarray(v)[:c][finite] for k, v in q.items()}
         out.append(q)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dipjax import contact, mobility, neighbors, tuning
-from dipjax.integrate import MAX_STEP_DISPLACEMENT, State, advance_frames, allocate, init_state, rebuild, wrap
+from dipjax.integrate import MAX_STEP_DISPLACEMENT, State, advance_frames, init_state, rebuild, wrap
 from dipjax.scene import Scene
 
 _velocity = mobility.evaluate  # far and near field as two programs: the far one is the run-start check's
@@ -158,7 +158,7 @@ def check_positions(scene: Scene, positions, nbrs=None) -> np.ndarray:
     nbrs: a neighbour list already built for these positions (else one is allocated)."""
     x = _checked_coordinates(scene, positions)
     if nbrs is None:
-        nbrs = allocate(neighbors.neighbor_fn(scene), jnp.asarray(np.mod(x, np.asarray(scene.box))), None, scene.box)
+        nbrs = neighbors.neighbor_fn(scene).allocate(jnp.asarray(np.mod(x, np.asarray(scene.box))), box=scene.box)
     _check_overlap(scene, x, nbrs)
     return x
 
@@ -429,8 +429,8 @@ def simulate(scene: Scene, positions, steps: int, *, save_every: int = 50, key=N
                                                                           sampler, sample_every or 1)
                 while bool(wait(overflow)):  # rebuild with more room and recompute the chunk
                     capacity = capacity.grown(new.nbrs.error)
-                    state = dataclasses.replace(state, nbrs=allocate(nf, wrap(state.positions, scene), capacity,
-                                                                     scene.box))
+                    state = dataclasses.replace(state, nbrs=nf.allocate(wrap(state.positions, scene), box=scene.box,
+                                                                        capacity=capacity))
                     new, frames, overflow, bad, chunk_health = advance_frames(state, scene, n_frames, save_every,
                                                                               sampler, sample_every or 1)
                 pos, vel, stp = (np.asarray(f) for f in frames[:3])
@@ -541,7 +541,7 @@ def _restore(arrays, scene: Scene, nf, capacity: neighbors.Capacity) -> State:
     """The State from checkpoint arrays; the list is rebuilt with `capacity`'s slots, so a fresh run
     and a resumed one start from bit-identical states."""
     positions = jnp.asarray(arrays["positions"])
-    nbrs = allocate(nf, wrap(positions, scene), capacity, scene.box)
+    nbrs = nf.allocate(wrap(positions, scene), box=scene.box, capacity=capacity)
     return State(positions, jnp.asarray(arrays["velocity"]), nbrs, jnp.asarray(arrays["step"], jnp.int32),
                  jnp.asarray(arrays["key"]))
 

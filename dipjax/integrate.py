@@ -49,19 +49,13 @@ def wrap(positions, scene: Scene):
 
 
 def init_state(scene: Scene, positions, key=None, neighbor_fn=None, capacity=None) -> State:
-    """A fresh state at step 0 (host side: allocates the neighbour list; capacity as `allocate`)."""
+    """A fresh state at step 0 (host side: allocates the neighbour list; capacity: a neighbors.Capacity,
+    or an int (the slots), for exactly that many slots)."""
     positions = jnp.asarray(positions, scene.real_dtype)
     nf = neighbor_fn or neighbors.neighbor_fn(scene)
-    nbrs = allocate(nf, wrap(positions, scene), capacity, scene.box)
+    nbrs = nf.allocate(wrap(positions, scene), box=scene.box, capacity=capacity)
     key = jax.random.PRNGKey(0) if key is None else key
     return State(positions, jnp.zeros_like(positions), nbrs, jnp.asarray(0, jnp.int32), key)
-
-
-def allocate(nf, wrapped, capacity=None, box=None):
-    """Allocate a Dense neighbour list; with `capacity` (a neighbors.Capacity, or an int: the slots)
-    and the box, exactly that many slots per sphere, built from the positions (so its content is a
-    pure function of them)."""
-    return nf.allocate(wrapped, box=box, capacity=capacity)
 
 
 def init_batch(scene: Scene, positions_batch, keys=None) -> State:

@@ -76,9 +76,10 @@ class Capacity(NamedTuple):
 
     def grown(self, error=None) -> Capacity:
         """More room after an overflow: 1.5x + 1 for the rows whose bits are set in `error` (the
-        list's, ORed over members; NEIGHBOR_OVERFLOW or CELL_OVERFLOW the list, NEAR_OVERFLOW the
-        near list); None or no bits: both."""
-        bits = (NEIGHBOR_OVERFLOW | NEAR_OVERFLOW) if error is None or not int(error) else int(error)
+        list's, () or one per member of a batch, ORed; NEIGHBOR_OVERFLOW or CELL_OVERFLOW the list,
+        NEAR_OVERFLOW the near list); None or no bits: both."""
+        bits = 0 if error is None else int(np.bitwise_or.reduce(np.asarray(error, np.uint8).reshape(-1)))
+        bits = bits or NEIGHBOR_OVERFLOW | NEAR_OVERFLOW
         slots = _grown(self.slots) if bits & (NEIGHBOR_OVERFLOW | CELL_OVERFLOW) else self.slots
         near = _grown(self.near) if bits & NEAR_OVERFLOW and self.near else self.near
         return Capacity(slots, near)
@@ -260,17 +261,18 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
         d2 = jnp.sum(d * d, axis=-1)
         ok = ok & (cand != a[:, None]) & (d2 < cut2)
         occupancy = jnp.max(jnp.sum(ok, axis=1))
-        near = ok & (d2 < near_cutoff * near_cutoff) if near_cutoff is not None else None
-        near_occupancy = jnp.zeros((), occupancy.dtype) if near is None else jnp.max(jnp.sum(near, axis=1))
+        none = jnp.zeros((), occupancy.dtype)
         if max_occupancy is None:
-            return (None, None), (occupancy, near_occupancy)
+            near = none if near_cutoff is None else jnp.max(jnp.sum(ok & (d2 < near_cutoff**2), axis=1))
+            return (None, None), (occupancy, near)
         idx = compact(cand.astype(jnp.int32), ok, max_occupancy, n)[0]
-        if near is None or not near_width:
-            return (idx, jnp.zeros((rows, 0), jnp.int32)), (occupancy, near_occupancy)
-        # from the packed rows, not the candidates: M slots instead of 27 cells' (or all N) per row
+        if near_cutoff is None or not near_width:
+            return (idx, jnp.zeros((rows, 0), jnp.int32)), (occupancy, none)
+        # from the packed rows, not the candidates: M slots instead of 27 cells' (or all N) per row (a
+        # row that overflowed is flagged by the list's own bit)
         dn = _displacement(u[a][:, None, :], u[jnp.minimum(idx, n - 1)], layout, member_box)
-        close = (idx < n) & (jnp.sum(dn * dn, axis=-1) < near_cutoff * near_cutoff)
-        return (idx, compact(idx, close, near_width, n)[0]), (occupancy, near_occupancy)
+        close = (idx < n) & (jnp.sum(dn * dn, axis=-1) < near_cutoff**2)
+        return (idx, compact(idx, close, near_width, n)[0]), (occupancy, jnp.max(jnp.sum(close, axis=1)))
 
     if blocks == 1:
         (idx, near_idx), (occupancy, near_occupancy) = block(0)
@@ -328,11 +330,13 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
         """Slots per row for this occupancy: the multiplier's margin plus extra_capacity, at most n - 1."""
         return min(int(occupancy * capacity_multiplier + extra_capacity), max(n - 1, 0))
 
-    def near_width(near_occupancy, near, n):
-        """The near list's slots: `near` where given, else its occupancy's (at least 1); 0 without one."""
+    def near_width(near_occupancy, capacity, n):
+        """The near list's slots: capacity.near where given, else its occupancy's (at least 1); 0
+        without one."""
         if near_cutoff is None:
             return 0
-        return min(int(near) if near is not None else int(near_occupancy * capacity_multiplier) + 1, max(n - 1, 0))
+        given = None if capacity is None else capacity.near
+        return min(int(given) if given is not None else int(near_occupancy * capacity_multiplier) + 1, max(n - 1, 0))
 
     def built(u, member_box, max_occupancy, cell_capacity, width):
         n = u.shape[0]
@@ -351,8 +355,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
             if slots < capacity.slots:  # more room than needed: the cells grow alike (as with extra_capacity)
                 cell_capacity = cell_capacity_for(u, int(extra_capacity) + int(capacity.slots) - slots)
             slots = min(int(capacity.slots), max(n - 1, 0))
-        return built(u, member_box, slots, cell_capacity,
-                     near_width(near_occupancy, None if capacity is None else capacity.near, n))
+        return built(u, member_box, slots, cell_capacity, near_width(near_occupancy, capacity, n))
 
     def allocate_batch(positions, boxes, capacity=None):
         """Lists of several members, positions (B, N, 3) in boxes (B, 3), that share their static
@@ -373,7 +376,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
         if common is not None and slots > needed:
             common = common + slots - needed
             common = None if len(_stencil(cells)) * common >= n else common
-        width = near_width(max(c[1] for c in counts), None if capacity is None else capacity.near, n)
+        width = near_width(max(c[1] for c in counts), capacity, n)
         return [built(u, member_box, slots, common, width) for u, member_box in scaled_all]
 
     return NeighborListFns(allocate, update, allocate_batch)

@@ -623,7 +623,7 @@ def _loop(state, scene, batch, capacity, writers, members, steps, save_every, ch
             n_frames = min(chunk_frames, (steps - now) // save_every)
             new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
             while bool(np.any(driver.wait(overflow))):  # more room for every member, recompute the chunk
-                capacity = capacity.grown(np.bitwise_or.reduce(np.asarray(new.nbrs.error).reshape(-1)))
+                capacity = capacity.grown(new.nbrs.error)
                 fresh, _, _ = init_batch(batch, np.asarray(state.positions), np.asarray(state.key), capacity)
                 state = dc.replace(state, nbrs=_like(fresh.nbrs, state.nbrs))
                 new, frames, overflow, bad, health = advance(state, scene, n_frames, save_every)
