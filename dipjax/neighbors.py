@@ -91,8 +91,15 @@ class Capacity(NamedTuple):
     @classmethod
     def from_attrs(cls, attrs) -> Capacity:
         """From checkpoint attributes (a checkpoint without near_capacity sizes the near list anew)."""
-        near = int(attrs.get("near_capacity", -1))
-        return cls(int(attrs["capacity"]), None if near < 0 else near)
+        given = (attrs["capacity"], attrs.get("near_capacity", -1))
+        try:
+            slots, near = (int(v) for v in given)
+        except (TypeError, ValueError):
+            slots = near = None
+        if slots is None or slots != float(given[0]) or near != float(given[1]) or slots < 0 or near < -1:
+            raise ValueError(f"the checkpoint's list capacity (capacity={given[0]!r}, near_capacity={given[1]!r}) is "
+                             "damaged: whole numbers >= 0 are required; start the run again without resume")
+        return cls(slots, None if near < 0 else near)
 
 
 def _grown(slots: int) -> int:

@@ -101,6 +101,9 @@ def test_full_near_rows_are_flagged_and_capacity_fixes_both_widths():
     assert not nf.allocate(jnp.asarray(x), capacity=grown).did_buffer_overflow
     assert neighbors.Capacity(7, 3).grown(neighbors.CELL_OVERFLOW) == neighbors.Capacity(12, 3)
     assert neighbors.Capacity.from_attrs(dict(capacity=9)) == neighbors.Capacity(9, None)  # an older checkpoint
+    for damaged in (dict(capacity=9, near_capacity="abc"), dict(capacity=-3), dict(capacity=9.5), dict(capacity=None)):
+        with pytest.raises(ValueError, match="is damaged: whole numbers >= 0 are required"):
+            neighbors.Capacity.from_attrs(damaged)
     # Allocation without a capacity sizes both from the occupancy, with room.
     roomy = nf.allocate(jnp.asarray(x))
     assert not roomy.did_buffer_overflow and roomy.near_idx.shape[1] > fullest(2.2)
