@@ -11,7 +11,9 @@ on STEPS consecutive frames of the near-field run (their realistic overlaps), th
 contact.project on each frame's Euler move, with the candidates a step gives it (the near list,
 integrate.contact_candidates) and from the full list, against that of the velocity a step
 evaluates (over the near list) on the same frames.
-With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames.
+With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames, and
+the near-field rollout is also timed with the nearfield.py of commit C (its pair correction traced in
+place of the current one), so that a change of the near field's series is measured side by side.
 Two phases in one process, as in spme_levers.py: glibc malloc's default, then
 dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets).
 Writes benchmarks/results/near_field_cost.json.
@@ -28,7 +30,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from dipjax import Scene, contact, integrate, mobility, packing  # noqa: E402
+from dipjax import Scene, contact, integrate, mobility, nearfield, packing  # noqa: E402
 from environment import describe, interleaved_times, module_at_commit, paired_median, under_both_malloc_settings  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -37,9 +39,14 @@ N, STEPS, REPEATS = 1000, 20, 12
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--baseline-commit", default=None, help="also time this commit's contact projection")
+    parser.add_argument("--baseline-commit", default=None,
+                        help="also time this commit's contact projection and near field")
     args = parser.parse_args()
-    baseline = None if args.baseline_commit is None else module_at_commit("dipjax/contact.py", args.baseline_commit)
+    baseline = baseline_near = None
+    if args.baseline_commit is not None:
+        baseline = module_at_commit("dipjax/contact.py", args.baseline_commit)
+        baseline_near = module_at_commit("dipjax/nearfield.py", args.baseline_commit)
+        baseline_near._DATA = nearfield._DATA  # its tables: the same shipped files
     programs = {}
     for phi in (0.3, 0.6):
         L = (N * 4 / 3 * math.pi / phi) ** (1 / 3)
@@ -60,6 +67,9 @@ def main():
                                                   state)
                 jax.block_until_ready(programs[(phi, "full_series")][0](state))
                 programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
+                if baseline_near is not None:
+                    programs[(phi, "baseline_near_field")] = (_traced_with(mobility, "nearfield", baseline_near,
+                                                                           scene, state), state)
     phases = under_both_malloc_settings(lambda: _measure(programs, args.baseline_commit))
     out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, phases=phases,
                targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
@@ -84,14 +94,34 @@ def _measure(programs, baseline_commit):
                                  step_ms=1e3 * best[(phi, True)] / STEPS,
                                  adds_to_velocity=best[(phi, "contact")] / best[(phi, "velocity")])
                   for phi in (0.3, 0.6)}
+    baseline_near = {}
     if baseline_commit is not None:
+        baseline_near = {str(phi): dict(
+            baseline_commit=baseline_commit,
+            near_field_adds=best[(phi, "baseline_near_field")] / best[(phi, False)] - 1,
+            near_field_adds_paired_median=paired_median(times, (phi, "baseline_near_field"), (phi, False)) - 1,
+            this_over_baseline_paired_median=paired_median(times, (phi, True), (phi, "baseline_near_field")))
+            for phi in (0.3, 0.6)}
         for phi in (0.3, 0.6):
             projection[str(phi)].update(baseline_commit=baseline_commit,
                                         baseline_project_ms=1e3 * best[(phi, "baseline")] / STEPS,
                                         baseline_adds_to_velocity=best[(phi, "baseline")] / best[(phi, "velocity")])
     return dict(rows=rows, near_field_adds=extra, near_field_adds_paired_median=extra_paired,
-                near_field_adds_full_series=extra_full,
+                near_field_adds_full_series=extra_full, baseline_near_field=baseline_near,
                 float32_mesh_with_near_field=mesh32, contact_projection=projection)
+
+
+def _traced_with(module, name, replacement, scene, state):
+    """The jitted near-field rollout traced (and compiled, on this call) while module.name is
+    `replacement`; the patch is undone before returning."""
+    original = getattr(module, name)
+    setattr(module, name, replacement)
+    try:
+        run = jax.jit(lambda s: integrate.rollout(s, scene, STEPS))
+        jax.block_until_ready(run(state))
+    finally:
+        setattr(module, name, original)
+    return run
 
 
 def _projection_programs(scene, state, baseline=None):

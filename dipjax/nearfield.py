@@ -14,6 +14,10 @@ Interpolation, two segments:
   far, [R_MAX, R_FAR] = [8, 50]: Chebyshev series in lambda = 2/R of f / lambda^k (k the leading
     power, twosphere.FAR_POWERS), so the accuracy is relative to each function.
 Both evaluated by Clenshaw's recurrence: smooth, differentiable, float32 and float64.
+The mobility's hot loop (pair_correction) sums, for R < CUTOFF = 4, the two-sphere velocity minus
+the far field already in the Ewald sum, as (p + q cos^2 th) R_hat + g cos th e with series of the
+correction functions (p, q, g) themselves (correction_functions), re-fitted on [R_MIN, CUTOFF]: no
+far-field kernel is evaluated per pair.
 Outside [R_MIN, R_FAR]:
   R < R_MIN (gap below 1e-3, inside the Debye-layer scale): the end values are held (zero slope);
   R > R_FAR: velocities: the far-field series to lambda^5 plus c lambda^6, c matching the table
@@ -325,41 +329,65 @@ def _pair_stresslets(R_vec, e, mechanism):
 # the mobility's near-field correction
 # ----------------------------------------------------------------------------------------------
 #: Truncation-error budget of the mobility's near-field series, as a fraction of the scene's tol.
-#: The dropped Chebyshev tail bounds the absolute error of A, B and C; a sphere sums at most about
-#: 30 pairs closer than CUTOFF, against a velocity scale of about 0.1, so even errors adding up
-#: coherently stay below 0.3 tol. Measured at phi 0.3 and 0.6 (N 1000, tol 1e-4): 23 terms instead of
-#: 37, the near field 1.3-1.4x faster, relative velocity errors 8e-8 to 3e-7 rms (tol / 300).
+#: The dropped Chebyshev tail bounds the absolute error of each correction function (p, q, g), and
+#: so of a pair's velocity (at most the sum of the three); a sphere sums at most about 30 pairs closer
+#: than CUTOFF, against a velocity scale of about 0.1, so even errors adding up coherently stay
+#: below 1 tol, and about 0.2 tol at random signs. Measured at phi 0.3 and 0.6 (N 1000, tol 1e-4):
+#: 22 terms instead of 35, relative velocity errors about tol / 300 rms.
 NEAR_SERIES_TOL_FRACTION = 1e-3
 #: The tightest tail kept (the table series themselves are accurate to about 1e-10).
 NEAR_SERIES_FLOOR = 1e-10
 
 
-@functools.cache
-def _near_series(tail_tol=NEAR_SERIES_FLOOR, max_degree=48):
-    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the summed A, B, C of each
-    combination of mechanisms, re-fitted from the full table series and truncated at the fewest
-    terms whose dropped tail sum_k max_j |c_kj| (a bound on the absolute error, |T_k| <= 1) is at
-    most tail_tol: for the hot loop of the dynamics, 37 terms at 1e-10, 23 at 1e-7. Built on
-    first use (host numpy, no JAX)."""
+def _on_near_segment():
+    """Chebyshev nodes x (200,) on [-1, 1] for s = log(R - 2) over [R_MIN, CUTOFF], the separations
+    R there, the table's series variable t and ((r_min, s0, s1), the interval); host numpy."""
     tab = tables()
     r_min = float(tab.R_near[0])
     s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
     nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
     s = 0.5 * (nodes + 1.0) * (s1 - s0) + s0
     t = (2.0 * s - sum(tab.s_range)) / (tab.s_range[1] - tab.s_range[0])  # CUTOFF < R_MAX: near table
-    values = {m: np.polynomial.chebyshev.chebval(t, tab.coef_near[m]).T for m in MECHANISMS}
+    return nodes, 2.0 + np.exp(s), t, (r_min, s0, s1)
+
+
+def correction_functions(R, A, B, C, dep: bool, icep: bool):
+    """(p, q, g) of the pair correction at separations R from the summed two-sphere (A, B, C):
+    U_a(two-sphere) - U_a(far field) = (p + q cos^2 th) R_hat + g cos th e (see pair_correction).
+
+    The two-sphere part is U_a = -V/2 (module docstring); the far field is c_S S + c_T T
+    (tensors.kernel_coefficients) contracted with e e, whose radial part is c_S (1 - 3 c^2) / R^2
+    - 6 c_T (1 - 5 c^2) / R^4 and whose part along e is -12 c_T c / R^4."""
+    c_s, c_t = tensors.kernel_coefficients(dep, icep)
+    inv_r2 = 1.0 / (R * R)
+    return (-0.5 * B - c_s * inv_r2 + 6.0 * c_t * inv_r2 * inv_r2,
+            -0.5 * (A - B + C) + 3.0 * c_s * inv_r2 - 30.0 * c_t * inv_r2 * inv_r2,
+            0.5 * C + 12.0 * c_t * inv_r2 * inv_r2)
+
+
+@functools.cache
+def _correction_series(tail_tol=NEAR_SERIES_FLOOR, max_degree=48):
+    """Chebyshev series in s = log(R - 2) on [R_MIN, CUTOFF] of the correction functions (p, q, g)
+    (correction_functions) of each combination of mechanisms, fitted at 200 nodes to the full table
+    series and truncated at the fewest terms whose dropped tail sum_k max_j |c_kj| (a bound on the
+    absolute error, |T_k| <= 1) is at most tail_tol: for the hot loop of the dynamics, 35 terms at
+    1e-10, 22 at 1e-7. Built on first use (host numpy, no JAX)."""
+    tab = tables()
+    nodes, r, t, interval = _on_near_segment()
+    values = {m: np.polynomial.chebyshev.chebval(t, tab.coef_near[m]) for m in MECHANISMS}
     series = {}
     for dep, icep in ((True, False), (False, True), (True, True)):
-        v = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
-        c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(3)], axis=1)
+        A, B, C = (values["dep"] if dep else 0.0) + (values["icep"] if icep else 0.0)
+        f = np.stack(correction_functions(r, A, B, C, dep, icep), axis=1)
+        c = np.stack([np.polynomial.chebyshev.chebfit(nodes, f[:, j], max_degree) for j in range(3)], axis=1)
         tail = np.cumsum(np.abs(c).max(axis=1)[::-1])[::-1]  # tail[k] = sum over terms >= k
         keep = int(np.argmax(np.append(tail, 0.0) <= tail_tol))
         series[(dep, icep)] = c[: max(keep, 1)]
-    return (r_min, s0, s1), series
+    return interval, series
 
 
 def near_series_tail(tol):
-    """The near-field series' tail budget (absolute, in A, B, C) for a scene tolerance tol (None: the floor)."""
+    """The near-field series' tail budget (absolute, in p, q, g) for a scene tolerance tol (None: the floor)."""
     return NEAR_SERIES_FLOOR if tol is None else max(NEAR_SERIES_FLOOR, NEAR_SERIES_TOL_FRACTION * float(tol))
 
 
@@ -391,11 +419,12 @@ def _unrolled_series(c, r, r_min, s0, s1, budget):
     return out
 
 
-def _near_functions(r, dep, icep, tol=None):
-    """Summed (A, B, C) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled series sum (_unrolled_series)
-    that XLA fuses into one elementwise kernel; tol: the scene tolerance the series is cut for."""
+def _correction_values(r, dep, icep, tol=None):
+    """Correction functions (p, q, g) for R_MIN <= r < CUTOFF (held at R_MIN below), an unrolled series
+    sum (_unrolled_series) that XLA fuses into one elementwise kernel; tol: the scene tolerance the
+    series is cut for."""
     tail = near_series_tail(tol)
-    (r_min, s0, s1), all_series = _near_series(tail)
+    (r_min, s0, s1), all_series = _correction_series(tail)
     return _unrolled_series(all_series[(dep, icep)], r, r_min, s0, s1, tail)
 
 
@@ -410,15 +439,11 @@ def _near_stresslet_series(mechanisms, max_degree=64, rel_tol=NEAR_STRESSLET_REL
     coefficients fall below rel_tol of the largest: for the observables' pair loop. Built on first
     use (host numpy)."""
     tab = tables()
-    r_min = float(tab.R_near[0])
-    s0, s1 = float(np.log(r_min - 2.0)), float(np.log(CUTOFF - 2.0))
-    nodes = np.cos(np.pi * (np.arange(200) + 0.5) / 200)
-    s = 0.5 * (nodes + 1.0) * (s1 - s0) + s0
-    t = (2.0 * s - sum(tab.s_range)) / (tab.s_range[1] - tab.s_range[0])  # CUTOFF < R_MAX: near table
+    nodes, _, t, interval = _on_near_segment()
     v = sum(np.polynomial.chebyshev.chebval(t, tab.coef_near[f"stresslet_{m}"]).T for m in mechanisms)
     c = np.stack([np.polynomial.chebyshev.chebfit(nodes, v[:, j], max_degree) for j in range(6)], axis=1)
     big = np.abs(c).max(axis=1) > rel_tol * np.abs(c).max()
-    return (r_min, s0, s1), c[: int(np.nonzero(big)[0].max()) + 1]
+    return interval, c[: int(np.nonzero(big)[0].max()) + 1]
 
 
 def _check_mechanisms(mechanisms):
@@ -447,28 +472,16 @@ def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool, tol=None):
     tol: the scene's Ewald tolerance, which sets the series' length (NEAR_SERIES_TOL_FRACTION);
     None: the full-accuracy series.
     """
-    c_s, c_t = tensors.kernel_coefficients(dep, icep)
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
     near = (r2 < CUTOFF**2) & (r2 > 0)
     Rx, Ry, Rz = jnp.where(near, Rx, 3.0 * e[0]), jnp.where(near, Ry, 3.0 * e[1]), jnp.where(near, Rz, 3.0 * e[2])
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
-    inv_r = 1.0 / jnp.sqrt(r2)
-    r = r2 * inv_r
+    inv_r = jax.lax.rsqrt(r2)
     c = (Rx * e[0] + Ry * e[1] + Rz * e[2]) * inv_r  # cos(theta)
-    A, B, C = _near_functions(r, dep, icep, tol)
-    radial = -0.5 * (A * c * c + B * (1.0 - c * c) + C * c * c) * inv_r  # U_a = -V/2
-    along_e = 0.5 * C * c
-    inv_r2 = inv_r * inv_r
-    inv_r5 = inv_r2 * inv_r2 * inv_r
-    Z = c * r
-    alpha = c_s * (r2 - 3.0 * Z * Z) * inv_r5 - 6.0 * c_t * inv_r5 + 30.0 * c_t * Z * Z * inv_r5 * inv_r2
-    beta = -12.0 * c_t * Z * inv_r5
-    comps = []
-    for R_d, e_d in ((Rx, e[0]), (Ry, e[1]), (Rz, e[2])):
-        exact = radial * R_d + along_e * e_d
-        far = alpha * R_d + beta * e_d
-        comps.append(jnp.where(near, exact - far, 0.0))
-    return tuple(comps)
+    p, q, g = _correction_values(r2 * inv_r, dep, icep, tol)
+    along_r = (p + q * c * c) * inv_r  # times R_d: (p + q c^2) R_hat
+    along_e = g * c
+    return tuple(jnp.where(near, along_r * R_d + along_e * e_d, 0.0) for R_d, e_d in ((Rx, e[0]), (Ry, e[1]), (Rz, e[2])))
 
 
 @functools.partial(jax.jit, static_argnames=("dep", "icep"))
@@ -476,7 +489,8 @@ def pair_correction(Rvec, e, dep: bool, icep: bool):
     """(two-sphere U_a) - (far-field U_a) summed over the mechanisms on, for |Rvec| < 4; else 0.
 
     Rvec (..., 3) = x_b - x_a, e (3,) unit. Entries with Rvec = 0 (padding) give 0. Finite
-    gradients everywhere: the far branch is evaluated at a safe separation and masked.
+    gradients everywhere: entries outside are evaluated at a safe separation and masked. Below R_MIN
+    the correction functions (p, q, g) are held at their R_MIN values.
     """
     Rvec = jnp.asarray(Rvec)
     e = jnp.asarray(e, Rvec.dtype)

@@ -230,9 +230,12 @@ def test_near_list_step_equals_the_per_step_search_and_survives_rebuilds():
     """The step reads the near field's and contact's pairs from the near list kept with the
     neighbour list; without it (the same state, its near list dropped) the step searches the rows
     of the list each step. Along 40 steps (with rebuilds of the list, and the near list with it),
-    each step from the same state agrees on both paths to round-off: 1e-13, the same pair terms
-    summed in another order (velocities ~1, dt 0.05). Trajectories are not compared: contact
-    amplifies round-off into different active sets within ~30 steps at phi 0.35."""
+    each step's velocity from the same state agrees on both paths to round-off: 1e-13, the same pair
+    terms summed in another order (velocities ~1). The positions after contact are not compared:
+    the projection's discrete decisions (which pairs overlap, FISTA's restarts) can flip on round-off.
+    Measured (unoptimised LLVM, as this tier compiles): at one step the moved positions were 8.9e-16
+    apart and their projections, even from the full list, 2.6e-3 apart, both without overlaps.
+    That the projection over the near list equals the full list's is tests/test_contact's."""
     import dataclasses
 
     scene = Scene.from_phi(150, 0.35, tol=1e-3, dt=0.05)
@@ -244,10 +247,10 @@ def test_near_list_step_equals_the_per_step_search_and_survives_rebuilds():
         return dataclasses.replace(s, nbrs=dataclasses.replace(s.nbrs, near_idx=jnp.zeros((150, 0), jnp.int32)))
 
     def body(s, _):
-        new = integrate.step(s, scene)[0]
-        other = integrate.step(searched(s), scene)[0]
+        new, u, _ = integrate.step(s, scene)
+        other, u_searched, _ = integrate.step(searched(s), scene)
         assert not other.nbrs.has_near_list
-        return new, (jnp.max(jnp.abs(new.positions - other.positions)), new.nbrs.error,
+        return new, (jnp.max(jnp.abs(u - u_searched)), new.nbrs.error,
                      jnp.any(new.nbrs.reference_position != s.nbrs.reference_position))
 
     final, (gap, error, rebuilt) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=40))(state)

@@ -118,7 +118,7 @@ def test_import_loads_nothing():
     import sys
     code = ("import dipjax.nearfield as nf, sys; "
             "assert nf.tables.cache_info().currsize == 0; "
-            "assert nf._near_series.cache_info().currsize == 0; print('ok')")
+            "assert nf._correction_series.cache_info().currsize == 0; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
 
@@ -166,6 +166,34 @@ def test_pair_correction_definition_and_cutoff():
     assert bool(jnp.all(nf.pair_correction(R, e, False, False) == 0))
 
 
+@pytest.mark.parametrize("tol", [None, 1e-4])
+def test_correction_functions_reproduce_two_sphere_minus_far_field(tol):
+    """The hot loop's correction, (p + q cos^2) R_hat + g cos e from the fitted series of (p, q, g),
+    against the two-sphere velocity (the table series) minus the far-field tensors, at 3000 random
+    separations in [R_MIN, 4) and directions, rtol 0. Its error is at most |dp| + |dq| + |dg|, each
+    bounded by the series' dropped tail (near_series_tail(tol)), plus the 200-node refit of the table
+    series (measured 2.4e-11): the bound 3 tail + 1e-10."""
+    rng = np.random.default_rng(7)
+    d = rng.normal(size=(3000, 3))
+    R = jnp.asarray(d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(nf.R_MIN, 3.9999, (3000, 1)))
+    e = jnp.array(E)
+    far = {"dep": tensors.dep_far_field(R, e), "icep": tensors.icep_far_field(R, e)}
+    bound = 3 * nf.near_series_tail(tol) + 1e-10
+    for dep, icep in ((True, False), (False, True), (True, True)):
+        on = [m for m, o in zip(nf.MECHANISMS, (dep, icep)) if o]
+        expect = sum(nf.two_sphere_velocity(R, e, m) - far[m] for m in on)
+        got = jnp.stack(nf.pair_correction_components(R[:, 0], R[:, 1], R[:, 2], e, dep, icep, tol), -1)
+        err = float(jnp.max(jnp.abs(got - expect)))
+        assert err <= bound, (dep, icep, err, bound)
+    # below R_MIN the correction functions are held: the R_MIN values along the actual direction
+    rhat = jnp.asarray(d[:5] / np.linalg.norm(d[:5], axis=1, keepdims=True))
+    p, q, g = (np.asarray(f) for f in nf._correction_values(jnp.full(5, nf.R_MIN), True, True, tol))
+    c = np.asarray(rhat @ e)[:, None]
+    held = (p[:, None] + q[:, None] * c**2) * np.asarray(rhat) + g[:, None] * c * E
+    np.testing.assert_allclose(nf.pair_correction_components(*(2.0005 * rhat).T, e, True, True, tol), held.T,
+                               rtol=1e-12, atol=1e-15)
+
+
 def test_total_velocity_continuous_at_cutoff_to_far_field_accuracy():
     # far field + correction just inside R = 4 vs far field alone just outside: the jump is the
     # far field's truncation error, O(lambda^5) = O(1/32) of its lambda^5 coefficient
@@ -195,12 +223,12 @@ def test_unrolled_series_against_the_reference_sum(tol):
     times dC/dt near contact: 3.2e-5 measured in C, with either evaluation); 1e-4 is 3x that."""
     r = np.linspace(nf.R_MIN, 3.999, 4001)
     tail = nf.near_series_tail(tol)
-    (r_min, s0, s1), series = nf._near_series(tail)
+    (r_min, s0, s1), series = nf._correction_series(tail)
     for dep, icep in ((True, False), (False, True), (True, True)):
         t = np.clip((2 * np.log(np.maximum(r, r_min) - 2) - (s0 + s1)) / (s1 - s0), -1, 1)
         reference = np.polynomial.chebyshev.chebval(t, series[(dep, icep)])
         for dtype, bound in ((jnp.float64, tail), (jnp.float32, 1e-4)):
-            got = np.array(jnp.stack(nf._near_functions(jnp.asarray(r, dtype), dep, icep, tol)))
+            got = np.array(jnp.stack(nf._correction_values(jnp.asarray(r, dtype), dep, icep, tol)))
             assert got.dtype == dtype
             assert np.abs(got - reference).max() <= bound, (dep, icep, dtype)
     # the observables' stresslet series: Horner for icep alone, Clenshaw for the sums (bound exceeded)
@@ -229,5 +257,5 @@ def test_near_series_cut_for_the_scene_tolerance(tol):
     err = jnp.linalg.norm(cut - full, axis=-1) / scale
     assert 0 < float(jnp.max(err)) <= 0.3 * tol
     assert float(jnp.sqrt(jnp.mean(err ** 2))) <= tol / 10
-    terms = {t: nf._near_series(nf.near_series_tail(t))[1][(True, True)].shape[0] for t in (None, tol)}
+    terms = {t: nf._correction_series(nf.near_series_tail(t))[1][(True, True)].shape[0] for t in (None, tol)}
     assert terms[tol] < terms[None]
