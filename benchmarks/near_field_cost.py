@@ -12,8 +12,10 @@ contact.project on each frame's Euler move, with the candidates a step gives it 
 integrate.contact_candidates) and from the full list, against that of the velocity a step
 evaluates (over the near list) on the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames, and
-the near-field rollout is also timed with the nearfield.py of commit C (its pair correction traced in
-place of the current one), so that a change of the near field's series is measured side by side.
+the near field is also timed with the mobility.py and nearfield.py of commit C (one with the near
+list: 159645e or later): in the rollout (traced with them in place of the current ones) and alone
+(mobility._near_field over the near list, NEAR_REPEATS calls in one program: a change of a tenth of
+the near field is a percent of a step, below the rollouts' spread here).
 Two phases in one process, as in spme_levers.py: glibc malloc's default, then
 dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets).
 Writes benchmarks/results/near_field_cost.json.
@@ -34,7 +36,7 @@ from dipjax import Scene, contact, integrate, mobility, nearfield, packing  # no
 from environment import describe, interleaved_times, module_at_commit, paired_median, under_both_malloc_settings  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, STEPS, REPEATS = 1000, 20, 12
+N, STEPS, REPEATS, NEAR_REPEATS = 1000, 20, 12, 50
 
 
 def main():
@@ -45,8 +47,9 @@ def main():
     baseline = baseline_near = None
     if args.baseline_commit is not None:
         baseline = module_at_commit("dipjax/contact.py", args.baseline_commit)
-        baseline_near = module_at_commit("dipjax/nearfield.py", args.baseline_commit)
-        baseline_near._DATA = nearfield._DATA  # its tables: the same shipped files
+        baseline_near = module_at_commit("dipjax/mobility.py", args.baseline_commit)
+        baseline_near.nearfield = module_at_commit("dipjax/nearfield.py", args.baseline_commit)
+        baseline_near.nearfield._DATA = nearfield._DATA  # its tables: the same shipped files
     programs = {}
     for phi in (0.3, 0.6):
         L = (N * 4 / 3 * math.pi / phi) ** (1 / 3)
@@ -68,8 +71,10 @@ def main():
                 jax.block_until_ready(programs[(phi, "full_series")][0](state))
                 programs.update({(phi, k): v for k, v in _projection_programs(scene, state, baseline).items()})
                 if baseline_near is not None:
-                    programs[(phi, "baseline_near_field")] = (_traced_with(mobility, "nearfield", baseline_near,
+                    programs[(phi, "baseline_near_field")] = (_traced_with(integrate, "mobility", baseline_near,
                                                                            scene, state), state)
+                    for name, module in (("near_field_alone", mobility), ("baseline_near_field_alone", baseline_near)):
+                        programs[(phi, name)] = (_near_field_alone(module, scene, state), state)
     phases = under_both_malloc_settings(lambda: _measure(programs, args.baseline_commit))
     out = dict(environment=describe("float64"), n=N, steps=STEPS, repeats=REPEATS, phases=phases,
                targets=dict(steps_per_s_phi03=60, near_field_adds=0.10, contact_projection_adds_phi06=0.25))
@@ -100,7 +105,12 @@ def _measure(programs, baseline_commit):
             baseline_commit=baseline_commit,
             near_field_adds=best[(phi, "baseline_near_field")] / best[(phi, False)] - 1,
             near_field_adds_paired_median=paired_median(times, (phi, "baseline_near_field"), (phi, False)) - 1,
-            this_over_baseline_paired_median=paired_median(times, (phi, True), (phi, "baseline_near_field")))
+            this_over_baseline_paired_median=paired_median(times, (phi, True), (phi, "baseline_near_field")),
+            alone_ms=1e3 * best[(phi, "near_field_alone")] / NEAR_REPEATS,
+            baseline_alone_ms=1e3 * best[(phi, "baseline_near_field_alone")] / NEAR_REPEATS,
+            alone_this_over_baseline_paired_median=paired_median(times, (phi, "near_field_alone"),
+                                                                 (phi, "baseline_near_field_alone")),
+            alone_over_far_field_step=best[(phi, "near_field_alone")] / NEAR_REPEATS / (best[(phi, False)] / STEPS))
             for phi in (0.3, 0.6)}
         for phi in (0.3, 0.6):
             projection[str(phi)].update(baseline_commit=baseline_commit,
@@ -109,6 +119,20 @@ def _measure(programs, baseline_commit):
     return dict(rows=rows, near_field_adds=extra, near_field_adds_paired_median=extra_paired,
                 near_field_adds_full_series=extra_full, baseline_near_field=baseline_near,
                 float32_mesh_with_near_field=mesh32, contact_projection=projection)
+
+
+def _near_field_alone(module, scene, state):
+    """NEAR_REPEATS calls of module._near_field over the state's near list in one jitted program
+    (each feeding the next, so none is elided), compiled on this call; a function of the state."""
+    nbrs = state.nbrs
+
+    def repeated(s):
+        return jax.lax.fori_loop(0, NEAR_REPEATS, lambda i, x: x + 1e-9 * module._near_field(
+            x, nbrs.idx, scene, module.near_list(nbrs))[0], s.positions)
+
+    run = jax.jit(repeated)
+    jax.block_until_ready(run(state))
+    return run
 
 
 def _traced_with(module, name, replacement, scene, state):

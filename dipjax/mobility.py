@@ -75,10 +75,8 @@ def _components(positions, rows, idx, scene: Scene):
 def _summed(positions, rows, idx, scene: Scene):
     """Near-field velocity (b, 3) of the spheres at rows (b, 3) from the pairs of idx (b, M) closer
     than 4."""
-    (X, Y, Z), ok = _components(positions, rows, idx, scene)
-    ok = ok & (X * X + Y * Y + Z * Z < NEAR_FIELD_CUTOFF**2)
-    u = nearfield.pair_correction_components(jnp.where(ok, X, 0.0), jnp.where(ok, Y, 0.0), jnp.where(ok, Z, 0.0),
-                                             scene.field, scene.dep, scene.icep, scene.tol)
+    (X, Y, Z), valid = _components(positions, rows, idx, scene)
+    u = nearfield.pair_correction_components(X, Y, Z, scene.field, scene.dep, scene.icep, scene.tol, valid)
     return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
 
 

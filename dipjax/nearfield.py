@@ -465,15 +465,18 @@ def near_stresslet_components(r, mechanisms):
     return jnp.stack(_unrolled_series(c, r, r_min, s0, s1, budget), axis=-1)
 
 
-def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool, tol=None):
+def pair_correction_components(Rx, Ry, Rz, e, dep: bool, icep: bool, tol=None, valid=None):
     """Component-major pair_correction: (Rx, Ry, Rz) arrays of equal shape -> (ux, uy, uz).
 
-    For the mobility's hot loop; entries with |R| >= CUTOFF or R = 0 give 0, with finite gradients.
+    For the mobility's hot loop; entries with |R| >= CUTOFF or R = 0, or not `valid` (a bool array
+    of the same shape, e.g. a list's padding), give 0, with finite gradients.
     tol: the scene's Ewald tolerance, which sets the series' length (NEAR_SERIES_TOL_FRACTION);
     None: the full-accuracy series.
     """
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
     near = (r2 < CUTOFF**2) & (r2 > 0)
+    if valid is not None:
+        near = near & valid
     Rx, Ry, Rz = jnp.where(near, Rx, 3.0 * e[0]), jnp.where(near, Ry, 3.0 * e[1]), jnp.where(near, Rz, 3.0 * e[2])
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
     inv_r = jax.lax.rsqrt(r2)
