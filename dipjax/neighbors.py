@@ -434,17 +434,35 @@ def same_side_of_walls(positions, idx, box):
     return jnp.abs(dz) <= 0.5 * box[2]
 
 
+def running_count(mask):
+    """Inclusive running count of True along the rows of a bool array (R, M): int32 (R, M), equal
+    to jnp.cumsum(mask, axis=1). jnp.cumsum lowers to a reduce-window, O(M^2) per row on CPU; here
+    each row is packed into 32-bit words and each slot counts the set bits up to it with one
+    population count (plus the words before it): O(M), 5-12x faster at M = 16-76 (measured, 1000
+    rows), without 64-bit integers (so also without JAX's x64 mode)."""
+    rows, m = mask.shape
+    words = -(-m // 32)
+    padded = jnp.pad(mask, ((0, 0), (0, words * 32 - m))).reshape(rows, words, 32)
+    bit = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
+    packed = jnp.sum(jnp.where(padded, bit, jnp.uint32(0)), axis=2, dtype=jnp.uint32)  # distinct bits: an OR
+    per_word = jax.lax.population_count(packed).astype(jnp.int32)
+    before = jnp.cumsum(per_word, axis=1) - per_word  # over the few words of a row
+    up_to = jnp.where(jnp.arange(32) == 31, jnp.uint32(0xFFFFFFFF), bit * jnp.uint32(2) - jnp.uint32(1))
+    counts = jax.lax.population_count(packed[:, :, None] & up_to).astype(jnp.int32) + before[:, :, None]
+    return counts.reshape(rows, words * 32)[:, :m]
+
+
 def compact(idx, mask, k: int, n: int | None = None):
     """The listed neighbours where `mask` holds, packed into the first k slots of each row.
 
     idx (N, M) Dense indices, mask (N, M) bool, k static; n: the number of spheres (the empty-slot
     marker), by default N (give it for a block of rows). Returns (idx_k (N, k) with n marking an
-    empty slot, overflow bool: some row had more than k). A cumulative-sum scatter, O(N M), into the
+    empty slot, overflow bool: some row had more than k). A running-count scatter, O(N M), into the
     flattened output (on CPU 2x faster than the same scatter with two index columns).
     """
     rows = idx.shape[0]
     n = rows if n is None else n
-    position = jnp.cumsum(mask, axis=1) - 1
+    position = running_count(mask) - 1
     target = jnp.where(mask, jnp.minimum(position, k), k)  # slot k collects the unused and the excess
     flat = (jnp.arange(rows, dtype=target.dtype)[:, None] * (k + 1) + target).reshape(-1)
     out = jnp.full((rows * (k + 1),), n, idx.dtype).at[flat].set(jnp.where(mask, idx, n).reshape(-1), mode="drop")

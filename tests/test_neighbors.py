@@ -131,13 +131,29 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
 
+def test_running_count_equals_cumsum():
+    """neighbors.running_count (bit-packed words and population counts) against NumPy's cumsum,
+    exactly, at widths around the 32-bit word boundaries (and none), densities from empty to full,
+    jitted and under vmap."""
+    rng = np.random.default_rng(5)
+    for width in (0, 1, 5, 31, 32, 33, 63, 64, 65, 76, 130):
+        for density in (0.0, 0.3, 0.9, 1.0):
+            mask = rng.random((23, width)) < density
+            got = jax.jit(neighbors.running_count)(jnp.asarray(mask))
+            assert got.dtype == jnp.int32 and got.shape == mask.shape
+            assert np.array_equal(np.asarray(got), np.cumsum(mask, axis=1)), (width, density)
+    batch = rng.random((3, 7, 40)) < 0.5
+    assert np.array_equal(np.asarray(jax.vmap(neighbors.running_count)(jnp.asarray(batch))), np.cumsum(batch, axis=2))
+
+
+@pytest.mark.parametrize("width", [12, 40])  # 40: wider than one 32-bit word of running_count
 @pytest.mark.parametrize("k", [3, 7, 12])
-def test_compact_keeps_masked_neighbours_in_order(k):
+def test_compact_keeps_masked_neighbours_in_order(k, width):
     """neighbors.compact against a NumPy row-by-row selection: the masked entries of each row, in
     their order, in the first k slots, the empty marker n after them, and the overflow flag exactly
     when some row has more than k (then its first k are kept). A block of rows (n != rows) too."""
     rng = np.random.default_rng(k)
-    rows, width, n = 40, 12, 57
+    rows, n = 40, 57
     idx = rng.integers(0, n, size=(rows, width)).astype(np.int32)
     idx[rng.random((rows, width)) < 0.2] = n  # empty slots
     mask = (rng.random((rows, width)) < 0.45) & (idx < n)
