@@ -332,8 +332,10 @@ def _pair_stresslets(R_vec, e, mechanism):
 #: The dropped Chebyshev tail bounds the absolute error of each correction function (p, q, g), and
 #: so of a pair's velocity (at most the sum of the three); a sphere sums at most about 30 pairs closer
 #: than CUTOFF, against a velocity scale of about 0.1, so even errors adding up coherently stay
-#: below 1 tol, and about 0.2 tol at random signs. Measured at phi 0.3 and 0.6 (N 1000, tol 1e-4):
-#: 22 terms instead of 35, relative velocity errors about tol / 300 rms.
+#: below 1 tol, and about 0.2 tol at random signs. Measured against the full series (N 1000, one
+#: packing each): 22 terms instead of 35 at tol 1e-4, relative velocity errors tol / 340 rms
+#: (max tol / 100) at phi 0.3 and tol / 90 rms (max tol / 32) at 0.6; 31 terms at 1e-6, tol / 710
+#: and tol / 190 rms.
 NEAR_SERIES_TOL_FRACTION = 1e-3
 #: The tightest tail kept (the table series themselves are accurate to about 1e-10).
 NEAR_SERIES_FLOOR = 1e-10
