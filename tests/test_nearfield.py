@@ -218,9 +218,10 @@ def test_bad_mechanism():
 def test_unrolled_series_against_the_reference_sum(tol):
     """The hot loop's series (Horner on monomial coefficients where its rounding bound allows, else
     Clenshaw) against NumPy's float64 Chebyshev sum of the same coefficients at 4001 separations.
-    float64 must stay within the series' own truncation budget (measured 1e-15 to 1e-13 against
+    float64 must stay within the series' own truncation budget (measured 1e-16 to 2e-14 against
     budgets of 1e-7 to 1e-10). float32 is limited by its map t = log(r - 2) (rounding of 1e-7 in t,
-    times dC/dt near contact: 3.2e-5 measured in C, with either evaluation); 1e-4 is 3x that."""
+    times the slope near contact: 1.8e-5 measured in q, 1.6e-5 in g; 3.2e-5 in C for the A, B, C
+    series before); 1e-4 is 5x that."""
     r = np.linspace(nf.R_MIN, 3.999, 4001)
     tail = nf.near_series_tail(tol)
     (r_min, s0, s1), series = nf._correction_series(tail)
