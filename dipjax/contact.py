@@ -33,8 +33,8 @@ run: the composition of the K sweeps actually taken. The sweeps run in a lax.whi
 has forward-mode (jvp) rules but no reverse rule, so `autodiff="reverse"` (the default) wraps the
 loop in a jax.custom_vjp: the primal is the same while_loop (no extra cost when nothing is
 differentiated); the differentiated forward also records the K states entering each sweep
-(positions and momentum, two (max_sweeps, N, 3) buffers, plus the per-slot momentum
-(max_sweeps, N, M, 3) with `with_displacements`) and their beta, and the backward pass runs the K
+(positions and momentum, two (max_sweeps, 3, N) buffers, plus the per-slot momentum
+(max_sweeps, 3, M, N) with `with_displacements`) and their beta, and the backward pass runs the K
 single-sweep VJPs in reverse in a second while_loop (beta, the steps' overlap counts and the restart
 decisions are piecewise constant). That is the exact gradient of what the forward did, at a cost
 of ~2K sweeps instead of the max_sweeps a bounded scan would always pay (typical steps need 1-3
@@ -78,12 +78,11 @@ class ContactInfo(NamedTuple):
     converged: jax.Array
 
 
-def _pair_pushes(positions, idx, box, walls: bool):
-    """Per-slot overlap push of a away from b as components (three (N, M) arrays) and the overlap
-    depth 2 - R (N, M). Component-major: on CPU 2.3x faster per sweep than (N, M, 3) arrays."""
-    (Rx, Ry, Rz), valid = neighbors.pair_components(positions, idx, box)
-    if walls:
-        valid = valid & neighbors.same_side_of_walls(positions, idx, box)
+def _pair_pushes(columns, idx_t, box, walls: bool):
+    """Per-slot overlap push of a away from b as components (three (M, N) arrays) and the overlap
+    depth 2 - R (M, N), for positions as columns (3, N) and the list slot-major, idx_t (M, N)
+    (neighbors.slot_major_components: a sweep's sums over slots then vectorise)."""
+    (Rx, Ry, Rz), valid = neighbors.slot_major_components(columns, idx_t, box, walls)
     r2 = Rx * Rx + Ry * Ry + Rz * Rz
     overlapping = valid & (r2 < 4.0)
     safe_r = jnp.sqrt(jnp.where(overlapping, r2, 4.0))  # no sqrt(0) gradient for empty slots
@@ -92,18 +91,19 @@ def _pair_pushes(positions, idx, box, walls: bool):
     return (along * Rx, along * Ry, along * Rz), depth
 
 
-def _wall_push(positions, box, walls: bool):
+def _wall_push(columns, box, walls: bool):
+    """The move (3, N) that puts the centres (columns (3, N)) inside the walls."""
     if not walls:
-        return jnp.zeros_like(positions)
-    z = positions[:, 2]
-    dz = jnp.clip(z, 1.0, box[2] - 1.0) - z
-    return jnp.zeros_like(positions).at[:, 2].set(dz)
+        return jnp.zeros_like(columns)
+    z = columns[2]
+    return jnp.zeros_like(columns).at[2].set(jnp.clip(z, 1.0, box[2] - 1.0) - z)
 
 
 def max_overlap(positions, idx, scene: Scene):
     """Deepest sphere-sphere or sphere-wall overlap (lengths a), a scalar >= 0."""
-    _, depth = _pair_pushes(positions, idx, scene.box, scene.walls)
-    wall = jnp.max(jnp.abs(_wall_push(positions, scene.box, scene.walls)))
+    columns = positions.T
+    _, depth = _pair_pushes(columns, idx.T, scene.box, scene.walls)
+    wall = jnp.max(jnp.abs(_wall_push(columns, scene.box, scene.walls)))
     return jnp.maximum(jnp.max(depth, initial=0.0), wall)
 
 
@@ -132,8 +132,15 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
         overlap_tol = 1e-10 if positions.dtype == jnp.float64 else 1e-5
     run = functools.partial(_sweeps_reverse if autodiff == "reverse" else _sweeps,
                             walls=scene.walls, tol=float(overlap_tol), max_sweeps=int(max_sweeps))
-    start = positions + _wall_push(positions, scene.box, scene.walls)
-    full = functools.partial(run, start, scene.box, idx, with_displacements=with_displacements)
+    columns = positions.T
+    start = columns + _wall_push(columns, scene.box, scene.walls)
+
+    def on(list_idx):
+        """The sweeps over list_idx (N, K), as positions (N, 3), displacements (N, K, 3) or a dummy."""
+        x, acc, sweeps, converged = run(start, scene.box, list_idx.T, with_displacements=with_displacements)
+        return x.T, (acc.transpose(2, 1, 0) if with_displacements else acc), sweeps, converged
+
+    full = functools.partial(on, idx)
     if idx.shape[1] == 0:  # no pairs at all
         x, acc, sweeps, converged = full()
     else:
@@ -151,7 +158,7 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
             close, overflow = batching.member_cond(~usable, lambda: select(idx)[1:], lambda: select(sub)[1:])
 
         def on_candidates():
-            x, acc, sweeps, converged = run(start, scene.box, close, with_displacements=with_displacements)
+            x, acc, sweeps, converged = on(close)
             if with_displacements:  # back to the slots of idx
                 slots = jnp.broadcast_to(jnp.arange(idx.shape[1], dtype=idx.dtype), idx.shape)
                 acc = _to_slots(acc, neighbors.compact(slots, near, width, idx.shape[1])[0], idx.shape[1])
@@ -171,34 +178,35 @@ def _to_slots(values, slot, m):
     return out.reshape(n, m + 1, -1)[:, :m]
 
 
-def _sweep(state, box, idx, walls, beta, with_displacements):
+def _sweep(state, box, idx_t, walls, beta, with_displacements):
     """One accelerated sweep from state (x, m, s): extrapolate y = x + beta m, push every overlapping
     pair at y apart by the step of `_pair_steps`. Returns (new state, the
-    overlap function sum depth^2 at y, the deepest overlap at y). m (N, 3) is the pair-caused part of the
-    last move (the momentum; wall clips carry none); s (N, M, 3) the same per slot (only with
-    `with_displacements`, else a dummy scalar), so that the per-slot displacements sum to the moves."""
+    overlap function sum depth^2 at y, the deepest overlap at y). x and m (3, N) are positions as
+    columns; m is the pair-caused part of the last move (the momentum; wall clips carry none); s
+    (3, M, N) the same per slot of idx_t (M, N) (only with `with_displacements`, else a dummy
+    scalar), so that the per-slot displacements sum to the moves."""
     x, m, s = state
     y = x + beta * m
     y = y + _wall_push(y, box, walls)
-    push, depth = _pair_pushes(y, idx, box, walls)
-    step = _pair_steps(depth, idx)
+    push, depth = _pair_pushes(y, idx_t, box, walls)
+    step = _pair_steps(depth, idx_t)
     push = tuple(step * p for p in push)
-    total = jnp.stack([jnp.sum(p, axis=1) for p in push], axis=-1)
+    total = jnp.stack([jnp.sum(p, axis=0) for p in push])
     x_new = y + total
     x_new = x_new + _wall_push(x_new, box, walls)
-    s_new = beta * s + jnp.stack(push, axis=-1) if with_displacements else s
+    s_new = beta * s + jnp.stack(push) if with_displacements else s
     return (x_new, beta * m + total, s_new), jnp.sum(depth * depth), jnp.max(depth, initial=0.0)
 
 
-def _pair_steps(depth, idx):
-    """Step of each slot's push (N, M): 2 / (c_a + c_b), c the number of overlaps of a sphere at this
+def _pair_steps(depth, idx_t):
+    """Step of each slot's push (M, N): 2 / (c_a + c_b), c the number of overlaps of a sphere at this
     iterate (>= 1). An isolated pair gets 1 (back to contact). The pair's constraint row of the
     linearised problem (gap change per unit push: 2 on the diagonal, |n.n'| <= 1 per other overlap of
     a or b) sums to at most c_a + c_b, so this diagonal step dominates the Hessian (Gershgorin): the
     safe 1/L step of the accelerated method. Symmetric in a and b (equal and opposite pushes)."""
-    n = idx.shape[0]
-    count = jnp.maximum(jnp.sum(depth > 0, axis=1), 1).astype(depth.dtype)
-    return 2.0 / (count[:, None] + count[jnp.minimum(idx, n - 1)])
+    n = idx_t.shape[1]
+    count = jnp.maximum(jnp.sum(depth > 0, axis=0), 1).astype(depth.dtype)
+    return 2.0 / (count[None, :] + count[jnp.minimum(idx_t, n - 1)])
 
 
 def _momentum(restart, t):
@@ -208,7 +216,7 @@ def _momentum(restart, t):
     return jnp.where(restart, 1.0, t_new).astype(t.dtype), jnp.where(restart, 0.0, (t - 1.0) / t_new).astype(t.dtype)
 
 
-def _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, record):
+def _loop(start, box, idx_t, walls, tol, max_sweeps, with_displacements, record):
     """Sweeps until the deepest overlap is <= tol or max_sweeps; with `record`, also the buffers of
     the state entering each sweep ((max_sweeps, ...) for x, m, s) and of its beta (max_sweeps,)."""
     dtype = start.dtype
@@ -217,7 +225,7 @@ def _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, record):
         state, acc, beta, t, f_prev, _, k, buf = carry
         if record:
             buf = jax.tree_util.tree_map(lambda b, v: b.at[k].set(v), buf, (state, beta))
-        state, f, depth = _sweep(state, box, idx, walls, beta, with_displacements)
+        state, f, depth = _sweep(state, box, idx_t, walls, beta, with_displacements)
         t, beta = _momentum(f > f_prev, t)
         return state, (acc + state[2] if with_displacements else acc), beta, t, f, depth, k + 1, buf
 
@@ -225,7 +233,7 @@ def _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, record):
         depth, k = carry[5], carry[6]
         return (depth > tol) & (k < max_sweeps)
 
-    s0 = jnp.zeros(idx.shape + (3,) if with_displacements else (), dtype)
+    s0 = jnp.zeros((3,) + idx_t.shape if with_displacements else (), dtype)
     state0 = (start, jnp.zeros_like(start), s0)
     zero, inf = jnp.zeros((), dtype), jnp.asarray(jnp.inf, dtype)
     buf0 = jax.tree_util.tree_map(lambda v: jnp.zeros((max_sweeps,) + v.shape, dtype), (state0, zero)) if record else ()
@@ -234,24 +242,24 @@ def _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, record):
     return state[0], acc, k, depth <= tol, buf
 
 
-def _sweeps(start, box, idx, *, walls, tol, max_sweeps, with_displacements):
-    x, acc, k, converged, _ = _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, False)
+def _sweeps(start, box, idx_t, *, walls, tol, max_sweeps, with_displacements):
+    x, acc, k, converged, _ = _loop(start, box, idx_t, walls, tol, max_sweeps, with_displacements, False)
     return x, acc, k, converged
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
-def _sweeps_vjp(start, box, idx, walls, tol, max_sweeps, with_displacements):
-    return _sweeps(start, box, idx, walls=walls, tol=tol, max_sweeps=max_sweeps,
+def _sweeps_vjp(start, box, idx_t, walls, tol, max_sweeps, with_displacements):
+    return _sweeps(start, box, idx_t, walls=walls, tol=tol, max_sweeps=max_sweeps,
                    with_displacements=with_displacements)
 
 
-def _sweeps_fwd(start, box, idx, walls, tol, max_sweeps, with_displacements):
-    x, acc, k, converged, buf = _loop(start, box, idx, walls, tol, max_sweeps, with_displacements, True)
-    return (x, acc, k, converged), (buf, k, box, idx)
+def _sweeps_fwd(start, box, idx_t, walls, tol, max_sweeps, with_displacements):
+    x, acc, k, converged, buf = _loop(start, box, idx_t, walls, tol, max_sweeps, with_displacements, True)
+    return (x, acc, k, converged), (buf, k, box, idx_t)
 
 
 def _sweeps_bwd(walls, tol, max_sweeps, with_displacements, residuals, cotangents):
-    (states, betas), k_taken, box, idx = residuals
+    (states, betas), k_taken, box, idx_t = residuals
     ct_x, ct_acc = cotangents[0], cotangents[1]
 
     def body(carry):
@@ -260,7 +268,7 @@ def _sweeps_bwd(walls, tol, max_sweeps, with_displacements, residuals, cotangent
         state = jax.tree_util.tree_map(lambda b: b[k], states)
 
         def one(st, b):
-            return _sweep(st, b, idx, walls, betas[k], with_displacements)[0]
+            return _sweep(st, b, idx_t, walls, betas[k], with_displacements)[0]
 
         _, vjp = jax.vjp(one, state, box)
         # every sweep's per-slot momentum adds into the displacement output, so each receives its cotangent
@@ -276,5 +284,5 @@ def _sweeps_bwd(walls, tol, max_sweeps, with_displacements, residuals, cotangent
 _sweeps_vjp.defvjp(_sweeps_fwd, _sweeps_bwd)
 
 
-def _sweeps_reverse(start, box, idx, *, walls, tol, max_sweeps, with_displacements):
-    return _sweeps_vjp(start, box, idx, walls, tol, max_sweeps, with_displacements)
+def _sweeps_reverse(start, box, idx_t, *, walls, tol, max_sweeps, with_displacements):
+    return _sweeps_vjp(start, box, idx_t, walls, tol, max_sweeps, with_displacements)

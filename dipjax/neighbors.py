@@ -394,7 +394,8 @@ def _as_capacity(capacity) -> Capacity | None:
 
 
 def minimum_image(dR, box):
-    """Minimum-image separation in a rectangular periodic box; dR (..., 3), box (3,)."""
+    """Minimum-image separation in a rectangular periodic box; dR (..., 3), box (3,) (or one
+    component dR (...) and its box length)."""
     return dR - box * jnp.round(dR / box)
 
 
@@ -419,19 +420,36 @@ def pair_components(positions, idx, box, rows=None):
     rows = positions if rows is None else rows
     valid = idx < n
     j = jnp.minimum(idx, n - 1)
-    comps = []
-    for d in range(3):
-        dd = positions[j, d] - rows[:, d][:, None]
-        comps.append(dd - box[d] * jnp.round(dd / box[d]))
-    return tuple(comps), valid
+    comps = tuple(minimum_image(positions[j, d] - rows[:, d][:, None], box[d]) for d in range(3))
+    return comps, valid
+
+
+def slot_major_components(columns, idx_t, box, walls=False):
+    """pair_components of a slot-major list: components (Rx, Ry, Rz), each (M, N), and valid (M, N)
+    for idx_t (M, N) = idx.T over the positions laid out as columns (3, N) = positions.T. Sums over
+    a sphere's slots are then sums over the leading axis, which XLA vectorises along N, where it does
+    not vectorise the row sums of (N, M) arrays: on CPU at N = 1000, phi = 0.6, a contact projection
+    takes 0.64x the time of row-major sweeps and contact.max_overlap 0.54x (light work per pair;
+    the near field's series, heavy per pair, gained nothing). With walls,
+    valid also requires the pair not to wrap through z (same_side_of_walls)."""
+    n = columns.shape[1]
+    valid = idx_t < n
+    j = jnp.minimum(idx_t, n - 1)
+    direct = [columns[d][j] - columns[d][None, :] for d in range(3)]
+    if walls:
+        valid = valid & _does_not_wrap(direct[2], box[2])
+    return tuple(minimum_image(dd, box[d]) for d, dd in enumerate(direct)), valid
+
+
+def _does_not_wrap(dz, length):
+    return jnp.abs(dz) <= 0.5 * length
 
 
 def same_side_of_walls(positions, idx, box):
     """(N, M) bool: the minimum image of the pair does not wrap through z (with walls at z=0, Lz,
     short-range physics never acts across a wall)."""
     n = positions.shape[0]
-    dz = positions[jnp.minimum(idx, n - 1), 2] - positions[:, None, 2]
-    return jnp.abs(dz) <= 0.5 * box[2]
+    return _does_not_wrap(positions[jnp.minimum(idx, n - 1), 2] - positions[:, None, 2], box[2])
 
 
 def running_count(mask):
