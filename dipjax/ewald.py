@@ -113,7 +113,7 @@ def _slab_indices(start, grid, order):
 
 _SPREAD = jax.lax.ScatterDimensionNumbers(update_window_dims=(3,), inserted_window_dims=(0, 1),
                                           scatter_dims_to_operand_dims=(0, 1, 2))
-_GATHER = jax.lax.GatherDimensionNumbers(offset_dims=(3, 4), collapsed_slice_dims=(1, 2), start_index_map=(0, 1, 2, 3))
+_GATHER = jax.lax.GatherDimensionNumbers(offset_dims=(1, 2, 3, 4), collapsed_slice_dims=(), start_index_map=(0, 1, 2, 3))
 
 
 def _spread(padded, positions, weight, box, grid, order):
@@ -131,15 +131,15 @@ def _fold(padded, grid, order):
 
 
 def _interpolate(fields_padded, positions, box, grid, order):
-    """The z-padded fields (3, Kx, Ky, Kz + p) at the spheres, (N, 3): one gather of p^2 rows (3, p),
-    contracted with the z weights first (on CPU 1.4x faster than one einsum over all three axes)."""
+    """The fields, padded along every axis (3, Kx + p, Ky + p, Kz + p), at the spheres, (N, 3): one
+    gather of each sphere's whole (3, p, p, p) block, contracted with the z weights first (on CPU
+    0.69-0.75x the time of p^2 gathered z-rows (3, p), measured at N = 1000, grid 45, p = 8)."""
     start, w = _stencil(positions, box, grid, order)
-    index = _slab_indices(start, grid, order)
-    index = jnp.concatenate([jnp.zeros(index.shape[:-1] + (1,), index.dtype), index], axis=-1)
-    rows = jax.lax.gather(fields_padded, index, _GATHER, slice_sizes=(3, 1, 1, order),
-                          mode="promise_in_bounds")  # (N, p, p, 3, p)
-    along_z = jnp.einsum("nabic,nc->nabi", rows, w[:, 2])
-    return jnp.einsum("nabi,na,nb->ni", along_z, w[:, 0], w[:, 1])
+    index = jnp.concatenate([jnp.zeros((start.shape[0], 1), start.dtype), start], axis=-1)
+    blocks = jax.lax.gather(fields_padded, index, _GATHER, slice_sizes=(3, order, order, order),
+                            mode="promise_in_bounds")  # (N, 3, p, p, p)
+    along_z = jnp.einsum("niabc,nc->niab", blocks, w[:, 2])
+    return jnp.einsum("niab,na,nb->ni", along_z, w[:, 0], w[:, 1])
 
 
 #: Spheres per block of spreading and interpolation: bounds the stencil arrays (N p^3 rows and
@@ -158,12 +158,13 @@ def _blocks(positions):
 
 
 def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
-    """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, z-padded (3, Kx, Ky, Kz + p): one rfftn,
-    the combined influence function, three irfftn."""
+    """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, padded periodically by p along every
+    axis (3, Kx + p, Ky + p, Kz + p) so that every stencil is one block: one rfftn, the combined
+    influence function, three irfftn."""
     spectrum = jnp.fft.rfftn(charge)
     influence = influence_function(grid, order, box, xi, field, c_s, c_t, charge.dtype)
     fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3))
-    return jnp.concatenate([fields, fields[..., :order]], axis=3)
+    return jnp.pad(fields, ((0, 0), (0, order), (0, order), (0, order)), mode="wrap")
 
 
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
