@@ -3,8 +3,9 @@
 check included.
 
 Cases, interleaved and repeated (minimum): one jitted call per evaluation with the float64 mesh,
-the opt-in float32 mesh (ewald_sum's mesh_dtype) and the previous per-point spreading and
-interpolation (ewald.py of commit BEFORE, loaded from git); and INSCAN evaluations inside one
+the opt-in float32 mesh (ewald_sum's mesh_dtype), the previous per-point spreading and
+interpolation (ewald.py of commit BEFORE, loaded from git) and the interpolation by z-rows (ewald.py
+of commit ROWS); and INSCAN evaluations inside one
 lax.scan (per evaluation), as a run's steps meet them. Two phases in one process: first glibc
 malloc's default, then dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets),
 which keeps XLA's per-call temporaries in the heap instead of faulting them in afresh. The setting
@@ -21,12 +22,15 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 from dipjax import Scene, ewald, neighbors, packing  # noqa: E402
-from environment import describe, fft_round_trip_seconds, module_at_commit, under_both_malloc_settings  # noqa: E402,E501
+from environment import (describe, fft_round_trip_seconds, module_at_commit, paired_median,  # noqa: E402
+                         under_both_malloc_settings)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 15, 20
+N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 30, 20
 #: The commit whose ewald.py spreads and interpolates point by point (p^3 scatter/gather entries a sphere).
 BEFORE = "c241aec"
+#: The last commit whose ewald.py interpolates by p^2 gathered z-rows (3, p), not one (3, p, p, p) block a sphere.
+ROWS = "0148038"
 IN_SCAN = "float64 mesh, in a scan (per evaluation)"
 
 
@@ -53,24 +57,31 @@ def _programs(scene):
     return {"float64 mesh": jax.jit(one), "float32 mesh": jax.jit(velocity_of(jnp.float32)),
             f"float64 mesh, per-point stencil ({BEFORE})":
                 jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
+            f"float64 mesh, interpolation by z-rows ({ROWS})":
+                jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", ROWS))),
             IN_SCAN: in_scan}
 
 
 def _phase(cases, x, nbrs):
-    """Best seconds per evaluation of each case, and the best FFT round trip, interleaved."""
-    best = {k: float("inf") for k in cases}
+    """Best seconds per evaluation of each case, the best FFT round trip, and each case's paired median
+    (over rounds) of its time over the float64 mesh's, interleaved (the order reversed every other
+    round)."""
+    times = {k: [] for k in cases}
     for f in cases.values():
         jax.block_until_ready(f(x, nbrs))
     fft = []
-    for _ in range(REPEATS):
+    order = list(cases.items())
+    for r in range(REPEATS):
         fft.append(fft_round_trip_seconds(repeat=3))
-        for name, f in cases.items():
+        for name, f in (order if r % 2 == 0 else order[::-1]):  # no case always follows the FFTs
             t = time.perf_counter()
             jax.block_until_ready(f(x, nbrs))
-            best[name] = min(best[name], (time.perf_counter() - t) / (INSCAN if name == IN_SCAN else 1))
+            times[name].append((time.perf_counter() - t) / (INSCAN if name == IN_SCAN else 1))
+    best = {k: min(v) for k, v in times.items()}
     yard = min(fft)
     return dict(ms={k: v * 1e3 for k, v in best.items()}, fft_round_trip_64_ms=yard * 1e3,
-                over_fft_round_trip={k: v / yard for k, v in best.items()})
+                over_fft_round_trip={k: v / yard for k, v in best.items()},
+                paired_over_float64_mesh={k: paired_median(times, k, "float64 mesh") for k in cases})
 
 
 def main():

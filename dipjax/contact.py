@@ -22,7 +22,9 @@ silent. Sweeps run over a compact list of the pairs that can touch (closer
 than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
 cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list. The
 per-pair displacements (`with_displacements`, the contact forces) come from the same sweeps, placed
-back at the slots of the full list.
+back at the slots of the full list. Inside, the sweeps hold the positions as columns (3, N) and the
+list slot-major, (K, N) = idx.T, so that their sums over a sphere's slots vectorise
+(neighbors.slot_major_components: 0.64x the time of (N, K) sweeps at phi = 0.6).
 Walls normal to z at z = 0 and z = Lz get the same treatment against the sphere surfaces
 (centres kept in [1, Lz - 1]). Nothing acts across a wall: pairs whose minimum image wraps
 through z are ignored when the Scene has walls.
