@@ -131,6 +131,29 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
 
+def test_slot_major_components_are_the_transposed_pair_displacements():
+    """neighbors.slot_major_components (columns (3, N), idx.T (M, N)) gives, exactly, the transpose of
+    pair_displacements' minimum images and validity (the same arithmetic, another layout); with
+    walls, valid also drops exactly the pairs whose minimum image wraps through z (same_side_of_walls),
+    and a pair straddling the periodic z boundary is among them."""
+    rng = np.random.default_rng(3)
+    n, m = 30, 9
+    box = jnp.asarray([7.0, 8.0, 6.0])
+    x = rng.random((n, 3)) * np.asarray(box)
+    x[0, 2], x[1, 2] = 0.3, 5.8  # 0.5 apart through z's periodic boundary
+    idx = rng.integers(0, n + 1, size=(n, m)).astype(np.int32)  # n: empty slots
+    idx[0, 0] = 1
+    x, idx = jnp.asarray(x), jnp.asarray(idx)
+    R, valid = neighbors.pair_displacements(x, idx, box)
+    for walls in (False, True):
+        comps, got_valid = neighbors.slot_major_components(x.T, idx.T, box, walls)
+        for d in range(3):
+            assert np.array_equal(np.asarray(comps[d]), np.asarray(R[..., d]).T)
+        want = valid & neighbors.same_side_of_walls(x, idx, box) if walls else valid
+        assert np.array_equal(np.asarray(got_valid), np.asarray(want).T)
+        assert bool(got_valid[0, 0]) is (not walls)
+
+
 def test_running_count_equals_cumsum():
     """neighbors.running_count (bit-packed words and population counts) against NumPy's cumsum,
     exactly, at widths around the 32-bit word boundaries (and none), densities from empty to full,
