@@ -2,8 +2,8 @@
 
 Each N runs in a fresh subprocess, which records ru_maxrss (the peak resident set so far) after
 each stage: import, Scene (tuning), neighbour-list allocation, one velocity evaluation (compile,
-then timed), one full step (integrate.step with contact; compile, then timed). Positions are made
-in another process beforehand (the packing's own memory is not the simulator's): a random
+then the fastest of VELOCITY_CALLS timed calls, one at 1e6), one full step (integrate.step with
+contact; compile, then timed). Positions are made in another process beforehand (the packing's own memory is not the simulator's): a random
 hard-sphere packing (packing.random_packing) where that is affordable here, else a jittered cubic
 lattice (minimum distance 2), which the JSON says.
 
@@ -26,6 +26,9 @@ HERE = pathlib.Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "memory.json"
 CACHE = pathlib.Path(os.environ.get("DIPJAX_BENCH_CACHE", "/tmp/dipjax-bench-cache"))
 PHI, TOL = 0.3, 1e-4
+#: Timed velocity calls per N (the fastest is reported, and the cost exponent fitted to it): single
+#: calls here vary by 2x between minutes.
+VELOCITY_CALLS = 5
 
 
 def rss_gb():
@@ -91,10 +94,13 @@ def child(n, path, reused_blocks=False):
     t = time.perf_counter()
     jax.block_until_ready(velocity(x, nbrs.idx, scene))
     first = time.perf_counter() - t
-    t = time.perf_counter()
-    u = jax.block_until_ready(velocity(x, nbrs.idx, scene))
-    stages["velocity"] = {"first_call_seconds": first, "seconds": time.perf_counter() - t, "peak_rss_gb": rss_gb(),
-                              "rms": float(jnp.sqrt(jnp.mean(jnp.sum(u * u, axis=1))))}
+    calls = []
+    for _ in range(VELOCITY_CALLS if n <= 100_000 else 1):  # one call is ~40 s at 1e6
+        t = time.perf_counter()
+        u = jax.block_until_ready(velocity(x, nbrs.idx, scene))
+        calls.append(time.perf_counter() - t)
+    stages["velocity"] = {"first_call_seconds": first, "seconds": min(calls), "calls_seconds": calls,
+                          "peak_rss_gb": rss_gb(), "rms": float(jnp.sqrt(jnp.mean(jnp.sum(u * u, axis=1))))}
     state = integrate.State(x, jnp.zeros_like(x), nbrs, jnp.asarray(0, jnp.int32), jax.random.PRNGKey(0))
     step = jax.jit(lambda s: integrate.step(s, scene)[0])
     t = time.perf_counter()

@@ -148,13 +148,14 @@ STENCIL_BLOCK = 8192
 
 
 def _blocks(positions):
-    """positions (N, 3) -> (B, block, 3) padded with copies of sphere 0, and the pad mask (B, block)."""
+    """positions (N, 3) -> (B, block, 3) in neighbors.even_blocks of at most STENCIL_BLOCK, padded with
+    copies of sphere 0, and the pad mask (B, block)."""
     n = positions.shape[0]
-    nb = -(-n // STENCIL_BLOCK)
-    pad = nb * STENCIL_BLOCK - n
+    nb, size = neighbors.even_blocks(n, STENCIL_BLOCK)
+    pad = nb * size - n
     padded = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
-    real = jnp.arange(nb * STENCIL_BLOCK) < n
-    return padded.reshape(nb, STENCIL_BLOCK, 3), real.reshape(nb, STENCIL_BLOCK)
+    real = jnp.arange(nb * size) < n
+    return padded.reshape(nb, size, 3), real.reshape(nb, size)
 
 
 def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):

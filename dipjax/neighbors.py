@@ -248,8 +248,7 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
         cell_full = jnp.max(count) > cell_capacity
         offsets = jnp.asarray(_stencil(cells))
         width = offsets.shape[0] * cell_capacity
-    rows = max(1, min(n, BUILD_BLOCK_ENTRIES // max(width, 1)))
-    blocks = -(-n // rows)
+    blocks, rows = even_blocks(n, max(1, BUILD_BLOCK_ENTRIES // max(width, 1)))
     cut2 = cutoff * cutoff
 
     def block(b):
@@ -493,19 +492,26 @@ def compact(idx, mask, k: int, n: int | None = None):
 PAIR_ROW_BLOCK = 16384
 
 
+def even_blocks(n: int, most: int) -> tuple[int, int]:
+    """(count, size): the fewest blocks of at most `most` items that hold n items, all of one size,
+    as even as that allows (padding < count items, where ceil(n / most) blocks of `most` could pad
+    up to most - 1: 64 % extra work at n = 1e4 with blocks of 8192)."""
+    count = max(1, -(-n // max(most, 1)))
+    return count, -(-n // count)
+
+
 def map_row_blocks(fn, positions, idx):
     """fn(rows (b, 3), idx_rows (b, M)) -> (b, k) (or a pytree of (b, ...) arrays), over blocks of
-    PAIR_ROW_BLOCK rows; returns (N, k) (the same pytree with N rows).
+    at most PAIR_ROW_BLOCK rows; returns (N, k) (the same pytree with N rows).
 
-    At most PAIR_ROW_BLOCK rows it is fn(positions, idx); beyond, a lax.map over blocks (the last
-    padded with empty rows, whose outputs are dropped)."""
+    At most PAIR_ROW_BLOCK rows it is fn(positions, idx); beyond, a lax.map over even_blocks (the
+    last padded with empty rows, whose outputs are dropped)."""
     n, m = idx.shape
     if n <= PAIR_ROW_BLOCK:
         return fn(positions, idx)
-    blocks = -(-n // PAIR_ROW_BLOCK)
-    pad = blocks * PAIR_ROW_BLOCK - n
+    blocks, size = even_blocks(n, PAIR_ROW_BLOCK)
+    pad = blocks * size - n
     rows = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
     padded = jnp.concatenate([idx, jnp.full((pad, m), n, idx.dtype)])
-    out = jax.lax.map(lambda a: fn(*a), (rows.reshape(blocks, PAIR_ROW_BLOCK, 3),
-                                         padded.reshape(blocks, PAIR_ROW_BLOCK, m)))
-    return jax.tree_util.tree_map(lambda o: o.reshape((blocks * PAIR_ROW_BLOCK,) + o.shape[2:])[:n], out)
+    out = jax.lax.map(lambda a: fn(*a), (rows.reshape(blocks, size, 3), padded.reshape(blocks, size, m)))
+    return jax.tree_util.tree_map(lambda o: o.reshape((blocks * size,) + o.shape[2:])[:n], out)

@@ -47,12 +47,12 @@ def test_pairs_equal_brute_force_at_allocation_and_rebuild(box, n, cells):
 
 def test_blocked_build_equals_one_block(monkeypatch):
     # The row blocks bound memory only: the same idx, slot for slot, whatever the block size
-    # (here 4 blocks, the last padded).
+    # (here 3 even blocks of 134 rows, 2 padded).
     box, cutoff = (20.0, 20.0, 20.0), 3.6
     u = jnp.asarray(np.random.default_rng(2).uniform(size=(400, 3)) * np.asarray(box))
     args = (u, None, box, (5, 5, 5), cutoff, 12, 40, 2.2, 12)
     whole, occupancy, _, near, near_occupancy = neighbors._build(*args)
-    monkeypatch.setattr(neighbors, "BUILD_BLOCK_ENTRIES", 27 * 12 * 110)  # 110 rows a block
+    monkeypatch.setattr(neighbors, "BUILD_BLOCK_ENTRIES", 27 * 12 * 150)  # at most 150 rows a block
     blocked, occupancy_blocked, _, near_blocked, near_occupancy_blocked = neighbors._build(*args)
     assert int(occupancy_blocked) == int(occupancy) and int(near_occupancy_blocked) == int(near_occupancy) > 0
     np.testing.assert_array_equal(np.asarray(blocked), np.asarray(whole))
@@ -126,7 +126,7 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         return np.asarray(real), np.asarray(jax.jit(lambda: mobility.near_field_velocity(x, idx, scene))())
 
     whole = sums()
-    monkeypatch.setattr(neighbors, "PAIR_ROW_BLOCK", 30)  # 100 rows -> 4 blocks, the last padded
+    monkeypatch.setattr(neighbors, "PAIR_ROW_BLOCK", 40)  # 100 rows -> 3 even blocks of 34, 2 rows padded
     for blocked, one in zip(sums(), whole):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
@@ -152,6 +152,18 @@ def test_slot_major_components_are_the_transposed_pair_displacements():
         want = valid & neighbors.same_side_of_walls(x, idx, box) if walls else valid
         assert np.array_equal(np.asarray(got_valid), np.asarray(want).T)
         assert bool(got_valid[0, 0]) is (not walls)
+
+
+def test_even_blocks_are_the_fewest_and_pad_less_than_one_item_each():
+    """neighbors.even_blocks(n, most): ceil(n / most) blocks (the fewest of at most `most`), all
+    holding the n items, with padding below the block count (so at n = 1e4 and 8192 a block, two
+    blocks of 5000, not 16384 slots)."""
+    for n in (1, 7, 100, 573, 8191, 8192, 8193, 10_000, 100_000, 1_000_000):
+        for most in (1, 3, 100, 8192, 16384):
+            count, size = neighbors.even_blocks(n, most)
+            assert count == -(-n // most) and size <= most, (n, most)
+            assert 0 <= count * size - n < count, (n, most)
+    assert neighbors.even_blocks(10_000, 8192) == (2, 5000)
 
 
 def test_running_count_equals_cumsum():
