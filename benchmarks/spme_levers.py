@@ -4,9 +4,9 @@ check included.
 
 Cases, interleaved and repeated (minimum): one jitted call per evaluation with the float64 mesh,
 the opt-in float32 mesh (ewald_sum's mesh_dtype), the previous per-point spreading and
-interpolation (ewald.py of commit BEFORE, loaded from git) and the interpolation by z-rows (ewald.py
-of commit ROWS); and INSCAN evaluations inside one
-lax.scan (per evaluation), as a run's steps meet them. Two phases in one process: first glibc
+interpolation (ewald.py of commit BEFORE, loaded from git), the interpolation by z-rows (ewald.py
+of commit ROWS), the real space with jax.scipy's erfc (tensors.py of commit ERFC); and INSCAN
+evaluations inside one lax.scan (per evaluation), as a run's steps meet them. Two phases in one process: first glibc
 malloc's default, then dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets),
 which keeps XLA's per-call temporaries in the heap instead of faulting them in afresh. The setting
 cannot be undone in a process, hence phases rather than interleaving; each phase times its own
@@ -31,7 +31,16 @@ N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 30, 20
 BEFORE = "c241aec"
 #: The last commit whose ewald.py interpolates by p^2 gathered z-rows (3, p), not one (3, p, p, p) block a sphere.
 ROWS = "0148038"
+#: The last commit whose real space calls jax.scipy.special.erfc and exp (its ewald.py is today's).
+ERFC = "d446aaa"
 IN_SCAN = "float64 mesh, in a scan (per evaluation)"
+
+
+def _with_tensors_of(commit):
+    """ewald.py of `commit` calling the tensors.py of the same commit."""
+    module = module_at_commit("dipjax/ewald.py", commit)
+    module.tensors = module_at_commit("dipjax/tensors.py", commit)
+    return module
 
 
 def _programs(scene):
@@ -59,6 +68,7 @@ def _programs(scene):
                 jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
             f"float64 mesh, interpolation by z-rows ({ROWS})":
                 jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", ROWS))),
+            f"float64 mesh, jax.scipy erfc ({ERFC})": jax.jit(velocity_of(jnp.float64, _with_tensors_of(ERFC))),
             IN_SCAN: in_scan}
 
 

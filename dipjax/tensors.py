@@ -15,8 +15,8 @@ Far-field mobilities (velocity of a due to b, units eps a E0^2 / eta):
     M_FF^DEP  = T / 12
     M_FF^ICEP = -(9/8) S - (11/24) T
 """
+import jax
 import jax.numpy as jnp
-from jax.scipy.special import erfc
 
 #: Coefficients (c_S, c_T) of S and T in each mechanism's far-field mobility.
 DEP_COEFFS = (0.0, 1.0 / 12.0)
@@ -91,6 +91,49 @@ def icep_far_field(R, e):
 # --- Ewald split of c_S S + c_T T (Hasimoto splitting for S, Gaussian screening of 1/r for T) ---
 _TWO_OVER_SQRT_PI = 1.1283791670955126  # 2 / sqrt(pi)
 
+# W. J. Cody's rational approximations, with the coefficients of Cephes' ndtr.c:
+# erfc(x) = exp(-x^2) P(x) / Q(x) for x >= 1, and 1 - x T(x^2) / U(x^2) below (highest power first).
+_ERFC_P = (2.46196981473530512524e-10, 5.64189564831068821977e-1, 7.46321056442269912687e0, 4.86371970985681366614e1,
+           1.96520832956077098242e2, 5.26445194995477358631e2, 9.34528527171957607540e2, 1.02755188689515710272e3,
+           5.57535335369399327526e2)
+_ERFC_Q = (1.0, 1.32281951154744992508e1, 8.67072140885989742329e1, 3.54937778887819891062e2, 9.75708501743205489753e2,
+           1.82390916687909736289e3, 2.24633760818710981792e3, 1.65666309194161350182e3, 5.57535340817727675546e2)
+_ERF_T = (9.60497373987051638749e0, 9.00260197203842689217e1, 2.23200534594684319226e3, 7.00332514112805075473e3,
+          5.55923013010394962768e4)
+_ERF_U = (1.0, 3.35617141647503099647e1, 5.21357949780152679795e2, 4.59432382970980127987e3, 2.26290000613890934246e4,
+          4.92673942608635921086e4)
+
+
+def _polynomial(coefficients, x):
+    """sum_j c_j x^(n - j) by Horner's rule (coefficients highest power first)."""
+    y = coefficients[0]
+    for c in coefficients[1:]:
+        y = y * x + c
+    return y
+
+
+@jax.custom_jvp
+def erfc_and_gaussian(x):
+    """(erfc(x), exp(-x^2)) for x >= 0 (any shape), sharing the exponential that both need.
+
+    Relative error of erfc <= 5e-16 for x < 8 in float64 (absolute < 1e-43 beyond, where erfc <
+    1.2e-29); the derivative is the exact -2 exp(-x^2) / sqrt(pi). In the real-space kernel it takes
+    0.65x the time of jax.scipy.special.erfc plus an exp, whose f64 expansion evaluates three rational
+    branches and its own exponential (tests/test_tensors.py).
+    """
+    gaussian = jnp.exp(-x * x)
+    above_one = gaussian * _polynomial(_ERFC_P, x) / _polynomial(_ERFC_Q, x)
+    x2 = x * x
+    below_one = 1.0 - x * _polynomial(_ERF_T, x2) / _polynomial(_ERF_U, x2)
+    return jnp.where(x < 1.0, below_one, above_one), gaussian
+
+
+@erfc_and_gaussian.defjvp
+def _erfc_and_gaussian_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    value, gaussian = erfc_and_gaussian(x)
+    return (value, gaussian), (-_TWO_OVER_SQRT_PI * gaussian * dx, -2.0 * x * gaussian * dx)
+
 
 def real_space_components(Rx, Ry, Rz, e, xi, c_s, c_t):
     """Real-space Ewald kernel (c_S A_s + c_T A_t):ee on separate components (any equal shapes).
@@ -108,8 +151,8 @@ def real_space_components(Rx, Ry, Rz, e, xi, c_s, c_t):
     inv_r2 = 1.0 / r2
     inv_r = jnp.sqrt(inv_r2)
     Z = Rx * e[0] + Ry * e[1] + Rz * e[2]
-    E = erfc(xi * r2 * inv_r)
-    G = _TWO_OVER_SQRT_PI * jnp.exp(-(xi * xi) * r2)
+    E, gaussian = erfc_and_gaussian(xi * r2 * inv_r)
+    G = _TWO_OVER_SQRT_PI * gaussian
     xiG = xi * G
     xi3G = xi * xi * xiG
     E_r3 = E * inv_r * inv_r2

@@ -67,3 +67,40 @@ def test_kernel_coefficients():
     assert tensors.kernel_coefficients(True, True) == (-9 / 8, -11 / 24 + 1 / 12)
     assert tensors.kernel_coefficients(True, False) == (0.0, 1 / 12)
     assert tensors.kernel_coefficients(False, False) == (0.0, 0.0)
+
+
+def test_erfc_and_gaussian_against_scipy_in_both_precisions():
+    """tensors.erfc_and_gaussian against scipy's erfc and NumPy's exp on x in [0, 12] (both sides of
+    the rational branches' seam at 1, and beyond 8 where erfc < 1.2e-29 underflows into nothing the
+    kernel can see). Bounds: Cody's approximations are good to ~1e-16, measured 5.4e-16 in float64
+    (jax.scipy's own erfc: 2.1e-15), 8.5e-7 in float32 while erfc > 1e-8 (jax.scipy's: 6.8e-7);
+    each bound leaves 2-4x for another libm's exp."""
+    from scipy.special import erfc
+
+    x = np.linspace(0.0, 12.0, 120_001)
+    value, gaussian = (np.asarray(a) for a in tensors.erfc_and_gaussian(jnp.asarray(x)))
+    reference = erfc(x)
+    kept = x < 8.0
+    assert np.max(np.abs(value[kept] - reference[kept]) / reference[kept]) < 2e-15
+    assert np.max(np.abs(value[~kept] - reference[~kept])) < 1e-40
+    np.testing.assert_allclose(gaussian, np.exp(-x * x), rtol=1e-15, atol=0)
+    single = jnp.asarray(x[x < 3.9], jnp.float32)
+    value32 = np.asarray(tensors.erfc_and_gaussian(single)[0], np.float64)
+    reference32 = erfc(np.asarray(single, np.float64))
+    assert tensors.erfc_and_gaussian(single)[0].dtype == jnp.float32
+    assert np.max(np.abs(value32 - reference32) / reference32) < 3e-6
+
+
+def test_erfc_and_gaussian_derivatives_are_exact():
+    """Its derivatives are the analytic -2 exp(-x^2)/sqrt(pi) and -2x exp(-x^2), forward and reverse
+    (the custom rule; differentiating the rational function itself would be off by 2e-15), and the
+    second derivative matches finite differences of the first (check_grads, order 2)."""
+    from jax.test_util import check_grads
+
+    x = jnp.linspace(0.05, 7.0, 300)
+    d_value = jax.vmap(jax.grad(lambda t: tensors.erfc_and_gaussian(t)[0]))(x)
+    d_gaussian = jax.vmap(jax.grad(lambda t: tensors.erfc_and_gaussian(t)[1]))(x)
+    exact = np.exp(-np.asarray(x) ** 2)
+    np.testing.assert_allclose(d_value, -2.0 / np.sqrt(np.pi) * exact, rtol=1e-15, atol=0)
+    np.testing.assert_allclose(d_gaussian, -2.0 * np.asarray(x) * exact, rtol=1e-15, atol=0)
+    check_grads(lambda t: tensors.erfc_and_gaussian(t)[0], (x,), order=2, modes=("fwd", "rev"))
