@@ -142,16 +142,21 @@ def _interpolate(fields_padded, positions, box, grid, order):
     return jnp.einsum("niab,na,nb->ni", along_z, w[:, 0], w[:, 1])
 
 
-#: Spheres per block of spreading and interpolation: bounds the stencil arrays (N p^3 rows and
-#: weights) so that memory stays linear in the mesh, not in N p^3, for N ~ 1e5.
-STENCIL_BLOCK = 8192
+#: Spheres per block of spreading and interpolation, on CPU and on accelerators: bounds the stencil
+#: arrays (N p^3 rows and weights) so that memory stays linear in the mesh, not in N p^3, for N ~ 1e5;
+#: on CPU also sized for the cache (neighbors.PAIR_ROW_BLOCK_CPU).
+STENCIL_BLOCK_CPU, STENCIL_BLOCK_ACCELERATOR = 1024, 8192
+
+
+def _stencil_block():
+    return neighbors.block_size(STENCIL_BLOCK_CPU, STENCIL_BLOCK_ACCELERATOR)
 
 
 def _blocks(positions):
-    """positions (N, 3) -> (B, block, 3) in neighbors.even_blocks of at most STENCIL_BLOCK, padded with
-    copies of sphere 0, and the pad mask (B, block)."""
+    """positions (N, 3) -> (B, block, 3) in neighbors.even_blocks of at most _stencil_block() spheres,
+    padded with copies of sphere 0, and the pad mask (B, block)."""
     n = positions.shape[0]
-    nb, size = neighbors.even_blocks(n, STENCIL_BLOCK)
+    nb, size = neighbors.even_blocks(n, _stencil_block())
     pad = nb * size - n
     padded = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
     real = jnp.arange(nb * size) < n
@@ -171,14 +176,14 @@ def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3).
 
-    Up to STENCIL_BLOCK spheres spreading and interpolation run at once; beyond, block by block
-    (lax.scan / lax.map) to bound memory.
+    Up to STENCIL_BLOCK_CPU (on accelerators _ACCELERATOR) spheres spreading and interpolation run
+    at once; beyond, block by block (lax.scan / lax.map).
     """
     dtype = positions.dtype
     scale = grid[0] * grid[1] * grid[2] / (box[0] * box[1] * box[2])
     n = positions.shape[0]
     empty = jnp.zeros((grid[0], grid[1], grid[2] + order), dtype)
-    if n <= STENCIL_BLOCK:
+    if n <= _stencil_block():
         charge = _spread(empty, positions, jnp.ones(n, dtype), box, grid, order)
         fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
         return _interpolate(fields, positions, box, grid, order) * scale
@@ -197,7 +202,7 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
     """Real-space part over a Dense neighbour list idx (N, M); positions (N, 3) -> (N, 3), in blocks of
-    neighbors.PAIR_ROW_BLOCK rows."""
+    neighbors.map_row_blocks' rows."""
     def block(rows, rows_idx):
         (Rx, Ry, Rz), valid = neighbors.pair_components(positions, rows_idx, box, rows)
         mask = valid & (Rx * Rx + Ry * Ry + Rz * Rz < r_cut**2)

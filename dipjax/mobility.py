@@ -50,7 +50,7 @@ def _near_field(positions, idx, scene: Scene, near: NearPairs | None = None):
     (about (4 / list cutoff)^3 of the slots), so the tabulated functions are evaluated only where
     they act; a row with more such pairs than the compact width falls back to the full list (a
     branch, batching.member_cond), so none is dropped. Evaluated in blocks of
-    neighbors.PAIR_ROW_BLOCK rows (memory).
+    neighbors.map_row_blocks' rows.
     """
     if near is not None:
         u = neighbors.map_row_blocks(lambda rows, rows_idx: _summed(positions, rows, rows_idx, scene),

@@ -487,9 +487,17 @@ def compact(idx, mask, k: int, n: int | None = None):
     return out.reshape(rows, k + 1)[:, :k], overflow
 
 
-#: Rows of a pair sum evaluated at once (map_row_blocks): bounds its (rows, M) pair arrays, which
-#: at N = 1e5 took 1.1 GB (real space) and 0.8 GB (near field) unblocked.
-PAIR_ROW_BLOCK = 16384
+#: Rows of a pair sum evaluated at once (map_row_blocks), on CPU and on accelerators. Blocks bound
+#: the (rows, M) pair arrays (1.1 GB for the real space, 0.8 GB for the near field at N = 1e5
+#: unblocked). On CPU, blocks that stay in cache are also faster: with these and STENCIL_BLOCK_CPU
+#: the velocity took 0.82-0.93x the time of blocks of 16384 / 8192 at N = 2.5e3-1e5 and the same
+#: below (benchmarks/blocks.py); an accelerator wants the whole width at once.
+PAIR_ROW_BLOCK_CPU, PAIR_ROW_BLOCK_ACCELERATOR = 2048, 16384
+
+
+def block_size(cpu: int, accelerator: int) -> int:
+    """`cpu` where JAX's default backend is the CPU, else `accelerator` (read when tracing)."""
+    return cpu if jax.default_backend() == "cpu" else accelerator
 
 
 def even_blocks(n: int, most: int) -> tuple[int, int]:
@@ -502,14 +510,15 @@ def even_blocks(n: int, most: int) -> tuple[int, int]:
 
 def map_row_blocks(fn, positions, idx):
     """fn(rows (b, 3), idx_rows (b, M)) -> (b, k) (or a pytree of (b, ...) arrays), over blocks of
-    at most PAIR_ROW_BLOCK rows; returns (N, k) (the same pytree with N rows).
+    at most PAIR_ROW_BLOCK_CPU (or _ACCELERATOR) rows; returns (N, k) (the same pytree with N rows).
 
-    At most PAIR_ROW_BLOCK rows it is fn(positions, idx); beyond, a lax.map over even_blocks (the
-    last padded with empty rows, whose outputs are dropped)."""
+    Up to one block's rows it is fn(positions, idx); beyond, a lax.map over even_blocks (the last
+    padded with empty rows, whose outputs are dropped)."""
     n, m = idx.shape
-    if n <= PAIR_ROW_BLOCK:
+    most = block_size(PAIR_ROW_BLOCK_CPU, PAIR_ROW_BLOCK_ACCELERATOR)
+    if n <= most:
         return fn(positions, idx)
-    blocks, size = even_blocks(n, PAIR_ROW_BLOCK)
+    blocks, size = even_blocks(n, most)
     pad = blocks * size - n
     rows = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
     padded = jnp.concatenate([idx, jnp.full((pad, m), n, idx.dtype)])

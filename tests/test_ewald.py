@@ -210,7 +210,8 @@ def test_blocked_spreading_matches_single_block(monkeypatch):
     scene = Scene.create(x.shape[0], (L, L, L), tol=1e-5)
     args = (scene.box, scene.xi, scene.field, scene.grid, scene.order, *scene.kernel_coefficients)
     whole = ewald.reciprocal_velocity(x, *args)
-    monkeypatch.setattr(ewald, "STENCIL_BLOCK", 100)  # 573 spheres -> 6 blocks, the last padded
+    for name in ("STENCIL_BLOCK_CPU", "STENCIL_BLOCK_ACCELERATOR"):  # 573 spheres -> 6 blocks of 96, 3 padded
+        monkeypatch.setattr(ewald, name, 100)
     blocked = ewald.reciprocal_velocity(x, *args)
     np.testing.assert_allclose(blocked, whole, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(whole))))
 
