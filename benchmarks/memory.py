@@ -156,13 +156,14 @@ def main():
                             "float64, near field on; stages: import, Scene, list allocation, velocity, one step",
                     "target": "peak < 2 GB at N = 1e5", "environment": describe("float64"),
                     key: sorted(runs.values(), key=lambda r: r["n"])})
-        ok = [r for r in out.get("runs", []) if not r.get("failed") and 1000 <= r["n"] <= 100000]
+        ok = [r for r in out[key] if not r.get("failed") and 1000 <= r["n"] <= 100000]
         if len(ok) >= 2:  # cost exponent of one velocity evaluation, least squares in log-log
             import numpy as np
 
             ln = np.log([r["n"] for r in ok])
             lt = np.log([r["stages"]["velocity"]["seconds"] for r in ok])
-            out["velocity_cost_exponent_1e3_1e5"] = float(np.polyfit(ln, lt, 1)[0])
+            suffix = "_reused_blocks" if args.reused_blocks else ""
+            out["velocity_cost_exponent_1e3_1e5" + suffix] = float(np.polyfit(ln, lt, 1)[0])
         RESULTS.write_text(json.dumps(out, indent=1) + "\n")
 
 

@@ -23,6 +23,7 @@ SUITE = [
     ("spme_levers.py", [], []),
     ("near_field_cost.py", [], []),
     ("near_list.py", [], []),
+    ("scaling.py", ["--n", "1000", "10000", "--rounds", "4"], []),
     ("analytic_differentiation.py", [], []),
     ("accuracy_unusual.py", [], []),
     ("step.py", ["--quick"], []),
