@@ -4,12 +4,13 @@ Writes benchmarks/results/ewald.json and benchmarks/results/ewald.png.
 
 (a) N = 1000, L = 20 (phi = 0.52, hard-sphere packing): time per velocity evaluation (jitted,
     neighbour-list update check included, no rebuild) against the relative RMS error measured
-    against the structure-factor reference, tol = 1e-2 .. 1e-10, float64 and float32.
+    against the structure-factor reference, tol = 1e-2 .. 1e-10, float64 and float32, with
+    dipjax.hostmemory.reuse_large_blocks() set for the whole process, as the dipjax command does.
 (b) phi = 0.3, tol = 1e-4: time per evaluation for N = 1e3 .. 1e5, fitted exponent, peak memory
     (each N in a fresh subprocess, ru_maxrss).
 (c) the direct structure-factor Ewald (tests/ewald_reference.py, NumPy) on the same axes.
 
-Run: python benchmarks/ewald_time_vs_error.py [--quick]
+Run: python benchmarks/ewald_time_vs_error.py [--quick | --quick-a | --a-only]
 """
 import argparse
 import json
@@ -170,10 +171,12 @@ def plot(result, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 5.2))
     env = result.get("environment") or {}
     load = env.get("load_average")
     run = f" (this run, load {load[0]:.0f} on {env.get('cpus')} cores)" if load else ""
+    if result.get("malloc_reuses_large_blocks"):
+        run = run[:-1] + ", reused blocks)" if run else " (reused blocks)"
     for dtype, mk in (("float64", "o-"), ("float32", "s--")):
         rows = [r for r in result["a"]["spme"] if r["dtype"] == dtype]
         ax1.loglog([r["error"] for r in rows], [r["seconds"] * 1e3 for r in rows], mk, label=f"SPME {dtype}{run}")
@@ -188,10 +191,16 @@ def plot(result, path):
     ax1.set_ylabel("time per evaluation (ms)")
     ax1.set_title("N = 1000, L = 20")
     ax1.invert_xaxis()
-    ax1.legend()
+    ax1.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     b = [r for r in result["b"]["rows"] if "seconds" in r]
-    ax2.loglog([r["n"] for r in b], [r["seconds"] * 1e3 for r in b], "o-",
-               label=f"SPME tol 1e-4 (exponent {result['b']['exponent']:.2f})")
+    ax2.loglog([r["n"] for r in b], [r["seconds"] * 1e3 for r in b], "o-", color="grey",
+               label=f"SPME tol 1e-4, first wave's part (b) (exponent {result['b']['exponent']:.2f})")
+    scaling_path = os.path.join(HERE, "results", "scaling.json")
+    if os.path.exists(scaling_path):  # today's cost against N, every N interleaved in one process
+        with open(scaling_path) as f:
+            sc = json.load(f)
+        ax2.loglog(sc["n"], [t * 1e3 for t in sc["median_seconds"]], "o-",
+                   label=f"SPME + near field, tol 1e-4, scaling.py median (exponent {sc['exponent_from_median']:.2f})")
     cr = result.get("crossover", [])
     if cr:
         ax2.loglog([r["n"] for r in cr], [r["direct_seconds"] * 1e3 for r in cr], "^:", label="direct structure factor")
@@ -200,7 +209,7 @@ def plot(result, path):
     ax2.set_xlabel("N")
     ax2.set_ylabel("time per evaluation (ms)")
     ax2.set_title("phi = 0.3")
-    ax2.legend()
+    ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -212,9 +221,12 @@ def main():
     ap.add_argument("--crossover-only", action="store_true")
     ap.add_argument("--quick-a", action="store_true", help="part (a) only, at 3 tolerances; (b) and the "
                     "crossover are kept from the existing ewald.json")
+    ap.add_argument("--a-only", action="store_true", help="part (a) only, at every tolerance; (b) and the "
+                    "crossover are kept from the existing ewald.json")
     args = ap.parse_args()
     if args.quick_a:
         args.quick = True
+    only_a = args.quick_a or args.a_only
     if args.size:
         one_size(args.size)
         return
@@ -232,10 +244,15 @@ def main():
         with open(out_path) as f:
             previous = json.load(f)
     from environment import describe, fft_round_trip_seconds
-    result = dict(environment=describe("float64 and float32 (rows say)"),
+
+    from dipjax import hostmemory
+    # as the dipjax command runs: under glibc's default a velocity at N = 1000, tol 1e-4 took 15.8 ms
+    # here against 6.0 ms with it (XLA's temporaries faulted in afresh on every call)
+    reused = hostmemory.reuse_large_blocks()
+    result = dict(environment=describe("float64 and float32 (rows say)"), malloc_reuses_large_blocks=reused,
                   fft_round_trip_64_seconds=fft_round_trip_seconds(),
-                  a=part_a(args.quick), b=None if args.quick_a else part_b(args.quick),
-                  crossover=None if args.quick_a else part_crossover(args.quick), machine=dict(cpus=os.cpu_count()))
+                  a=part_a(args.quick), b=None if only_a else part_b(args.quick),
+                  crossover=None if only_a else part_crossover(args.quick), machine=dict(cpus=os.cpu_count()))
     # the first wave's curve (time vs error, committed 9d550d3) stays in the file for comparison
     result["first_wave"] = previous.get("first_wave", previous.get("a"))
     if result["b"] is None:
