@@ -17,10 +17,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
-from dipjax import ewald, hostmemory, integrate, mobility, neighbors  # noqa: E402
-from dipjax.scene import Scene  # noqa: E402
+from dipjax import ewald, hostmemory, mobility, neighbors  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -32,9 +30,7 @@ CASES = ((16384, 8192), (neighbors.PAIR_ROW_BLOCK_CPU, ewald.STENCIL_BLOCK_CPU),
 
 
 def timed(n, rounds):
-    scene = Scene.from_phi(n, memory.PHI, tol=memory.TOL)
-    x = jnp.asarray(np.load(memory.positions_file(n, lattice=False)))
-    nbrs = neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
+    scene, x, nbrs = memory.velocity_inputs(n)
     programs, values = {}, {}
     saved = neighbors.PAIR_ROW_BLOCK_CPU, ewald.STENCIL_BLOCK_CPU
     try:

@@ -63,6 +63,19 @@ def positions_file(n, lattice):
     return path
 
 
+def velocity_inputs(n):
+    """(Scene, positions (n, 3), neighbour list) for the cached packing of n spheres at PHI, TOL."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dipjax import integrate, neighbors
+    from dipjax.scene import Scene
+
+    scene = Scene.from_phi(n, PHI, tol=TOL)
+    x = jnp.asarray(np.load(positions_file(n, lattice=False)))
+    return scene, x, neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
+
+
 def child(n, path, reused_blocks=False):
     stages = {}
     t0 = time.perf_counter()

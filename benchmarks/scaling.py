@@ -20,11 +20,9 @@ import sys
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dipjax import hostmemory, integrate, mobility, neighbors  # noqa: E402
-from dipjax.scene import Scene  # noqa: E402
+from dipjax import hostmemory, mobility  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -33,9 +31,7 @@ from environment import describe, interleaved_times, write_json  # noqa: E402
 
 
 def program(n):
-    scene = Scene.from_phi(n, memory.PHI, tol=memory.TOL)
-    x = jnp.asarray(np.load(memory.positions_file(n, lattice=False)))
-    nbrs = neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
+    scene, x, nbrs = memory.velocity_inputs(n)
     return jax.jit(mobility.velocity), (x, nbrs.idx, scene)
 
 

@@ -152,17 +152,6 @@ def _stencil_block():
     return neighbors.block_size(STENCIL_BLOCK_CPU, STENCIL_BLOCK_ACCELERATOR)
 
 
-def _blocks(positions):
-    """positions (N, 3) -> (B, block, 3) in neighbors.even_blocks of at most _stencil_block() spheres,
-    padded with copies of sphere 0, and the pad mask (B, block)."""
-    n = positions.shape[0]
-    nb, size = neighbors.even_blocks(n, _stencil_block())
-    pad = nb * size - n
-    padded = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
-    real = jnp.arange(nb * size) < n
-    return padded.reshape(nb, size, 3), real.reshape(nb, size)
-
-
 def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
     """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, padded periodically by p along every
     axis (3, Kx + p, Ky + p, Kz + p) so that every stencil is one block: one rfftn, the combined
@@ -188,7 +177,7 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
         fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
         return _interpolate(fields, positions, box, grid, order) * scale
 
-    blocks, real = _blocks(positions)
+    blocks, real = neighbors.padded_blocks(positions, _stencil_block())  # pads with copies of sphere 0
 
     def add_block(charge, block):
         x, mask = block

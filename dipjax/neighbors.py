@@ -508,19 +508,27 @@ def even_blocks(n: int, most: int) -> tuple[int, int]:
     return count, -(-n // count)
 
 
+def padded_blocks(array, most: int, fill=None):
+    """array (n, ...) -> (count, size, ...) in even_blocks of at most `most` rows, padded at the end
+    with `fill` (by default copies of row 0), and the mask of the real rows (count, size)."""
+    n = array.shape[0]
+    count, size = even_blocks(n, most)
+    filler = array[:1] if fill is None else jnp.asarray(fill, array.dtype)
+    padded = jnp.concatenate([array, jnp.broadcast_to(filler, (count * size - n,) + array.shape[1:])])
+    return padded.reshape((count, size) + array.shape[1:]), (jnp.arange(count * size) < n).reshape(count, size)
+
+
 def map_row_blocks(fn, positions, idx):
     """fn(rows (b, 3), idx_rows (b, M)) -> (b, k) (or a pytree of (b, ...) arrays), over blocks of
     at most PAIR_ROW_BLOCK_CPU (or _ACCELERATOR) rows; returns (N, k) (the same pytree with N rows).
 
     Up to one block's rows it is fn(positions, idx); beyond, a lax.map over even_blocks (the last
     padded with empty rows, whose outputs are dropped)."""
-    n, m = idx.shape
+    n = idx.shape[0]
     most = block_size(PAIR_ROW_BLOCK_CPU, PAIR_ROW_BLOCK_ACCELERATOR)
     if n <= most:
         return fn(positions, idx)
-    blocks, size = even_blocks(n, most)
-    pad = blocks * size - n
-    rows = jnp.concatenate([positions, jnp.broadcast_to(positions[:1], (pad, 3))])
-    padded = jnp.concatenate([idx, jnp.full((pad, m), n, idx.dtype)])
-    out = jax.lax.map(lambda a: fn(*a), (rows.reshape(blocks, size, 3), padded.reshape(blocks, size, m)))
-    return jax.tree_util.tree_map(lambda o: o.reshape((blocks * size,) + o.shape[2:])[:n], out)
+    rows, _ = padded_blocks(positions, most)
+    rows_idx, _ = padded_blocks(idx, most, fill=n)
+    out = jax.lax.map(lambda a: fn(*a), (rows, rows_idx))
+    return jax.tree_util.tree_map(lambda o: o.reshape((-1,) + o.shape[2:])[:n], out)

@@ -121,9 +121,9 @@ def erfc_and_gaussian(x):
     0.65x the time of jax.scipy.special.erfc plus an exp, whose f64 expansion evaluates three rational
     branches and its own exponential (tests/test_tensors.py).
     """
-    gaussian = jnp.exp(-x * x)
-    above_one = gaussian * _polynomial(_ERFC_P, x) / _polynomial(_ERFC_Q, x)
     x2 = x * x
+    gaussian = jnp.exp(-x2)
+    above_one = gaussian * _polynomial(_ERFC_P, x) / _polynomial(_ERFC_Q, x)
     below_one = 1.0 - x * _polynomial(_ERF_T, x2) / _polynomial(_ERF_U, x2)
     return jnp.where(x < 1.0, below_one, above_one), gaussian
 
