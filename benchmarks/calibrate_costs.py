@@ -1,50 +1,163 @@
-"""Measure the cost-model constants of dipjax.tuning (ns per listed pair, per stencil point, per mesh
-point) on this machine, float64, N = 1000 hard spheres at phi = 0.3. Prints the fitted constants and
-writes benchmarks/results/cost_constants.json. Run: python benchmarks/calibrate_costs.py
+"""Measure the cost-model constants of dipjax.tuning on this machine (ns per listed pair, per B-spline
+stencil row and per mesh point, the last two with their growth with the mesh size), float64, hard spheres at
+phi = 0.3 (memory.py's cached packings), N = 1e3 and 1e4, over the tuner's candidates near its
+choice at tol 1e-4 and 1e-6 (orders 6 and 8).
+
+Every part (real space, spreading + interpolation, mesh) of every candidate is its own jitted
+program, all called in turn over interleaved rounds (environment.interleaved_times), so the machine's
+slow minutes hit all alike; the constants are medians of per-unit costs (pairs, stencil points) and
+power laws in the mesh size fitted to the per-row and per-point costs. Then the tuner's choice under the
+new constants, and each candidate's total measured time beside its model, so that the ranking can
+be checked. Writes benchmarks/results/cost_constants.json.
+
+    python benchmarks/calibrate_costs.py [--n 1000 10000] [--rounds 5]
 """
-import json
+import argparse
 import math
-import os
+import pathlib
+import statistics
+import sys
 
 import jax
 
 jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
-import jax.numpy as jnp
-import numpy as np
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
-from dipjax import Scene, ewald, neighbors, packing
-from ewald_time_vs_error import time_call as best_time  # same best-of-3 timing
+from dipjax import Scene, ewald, hostmemory, integrate, neighbors, tuning  # noqa: E402
+
+HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import memory  # noqa: E402
+from environment import describe, interleaved_times, write_json  # noqa: E402
+
+TOLS = (1e-4, 1e-6)
+ORDERS = (6, 8)
+#: Candidates per side of the tuner's xi (on its geometric grid of xi).
+SPAN = 2
+
+
+def candidates(n, box, tol, c_s, c_t):
+    """(xi, r_cut, grid, order) around the tuner's choice, each meeting tol by the estimates."""
+    n_density = n / math.prod(box)
+    budget = tol * tuning.assumed_velocity_rms(n, box, c_s, c_t) / (tuning.SAFETY * math.sqrt(2.0))
+    xis = tuning.XI_CANDIDATES
+    chosen = tuning.choose_ewald(n, box, tol, c_s, c_t, 0.0, memory_skin())
+    i = int(np.argmin(np.abs(xis - chosen.xi)))
+    out = []
+    for xi in xis[max(i - SPAN, 0): i + SPAN + 1]:
+        r_cut = tuning._smallest_r_cut(xi, budget, n_density, c_s, c_t)
+        if 2 * (r_cut + memory_skin()) > min(box):
+            continue
+        for p in ORDERS:
+            grid = tuning._coarsest_grid(xi, box, p, budget, n_density, c_s, c_t)
+            if grid is not None:
+                out.append((float(xi), r_cut, grid, p))
+    return out
+
+
+def memory_skin():
+    return Scene.from_phi(100, memory.PHI).skin
+
+
+def parts(n, x, box, candidate, c_s, c_t):
+    """The three parts of one candidate as (name, program, args, units) rows."""
+    xi, r_cut, grid, p = candidate
+    scene = Scene.create(n, box, tol=1e-1, xi=xi, r_cut=r_cut, grid=grid, order=p, skin=memory_skin())
+    x = integrate.wrap(x, scene)
+    idx = neighbors.neighbor_fn(scene).allocate(x, box=scene.box).idx
+    b, e = scene.box, scene.field
+    n_density = n / math.prod(box)
+    pairs = n * n_density * 4.0 / 3.0 * math.pi * scene.list_cutoff**3
+    real = jax.jit(lambda x, i: ewald.real_space_velocity(x, i, b, xi, e, r_cut, c_s, c_t))
+    total = jax.jit(lambda x, i: ewald.ewald_sum(x, i, b, xi, e, r_cut, grid, p, c_s, c_t))
+    charge = jnp.asarray(np.random.default_rng(0).random(grid))
+    mesh = jax.jit(lambda c: ewald._mesh_fields(c, b, xi, e, grid, p, c_s, c_t))
+    fields = mesh(charge)
+    stencil = jax.jit(lambda x, f: stencil_part(x, f, b, grid, p))
+    name = f"n {n} xi {xi:.3f} grid {grid[0]} p {p}"
+    return [(name + " real", real, (x, idx), dict(pairs=pairs, slots=int(idx.size))),
+            (name + " stencil", stencil, (x, fields), dict(stencil_points=n * p**3)),
+            (name + " mesh", mesh, (charge,), dict(points=math.prod(grid))),
+            (name + " total", total, (x, idx), dict(pairs=pairs, stencil_points=n * p**3, points=math.prod(grid)))]
+
+
+def stencil_part(x, fields, box, grid, order):
+    """Spreading (folded) and interpolation of the given fields, as reciprocal_velocity runs them."""
+    n, dtype = x.shape[0], x.dtype
+    empty = jnp.zeros((grid[0], grid[1], grid[2] + order), dtype)
+    blocks, real = neighbors.padded_blocks(x, ewald._stencil_block())
+
+    def add_block(charge, block):
+        xb, mask = block
+        return ewald._spread(charge, xb, mask.astype(dtype), box, grid, order), None
+
+    charge = ewald._fold(jax.lax.scan(add_block, empty, (blocks, real))[0], grid, order)
+    gathered = jax.lax.map(lambda xb: ewald._interpolate(fields, xb, box, grid, order), blocks)
+    return gathered.reshape(-1, 3)[:n] + charge[0, 0, 0]
+
+
+def fit(rows):
+    """Constants of tuning.cost_model from the rows' median times: ns a pair (median); ns a stencil
+    row and a mesh point at tuning.MESH_REFERENCE_POINTS and their size exponents (least squares in
+    log time: every row counts alike)."""
+    def power_law(part, units):
+        chosen = [r for r in rows if r["part"] == part]
+        size = np.log([math.prod(r["grid"]) / tuning.MESH_REFERENCE_POINTS for r in chosen])
+        per_unit = np.log([r["median_seconds"] * 1e9 / units(r) for r in chosen])
+        exponent, log_ns = np.polyfit(size, per_unit, 1)
+        return float(np.exp(log_ns)), float(exponent)
+
+    stencil_ns, stencil_exponent = power_law("stencil", lambda r: r["n"] * r["order"] ** 2)
+    grid_ns, grid_exponent = power_law("mesh", lambda r: math.prod(r["grid"]))
+    pair_ns = statistics.median(r["median_seconds"] * 1e9 / r["pairs"] for r in rows if r["part"] == "real")
+    return dict(pair_ns=pair_ns, stencil_row_ns=stencil_ns, stencil_size_exponent=stencil_exponent,
+                grid_ns=grid_ns, grid_size_exponent=grid_exponent)
+
+
+def model_seconds(r, c):
+    """tuning.cost_model's form with the constants c (fit's dict), for a 'total' row."""
+    size = r["points"] / tuning.MESH_REFERENCE_POINTS
+    return 1e-9 * (c["pair_ns"] * r["pairs"] + c["stencil_row_ns"] * r["n"] * r["order"] ** 2
+                   * size ** c["stencil_size_exponent"] + c["grid_ns"] * r["points"] * size ** c["grid_size_exponent"])
 
 
 def main():
-    n, phi = 1000, 0.3
-    L = (n * 4 / 3 * math.pi / phi) ** (1 / 3)
-    box = jnp.asarray([L, L, L])
-    x = jnp.asarray(packing.random_packing(n, (L, L, L), seed=3))
-    e = jnp.asarray([0.0, 0.0, 1.0])
-    rows = []
-    for rc in (3.0, 4.0, 5.0, 6.0):
-        scene = Scene.create(n, (L, L, L), tol=1e-1, xi=1.2, r_cut=rc, grid=(64, 64, 64), order=8, skin=0.5)
-        idx = neighbors.neighbor_fn(scene).allocate(x).idx
-        t = best_time(jax.jit(lambda x, i: ewald.real_space_velocity(x, i, box, 0.5, e, rc, -1.1, -0.4)), x, idx)
-        pairs = n * (n / L**3) * 4 / 3 * math.pi * scene.list_cutoff**3
-        rows.append(dict(kind="real", r_cut=rc, seconds=t, pairs=pairs, slots=int(idx.size)))
-    mesh = []
-    for p in (4, 6, 8):
-        for K in (24, 32, 48, 64):
-            f = jax.jit(lambda x: ewald.reciprocal_velocity(x, box, 0.5, e, (K, K, K), p, -1.1, -0.4))
-            mesh.append(dict(order=p, K=K, seconds=best_time(f, x)))
-    A = np.array([[n * r["order"] ** 3, r["K"] ** 3, 1.0] for r in mesh])
-    b = np.array([r["seconds"] for r in mesh])
-    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
-    pair_ns = float(np.median([r["seconds"] / r["pairs"] for r in rows]) * 1e9)
-    from environment import describe
-    result = dict(environment=describe("float64"), pair_ns=pair_ns, stencil_ns=float(coef[0] * 1e9), grid_ns=float(coef[1] * 1e9),
-                  overhead_us=float(coef[2] * 1e6), real=rows, mesh=mesh)
-    print(json.dumps({k: v for k, v in result.items() if k.endswith(("ns", "us"))}, indent=1))
-    os.makedirs(os.path.join(os.path.dirname(__file__), "results"), exist_ok=True)
-    with open(os.path.join(os.path.dirname(__file__), "results", "cost_constants.json"), "w") as f:
-        json.dump(result, f, indent=1)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args()
+    hostmemory.reuse_large_blocks()
+    programs, units = {}, {}
+    c_s, c_t = Scene.from_phi(100, memory.PHI).kernel_coefficients
+    for n in args.n:
+        box = (memory.box_length(n),) * 3
+        x = jnp.asarray(np.load(memory.positions_file(n, lattice=False)))
+        seen = set()
+        for tol in TOLS:
+            for cand in candidates(n, box, tol, c_s, c_t):
+                if cand[:1] + cand[2:] in seen:
+                    continue
+                seen.add(cand[:1] + cand[2:])
+                for name, f, fargs, u in parts(n, x, box, cand, c_s, c_t):
+                    programs[name], units[name] = (f, fargs), dict(u, n=n, xi=cand[0], r_cut=cand[1],
+                                                                   grid=list(cand[2]), order=cand[3])
+    times = interleaved_times(programs, args.rounds)
+    rows = [dict(units[k], part=k.rsplit(" ", 1)[1], name=k, median_seconds=statistics.median(v),
+                 best_seconds=min(v), seconds=v) for k, v in times.items()]
+    constants = fit(rows)
+    in_use = dict(pair_ns=tuning.COST_PAIR_NS, stencil_row_ns=tuning.COST_STENCIL_ROW_NS,
+                  stencil_size_exponent=tuning.STENCIL_SIZE_EXPONENT, grid_ns=tuning.COST_GRID_NS,
+                  grid_size_exponent=tuning.GRID_SIZE_EXPONENT)
+    for r in rows:
+        if r["part"] == "total":
+            r["model_seconds"], r["model_in_use_seconds"] = model_seconds(r, constants), model_seconds(r, in_use)
+            print(f"{r['name']}: measured {1e3 * r['median_seconds']:.2f} ms, model {1e3 * r['model_seconds']:.2f} "
+                  f"(in use {1e3 * r['model_in_use_seconds']:.2f})")
+    print("fitted", constants)
+    write_json(HERE / "results" / "cost_constants.json",
+               dict(environment=describe("float64"), phi=memory.PHI, tols=TOLS, rounds=args.rounds,
+                    malloc_reuses_large_blocks=True, in_use=in_use, fitted=constants, rows=rows))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ check included.
 Cases, interleaved and repeated (minimum): one jitted call per evaluation with the float64 mesh,
 the opt-in float32 mesh (ewald_sum's mesh_dtype), the previous per-point spreading and
 interpolation (ewald.py of commit BEFORE, loaded from git), the interpolation by z-rows (ewald.py
-of commit ROWS), the real space with jax.scipy's erfc (tensors.py of commit ERFC); and INSCAN
+of commit ROWS), the real space with jax.scipy's erfc (tensors.py of commit ERFC), today's code with
+the parameters tuning.py of commit TUNER chose (its cost model, with its own neighbour list); and INSCAN
 evaluations inside one lax.scan (per evaluation), as a run's steps meet them. Two phases in one process: first glibc
 malloc's default, then dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets),
 which keeps XLA's per-call temporaries in the heap instead of faulting them in afresh. The setting
@@ -33,7 +34,10 @@ BEFORE = "c241aec"
 ROWS = "0148038"
 #: The last commit whose real space calls jax.scipy.special.erfc and exp (its ewald.py is today's).
 ERFC = "d446aaa"
+#: The last commit whose tuner priced a pair at 46 ns and a mesh point at 22 ns, whatever the mesh size.
+TUNER = "d6551f8"
 IN_SCAN = "float64 mesh, in a scan (per evaluation)"
+TUNED_THEN = f"float64 mesh, parameters tuned by {TUNER}"
 
 
 def _with_tensors_of(commit):
@@ -43,10 +47,18 @@ def _with_tensors_of(commit):
     return module
 
 
-def _programs(scene):
-    c_s, c_t = scene.kernel_coefficients
+def scene_tuned_then():
+    """The scene with the Ewald parameters that tuning.py of commit TUNER chose."""
+    today = Scene.create(N, (L, L, L), tol=TOL)
+    c = module_at_commit("dipjax/tuning.py", TUNER).choose_ewald(N, (L, L, L), TOL, *today.kernel_coefficients,
+                                                                 today.short_range_cutoff, today.skin)
+    return Scene.create(N, (L, L, L), tol=TOL, xi=c.xi, r_cut=c.r_cut, grid=c.grid, order=c.order)
 
-    def velocity_of(mesh_dtype, module=ewald):
+
+def _programs(scene, x):
+    def velocity_of(mesh_dtype, module=ewald, scene=scene):
+        c_s, c_t = scene.kernel_coefficients
+
         def velocity(pos, nbrs):
             nbrs = nbrs.update(pos)
             return module.ewald_sum(pos, nbrs.idx, scene.box, scene.xi, scene.field, scene.r_cut, scene.grid,
@@ -63,7 +75,12 @@ def _programs(scene):
             return (x + 1e-9 * u, nbrs), None  # a new configuration each step: nothing is loop-invariant
         return jax.lax.scan(body, (pos, nbrs), None, length=INSCAN)[0]
 
+    then = scene_tuned_then()
+    nbrs_then = neighbors.neighbor_fn(then).allocate(x)
+    tuned_then = jax.jit(velocity_of(jnp.float64, scene=then))
+
     return {"float64 mesh": jax.jit(one), "float32 mesh": jax.jit(velocity_of(jnp.float32)),
+            TUNED_THEN: lambda pos, nbrs: tuned_then(pos, nbrs_then),  # its own list (its r_cut)
             f"float64 mesh, per-point stencil ({BEFORE})":
                 jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
             f"float64 mesh, interpolation by z-rows ({ROWS})":
@@ -98,7 +115,7 @@ def main():
     scene = Scene.create(N, (L, L, L), tol=TOL)
     x = jnp.asarray(packing.random_packing(N, (L, L, L), seed=11))
     nbrs = neighbors.neighbor_fn(scene).allocate(x)
-    cases = _programs(scene)
+    cases = _programs(scene, x)
     phases = under_both_malloc_settings(lambda: _phase(cases, x, nbrs))
     u64, u32, before = (cases[k](x, nbrs)[0] for k in list(cases)[:3])
     rel = lambda u: float(jnp.sqrt(jnp.mean((u64 - u) ** 2) / jnp.mean(u64**2)))  # noqa: E731

@@ -166,7 +166,8 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     """Mesh (reciprocal-space) part of the Ewald sum; positions (N, 3) -> (N, 3).
 
     Up to STENCIL_BLOCK_CPU (on accelerators _ACCELERATOR) spheres spreading and interpolation run
-    at once; beyond, block by block (lax.scan / lax.map).
+    at once; beyond, block by block (lax.scan / lax.map), the spheres in mesh-cell order (at N = 1e4 /
+    1e5 0.93x / 0.85x the time in their own order).
     """
     dtype = positions.dtype
     scale = grid[0] * grid[1] * grid[2] / (box[0] * box[1] * box[2])
@@ -177,7 +178,9 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
         fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
         return _interpolate(fields, positions, box, grid, order) * scale
 
-    blocks, real = neighbors.padded_blocks(positions, _stencil_block())  # pads with copies of sphere 0
+    # In mesh-cell order, each block's stencils share cache lines of a mesh that outgrows the caches.
+    in_cell_order = mesh_cell_order(positions, box, grid)
+    blocks, real = neighbors.padded_blocks(positions[in_cell_order], _stencil_block())  # pads with copies
 
     def add_block(charge, block):
         x, mask = block
@@ -186,7 +189,15 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     charge = jax.lax.scan(add_block, empty, (blocks, real))[0]
     fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
     gathered = jax.lax.map(lambda x: _interpolate(fields, x, box, grid, order), blocks)
-    return gathered.reshape(-1, 3)[:n] * scale
+    return jnp.zeros((n, 3), dtype).at[in_cell_order].set(gathered.reshape(-1, 3)[:n] * scale)
+
+
+def mesh_cell_order(positions, box, grid):
+    """The permutation (N,) int32 that sorts the spheres, positions (N, 3) wrapped into box, by the
+    mesh cell holding them (x slowest, as the mesh is laid out)."""
+    cell = jnp.floor(positions / box * jnp.asarray(grid, positions.dtype)).astype(jnp.int32)
+    cell = jnp.clip(cell, 0, jnp.asarray(grid, jnp.int32) - 1)
+    return jnp.argsort((cell[:, 0] * grid[1] + cell[:, 1]) * grid[2] + cell[:, 2])
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):
@@ -314,51 +325,83 @@ def periodic_sums_fn(box, n, tol=1e-6, dtype="float64"):
 #: A posteriori mesh check: the reference mesh is this much finer per axis, at spline order 8 (its
 #: own error is orders of magnitude below the tuned mesh's, so the difference measures the latter).
 CHECK_REFINEMENT = 1.5
+#: Rounds of measure-and-retune in retune_for: a correction measured at one cutoff or grid need not
+#: hold at the next (on a lattice the real-space error jumps at its neighbour shells).
+RETUNE_ROUNDS = 3
 
 
 def retune_for(positions, scene: Scene) -> Scene:
     """A posteriori check of the tuned parameters on a configuration, and a retune where it fails.
 
     The tuner's estimates assume a random hard-sphere suspension: its RMS velocity turns the relative
-    `scene.tol` into an absolute error budget, and the mesh error is an estimate. Ordered or confined
-    configurations (a slightly perturbed lattice, spheres between walls) move far slower, because the
-    sums nearly cancel, and coarse meshes can err more than estimated. This evaluates the velocities
-    once at positions (N, 3) and once more with a finer mesh; where the error predicted at the measured
-    RMS velocity, with the measured mesh error, exceeds tol, it returns the scene retuned with the
-    measured values (predicted_error refers to them), else the scene unchanged. A retuned scene may
-    have a larger list cutoff: rebuild the neighbour list.
+    `scene.tol` into an absolute error budget, and the error estimates integrate over a uniform
+    density. Ordered or confined configurations (a slightly perturbed lattice, spheres between walls)
+    move far slower, because the sums nearly cancel; on a lattice the real-space error sits in the
+    neighbour shells just beyond r_cut, and coarse meshes can err more than estimated. This evaluates
+    the velocities at positions (N, 3) once, once with a finer mesh and once with the largest
+    real-space cutoff the box admits; where the error predicted at the measured RMS velocity, with
+    the measured mesh and real-space errors, exceeds tol, it retunes with the measured values and
+    checks again, up to RETUNE_ROUNDS times, and returns the first retuned scene that passes, else the
+    last (its predicted_error is the one predicted from the measured values, > tol only if none
+    passed); a scene that passes at once is returned unchanged. A retuned scene may have a larger
+    list cutoff: rebuild the neighbour list.
     """
     if not scene.far_field:
         return scene
     c_s, c_t = scene.kernel_coefficients
     box = tuple(float(b) for b in np.asarray(scene.box))
     x = jnp.asarray(positions, scene.real_dtype)
+    assumed = tuning.assumed_velocity_rms(scene.n, box, c_s, c_t)
+    mesh_factor = real_factor = 1.0
+    current = scene
+    for retunes in range(RETUNE_ROUNDS + 1):
+        measured, mesh_measured, real_measured = _measured_errors(x, current)
+        scale = min(measured, assumed)
+        estimate = tuning.evaluate_choice(current.n, box, float(current.xi), current.r_cut, current.grid,
+                                          current.order, c_s, c_t, velocity_rms=scale)
+        # estimates carry tuning.SAFETY; compare the measured errors with the bare estimates
+        mesh_factor = max(mesh_factor, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
+        if real_measured is not None:
+            real_factor = max(real_factor, real_measured * tuning.SAFETY / max(estimate.real_error, 1e-300))
+        predicted = _error_at(current, measured, mesh_factor, real_factor)
+        if predicted <= scene.tol or retunes == RETUNE_ROUNDS:
+            return current if current is scene else current.replace(predicted_error=predicted)
+        choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin, None,
+                                     scene.walls, scale, mesh_factor, real_factor)
+        current = scene.replace(xi=jnp.asarray(choice.xi, scene.real_dtype), r_cut=choice.r_cut, grid=choice.grid,
+                                order=choice.order, predicted_error=choice.predicted_error)
+
+
+def _measured_errors(x, scene: Scene):
+    """(RMS velocity, mesh error, real-space error) of the scene at positions x (N, 3), the errors
+    relative to that RMS: against a finer mesh (CHECK_REFINEMENT, order 8) and against the largest
+    real-space cutoff the box admits (None where that is not 5 % beyond r_cut)."""
     idx = neighbors.neighbor_fn(scene).allocate(x).idx
     u = np.asarray(jit_velocity(x, idx, scene))
     measured = float(np.sqrt(np.mean(np.sum(u**2, axis=1))))
-    assumed = tuning.assumed_velocity_rms(scene.n, box, c_s, c_t)
+
+    def relative_rms(v):
+        return float(np.sqrt(np.mean(np.sum((u - v) ** 2, axis=1)))) / measured
+
     fine_grid = tuple(tuning.fft_size(math.ceil(CHECK_REFINEMENT * k)) for k in scene.grid)
-    fine = np.asarray(jit_velocity(x, idx, scene.replace(grid=fine_grid, order=8)))
-    mesh_measured = float(np.sqrt(np.mean(np.sum((u - fine) ** 2, axis=1)))) / measured
-    scale = min(measured, assumed)
-    estimate = tuning.evaluate_choice(scene.n, box, float(scene.xi), scene.r_cut, scene.grid, scene.order,
-                                      c_s, c_t, velocity_rms=scale)
-    # estimates carry tuning.SAFETY; compare the measured mesh error with the bare estimate
-    mesh_factor = max(1.0, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
-    if _error_at(scene, measured, mesh_factor) <= scene.tol:
-        return scene
-    choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin, None,
-                                 scene.walls, scale, mesh_factor)
-    return scene.replace(xi=jnp.asarray(choice.xi, scene.real_dtype), r_cut=choice.r_cut, grid=choice.grid,
-                         order=choice.order, predicted_error=choice.predicted_error)
+    mesh = relative_rms(np.asarray(jit_velocity(x, idx, scene.replace(grid=fine_grid, order=8))))
+    box = np.asarray(scene.box)
+    periodic = box[:2] if scene.walls else box
+    # minimum image: the cutoff within half of every length, the list's within half of every periodic one
+    largest = min(float(np.min(box)) / 2.0, float(np.min(periodic)) / 2.0 - scene.skin) * (1.0 - 1e-9)
+    if largest < 1.05 * scene.r_cut:
+        return measured, mesh, None
+    wide = scene.replace(r_cut=largest)
+    real = relative_rms(np.asarray(jit_velocity(x, neighbors.neighbor_fn(wide).allocate(x).idx, wide)))
+    return measured, mesh, real
 
 
-def _error_at(scene: Scene, velocity_rms: float, mesh_factor: float = 1.0) -> float:
+def _error_at(scene: Scene, velocity_rms: float, mesh_factor: float = 1.0, real_factor: float = 1.0) -> float:
     """The scene's predicted relative error when the far-field velocities have this RMS."""
     box = tuple(float(b) for b in np.asarray(scene.box))
     return tuning.evaluate_choice(scene.n, box, float(scene.xi), scene.r_cut, scene.grid, scene.order,
                                   *scene.kernel_coefficients, velocity_rms=velocity_rms,
-                                  mesh_factor=mesh_factor).predicted_error
+                                  mesh_factor=mesh_factor, real_factor=real_factor).predicted_error
 
 
 def checked_for_run(positions, scene: Scene, idx) -> tuple[Scene, str | None]:

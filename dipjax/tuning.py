@@ -171,18 +171,26 @@ def fft_size(n: int) -> int:
         m += 1
 
 
-#: Measured costs in ns on the reference 2-core CPU (float64, jit): one listed pair of the Dense
-#: neighbour list (kernel evaluation; padding included), one B-spline stencil point (weights,
-#: spreading and the three-component gather together), one mesh point (influence function, one
-#: rfftn and three irfftn). See benchmarks/ewald_time_vs_error.py.
-COST_PAIR_NS, COST_STENCIL_NS, COST_GRID_NS = 46.0, 7.2, 22.0
+#: Cost model, measured on the reference 2-core CPU (float64, jit; benchmarks/calibrate_costs.py):
+#: ns per pair within the list cutoff (kernel evaluation, padding included); ns per stencil row of p
+#: points (weights, spreading and the three-component gather: one cache line or two, so a row costs
+#: about the same at p = 6 and 8); ns per mesh point (influence function, one rfftn and three
+#: irfftn). The last two are at a mesh of MESH_REFERENCE_POINTS and grow as powers of the mesh size:
+#: its fields outgrow the caches (a stencil row costs 4x more on a 270^3 mesh than on a 40^3 one).
+COST_PAIR_NS, COST_STENCIL_ROW_NS, COST_GRID_NS = 21.0, 37.0, 26.0
+STENCIL_SIZE_EXPONENT, GRID_SIZE_EXPONENT = 0.31, 0.15
+MESH_REFERENCE_POINTS = 1e5
+#: The splitting parameters xi (1/length) the tuner tries.
+XI_CANDIDATES = np.geomspace(0.15, 6.0, 30)
 
 
 def cost_model(n, n_density, list_cutoff, grid, order):
     """Predicted time of one velocity evaluation, in ns."""
     pairs = n * n_density * 4.0 / 3.0 * math.pi * list_cutoff**3
     points = grid[0] * grid[1] * grid[2]
-    return COST_PAIR_NS * pairs + COST_STENCIL_NS * n * order**3 + COST_GRID_NS * points
+    size = points / MESH_REFERENCE_POINTS
+    return (COST_PAIR_NS * pairs + COST_STENCIL_ROW_NS * n * order**2 * size**STENCIL_SIZE_EXPONENT
+            + COST_GRID_NS * points * size**GRID_SIZE_EXPONENT)
 
 
 def _smallest_r_cut(xi, budget, n_density, c_s, c_t):
@@ -229,7 +237,7 @@ def _coarsest_grid(xi, box, order, budget, n_density, c_s, c_t):
 
 @functools.lru_cache(maxsize=256)
 def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=None, walls=False,
-                 velocity_rms=None, mesh_factor=1.0):
+                 velocity_rms=None, mesh_factor=1.0, real_factor=1.0):
     """Cheapest (xi, r_cut, grid, order) predicted to reach relative RMS error `tol`.
 
     n: particles; box: (Lx, Ly, Lz) tuple; (c_s, c_t): kernel coefficients; min_list_cutoff: the
@@ -238,7 +246,8 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
     not periodic for short-range physics, so only the Ewald real-space cutoff (not the list cutoff)
     must fit within half of Lz; velocity_rms: the RMS velocity the relative error refers to (a
     measured one, see ewald.retune_for), else the hard-sphere estimate `assumed_velocity_rms`;
-    mesh_factor: multiplies the mesh estimate (a measured correction, see ewald.retune_for).
+    mesh_factor, real_factor: multiply the mesh and real-space estimates (measured corrections, see
+    ewald.retune_for).
     """
     volume = box[0] * box[1] * box[2]
     n_density = n / volume
@@ -247,8 +256,8 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
     orders = (order,) if order is not None else (4, 6, 8)
     list_room = min(box[:2]) if walls else min(box)
     best = None
-    for xi in np.geomspace(0.15, 6.0, 30):
-        r_cut = _smallest_r_cut(xi, budget, n_density, c_s, c_t)
+    for xi in XI_CANDIDATES:
+        r_cut = _smallest_r_cut(xi, budget / real_factor, n_density, c_s, c_t)
         list_cut = max(r_cut, min_list_cutoff) + skin
         # minimum image: the real-space sum needs r_cut within half of every box length, the list
         # (short-range physics) its cutoff within half of every periodic length
@@ -266,7 +275,7 @@ def choose_ewald(n, box, tol, c_s, c_t, min_list_cutoff=0.0, skin=0.0, order=Non
                          "real-space cutoff this tolerance needs; use a larger box or a looser tolerance")
     cost, xi, r_cut, grid, p = best
     return evaluate_choice(n, box, xi, r_cut, grid, p, c_s, c_t, cost=cost, velocity_rms=velocity_rms,
-                           mesh_factor=mesh_factor)
+                           mesh_factor=mesh_factor, real_factor=real_factor)
 
 
 def _scale(n_density, c_s, c_t):
@@ -282,12 +291,12 @@ def assumed_velocity_rms(n, box, c_s, c_t):
 
 
 def evaluate_choice(n, box, xi, r_cut, grid, order, c_s, c_t, cost=float("nan"), velocity_rms=None,
-                    mesh_factor=1.0):
-    """Predicted errors of given Ewald parameters, as an EwaldChoice (velocity_rms and mesh_factor as
+                    mesh_factor=1.0, real_factor=1.0):
+    """Predicted errors of given Ewald parameters, as an EwaldChoice (velocity_rms and the factors as
     in choose_ewald)."""
     n_density = n / (box[0] * box[1] * box[2])
     scale = _scale(n_density, c_s, c_t) if velocity_rms is None else float(velocity_rms)
-    real = real_space_error(xi, r_cut, n_density, c_s, c_t) / scale * SAFETY
+    real = real_space_error(xi, r_cut, n_density, c_s, c_t) / scale * SAFETY * real_factor
     mesh = mesh_error(xi, [L / k for L, k in zip(box, grid)], order, n_density, c_s, c_t) / scale * SAFETY
     mesh *= mesh_factor
     return EwaldChoice(xi=float(xi), r_cut=float(r_cut), grid=tuple(int(g) for g in grid), order=int(order),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import dipjax
+import benchmark_scripts
 from dipjax import Scene, analysis, cli, io, packing
 
 
@@ -337,12 +338,7 @@ def test_cli_input_checks_in_a_subprocess(run, tmp_path):
 
 def _coverage_benchmark():
     """benchmarks/coverage.py as a module."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(
-        "coverage_benchmark", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "coverage.py"))
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    return bench
+    return benchmark_scripts.load("coverage")
 
 
 @pytest.mark.slow

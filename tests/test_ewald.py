@@ -212,8 +212,23 @@ def test_blocked_spreading_matches_single_block(monkeypatch):
     whole = ewald.reciprocal_velocity(x, *args)
     for name in ("STENCIL_BLOCK_CPU", "STENCIL_BLOCK_ACCELERATOR"):  # 573 spheres -> 6 blocks of 96, 3 padded
         monkeypatch.setattr(ewald, name, 100)
-    blocked = ewald.reciprocal_velocity(x, *args)
+    blocked = ewald.reciprocal_velocity(x, *args)  # in mesh-cell order, put back in the spheres' order
     np.testing.assert_allclose(blocked, whole, rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(whole))))
+
+
+def test_mesh_cell_order_is_a_permutation_sorted_by_cell():
+    """ewald.mesh_cell_order: every sphere once, and their mesh cells (x slowest) in ascending order;
+    spheres on the box's upper faces (wrapped coordinate rounding to L) stay in the last cell."""
+    x = np.array(configuration(0.3))
+    x[0] = [L, L, L]  # a coordinate at the upper face, as jnp.mod can return for -tiny
+    grid = (24, 20, 30)
+    box = jnp.asarray([L, L, L])
+    order = np.asarray(ewald.mesh_cell_order(jnp.asarray(x), box, grid))
+    assert sorted(order.tolist()) == list(range(len(x)))
+    cell = np.minimum(np.floor(x[order] / L * np.array(grid)).astype(int), np.array(grid) - 1)
+    key = (cell[:, 0] * grid[1] + cell[:, 1]) * grid[2] + cell[:, 2]
+    assert np.all(np.diff(key) >= 0)
+    assert key[list(order).index(0)] == math.prod(grid) - 1
 
 
 # ---------- the contract on ordered and unusual configurations ----------
@@ -235,7 +250,10 @@ def _check_retuned(name, tol):
 
 def test_perturbed_fcc_is_detected_and_retuned():
     """Velocities on a near-lattice nearly cancel (RMS ~1/4 of a random suspension's): the tuned
-    parameters miss tol (measured 2.2e-4 at 1e-4), the check retunes and meets it."""
+    parameters miss tol (measured 1.7e-4 at 1e-4), the check retunes and meets it. The real-space
+    error sits in the neighbour shells just beyond r_cut (the 7th at 2.36 sqrt 7 = 6.24), which the
+    uniform-density estimate misses: a cutoff of 6.25 (a retune measuring the mesh error alone) left
+    1.25e-4 of it; the check measures it against the widest cutoff the box admits."""
     tuned, scene = _check_retuned("fcc_perturbed", 1e-4)
     assert (scene.xi, scene.grid, scene.order, scene.r_cut) != (tuned.xi, tuned.grid, tuned.order, tuned.r_cut)
 

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import benchmark_scripts
 from dipjax import Scene, ewald, neighbors, packing, tuning
 
 
@@ -47,3 +48,33 @@ def test_choice_is_predicted_within_tolerance_and_cheapest_of_its_neighbours(tol
 
 def test_fft_sizes():
     assert [tuning.fft_size(n) for n in (7, 17, 31, 97)] == [8, 18, 32, 100]
+
+
+def test_cost_calibration_recovers_its_constants_and_is_the_tuners_model():
+    """calibrate_costs.fit on times made from known constants returns them (exact power laws, so to
+    round-off: 1e-9), and its model of a candidate's total is tuning.cost_model with the constants
+    in use (one form in both places; 1e-12 relative, round-off of a few products)."""
+    bench = benchmark_scripts.load("calibrate_costs")
+    known = dict(pair_ns=18.0, stencil_row_ns=41.0, stencil_size_exponent=0.27, grid_ns=31.0, grid_size_exponent=0.2)
+    rows = []
+    for n in (1000, 10000):
+        for k in (32, 60, 125):
+            for p in (6, 8):
+                size = k**3 / tuning.MESH_REFERENCE_POINTS
+                pairs = 77.0 * n * (1 + k / 100)
+                rows += [dict(part="real", n=n, grid=[k] * 3, order=p, pairs=pairs, median_seconds=1e-9 * known["pair_ns"] * pairs),
+                         dict(part="stencil", n=n, grid=[k] * 3, order=p, median_seconds=1e-9 * known["stencil_row_ns"]
+                              * n * p**2 * size ** known["stencil_size_exponent"]),
+                         dict(part="mesh", n=n, grid=[k] * 3, order=p, median_seconds=1e-9 * known["grid_ns"]
+                              * k**3 * size ** known["grid_size_exponent"])]
+    fitted = bench.fit(rows)
+    for key, value in known.items():
+        assert fitted[key] == pytest.approx(value, rel=1e-9), key
+    in_use = dict(pair_ns=tuning.COST_PAIR_NS, stencil_row_ns=tuning.COST_STENCIL_ROW_NS,
+                  stencil_size_exponent=tuning.STENCIL_SIZE_EXPONENT, grid_ns=tuning.COST_GRID_NS,
+                  grid_size_exponent=tuning.GRID_SIZE_EXPONENT)
+    n, density, list_cutoff, grid, p = 5000, 0.07, 6.3, (72, 72, 80), 6
+    pairs = n * density * 4.0 / 3.0 * math.pi * list_cutoff**3
+    total = dict(n=n, order=p, pairs=pairs, points=math.prod(grid))
+    assert bench.model_seconds(total, in_use) == pytest.approx(
+        1e-9 * tuning.cost_model(n, density, list_cutoff, grid, p), rel=1e-12)
