@@ -3,7 +3,7 @@
 Cases: a perturbed fcc lattice (N = 864, L = 20, displacements 0.05 a), flat boxes between walls
 (chi = 0.25 and 0.5, N = 200, phi = 0.1), a dilute suspension (phi = 0.01) and a box of aspect
 ratio 4, each at tol 1e-4 and 1e-6, with the tuner's parameters and after ewald.retune_for (the a
-posteriori check of the velocity scale and the mesh error). The reference is tests/ewald_reference.py (structure factors).
+posteriori check of the velocity scale, the mesh error and the real-space error). The reference is tests/ewald_reference.py (structure factors).
 Writes benchmarks/results/accuracy_unusual.json.
 """
 import json
