@@ -76,6 +76,16 @@ def velocity_inputs(n):
     return scene, x, neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
 
 
+def step_velocity(x, nbrs, scene):
+    """The velocity (N, 3) a step evaluates (integrate.step): far field plus the near field over the
+    list's near pairs. Without them mobility.velocity searches the whole list for the pairs closer than
+    4, which at N = 1e5 took 289-316 ms against 112-116 ms over the near list (1e3: 1.25-1.41 against
+    1.01-1.30 ms), a cost a run never pays."""
+    from dipjax import mobility
+
+    return mobility.velocity_and_near_pairs(x, nbrs.idx, scene, mobility.near_list(nbrs))[0]
+
+
 def child(n, path, reused_blocks=False):
     stages = {}
     t0 = time.perf_counter()
@@ -89,7 +99,7 @@ def child(n, path, reused_blocks=False):
     import jax.numpy as jnp
     import numpy as np
 
-    from dipjax import integrate, mobility, neighbors
+    from dipjax import integrate, neighbors
     from dipjax.scene import Scene
 
     stages["import"] = {"seconds": time.perf_counter() - t0, "peak_rss_gb": rss_gb()}
@@ -103,14 +113,14 @@ def child(n, path, reused_blocks=False):
     stages["neighbour_list"] = {"seconds": time.perf_counter() - t, "peak_rss_gb": rss_gb(),
                                     "max_occupancy": int(nbrs.max_occupancy), "cell_capacity": nbrs.cell_list_capacity,
                                     "overflow": bool(nbrs.did_buffer_overflow)}
-    velocity = jax.jit(mobility.velocity)
+    velocity = jax.jit(step_velocity)
     t = time.perf_counter()
-    jax.block_until_ready(velocity(x, nbrs.idx, scene))
+    jax.block_until_ready(velocity(x, nbrs, scene))
     first = time.perf_counter() - t
     calls = []
     for _ in range(VELOCITY_CALLS if n <= 100_000 else 1):  # one call is ~40 s at 1e6
         t = time.perf_counter()
-        u = jax.block_until_ready(velocity(x, nbrs.idx, scene))
+        u = jax.block_until_ready(velocity(x, nbrs, scene))
         calls.append(time.perf_counter() - t)
     stages["velocity"] = {"first_call_seconds": first, "seconds": min(calls), "calls_seconds": calls,
                           "peak_rss_gb": rss_gb(), "rms": float(jnp.sqrt(jnp.mean(jnp.sum(u * u, axis=1))))}
@@ -166,7 +176,7 @@ def main():
         runs[str(n)] = row
         print(json.dumps({k: row.get(k) for k in ("n", "peak_rss_gb", "failed", "wall_seconds")}), flush=True)
         out.update({"task": f"peak resident memory (ru_maxrss, fresh process per N) and time; phi={PHI}, tol={TOL}, "
-                            "float64, near field on; stages: import, Scene, list allocation, velocity, one step",
+                            "float64, near field on; stages: import, Scene, list allocation, velocity (step_velocity: the one a step evaluates), one step",
                     "target": "peak < 2 GB at N = 1e5", "environment": describe("float64"),
                     key: sorted(runs.values(), key=lambda r: r["n"])})
         ok = [r for r in out[key] if not r.get("failed") and 1000 <= r["n"] <= 100000]

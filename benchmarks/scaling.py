@@ -2,9 +2,10 @@
 
 memory.py times each N in its own fresh process (it must, for ru_maxrss), so its cost exponent
 mixes the machine's speed at different minutes: here single processes a minute apart ran the same
-N = 1e4 evaluation at 105-118 ms and at 180-193 ms. This script compiles mobility.velocity (far
-field and near field, phi 0.3, tol 1e-4, float64, dipjax.hostmemory.reuse_large_blocks() as the
-`dipjax` command sets it) for every N and calls them in turn, round after round (the order
+N = 1e4 evaluation at 105-118 ms and at 180-193 ms. This script compiles the velocity a step
+evaluates (memory.step_velocity: far field, and the near field over the list's near pairs; until
+2026-12-25 mobility.velocity, which searches the whole list for them; phi 0.3, tol 1e-4, float64,
+dipjax.hostmemory.reuse_large_blocks() as the `dipjax` command sets it) for every N and calls them in turn, round after round (the order
 reversed every other round), so slow minutes hit every N alike. The exponent is the least-squares
 slope of log(time) against log(N), from the fastest call per N and from the median.
 Positions are memory.py's cached random packings. With --baseline-commit C the same velocity is
@@ -15,6 +16,7 @@ Writes benchmarks/results/scaling.json.
     python benchmarks/scaling.py [--n 1000 10000 100000] [--rounds 8] [--baseline-commit C]
 """
 import argparse
+import functools
 import json
 import pathlib
 import statistics
@@ -35,7 +37,7 @@ from environment import describe, interleaved_times, module_at_commit, paired_me
 
 def program(n):
     scene, x, nbrs = memory.velocity_inputs(n)
-    return jax.jit(mobility.velocity), (x, nbrs.idx, scene)
+    return jax.jit(memory.step_velocity), (x, nbrs, scene)
 
 
 def baseline_program(n, ewald_then, tuning_then):
@@ -48,9 +50,11 @@ def baseline_program(n, ewald_then, tuning_then):
     c = tuning_then.choose_ewald(n, box, memory.TOL, *today.kernel_coefficients, today.short_range_cutoff, today.skin)
     scene = Scene.create(n, box, tol=memory.TOL, xi=c.xi, r_cut=c.r_cut, grid=c.grid, order=c.order, skin=today.skin)
     nbrs = neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
-    velocity = jax.jit(lambda x, idx, scene: mobility._combined(x, idx, scene, ewald_then.velocity,
-                                                                mobility._near_field)[0])
-    return velocity, (x, nbrs.idx, scene)
+    def velocity(x, nbrs, scene):
+        near = functools.partial(mobility._near_field, near=mobility.near_list(nbrs))
+        return mobility._combined(x, nbrs.idx, scene, ewald_then.velocity, near)[0]
+
+    return jax.jit(velocity), (x, nbrs, scene)
 
 
 def exponent(ns, seconds):
