@@ -193,7 +193,7 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
 
 
 def mesh_cell_order(positions, box, grid):
-    """The permutation (N,) int32 that sorts the spheres, positions (N, 3) wrapped into box, by the
+    """The permutation (N,) of integers that sorts the spheres, positions (N, 3) wrapped into box, by the
     mesh cell holding them (x slowest, as the mesh is laid out)."""
     cell = jnp.floor(positions / box * jnp.asarray(grid, positions.dtype)).astype(jnp.int32)
     cell = jnp.clip(cell, 0, jnp.asarray(grid, jnp.int32) - 1)
@@ -328,6 +328,8 @@ CHECK_REFINEMENT = 1.5
 #: Rounds of measure-and-retune in retune_for: a correction measured at one cutoff or grid need not
 #: hold at the next (on a lattice the real-space error jumps at its neighbour shells).
 RETUNE_ROUNDS = 3
+#: Measured errors below this fraction of tol leave the estimates uncorrected.
+NEGLIGIBLE = 1e-3
 
 
 def retune_for(positions, scene: Scene) -> Scene:
@@ -342,8 +344,9 @@ def retune_for(positions, scene: Scene) -> Scene:
     real-space cutoff the box admits; where the error predicted at the measured RMS velocity, with
     the measured mesh and real-space errors, exceeds tol, it retunes with the measured values and
     checks again, up to RETUNE_ROUNDS times, and returns the first retuned scene that passes, else the
-    last (its predicted_error is the one predicted from the measured values, > tol only if none
-    passed); a scene that passes at once is returned unchanged. A retuned scene may have a larger
+    last (also where the corrected estimates fit no parameters in the box); its predicted_error is
+    the one predicted from the measured values, > tol only if none passed. A scene that passes at
+    once is returned unchanged. A retuned scene may have a larger
     list cutoff: rebuild the neighbour list.
     """
     if not scene.far_field:
@@ -359,15 +362,20 @@ def retune_for(positions, scene: Scene) -> Scene:
         scale = min(measured, assumed)
         estimate = tuning.evaluate_choice(current.n, box, float(current.xi), current.r_cut, current.grid,
                                           current.order, c_s, c_t, velocity_rms=scale)
-        # estimates carry tuning.SAFETY; compare the measured errors with the bare estimates
-        mesh_factor = max(mesh_factor, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
-        if real_measured is not None:
+        # estimates carry tuning.SAFETY; compare the measured errors with the bare estimates, where
+        # they matter (a difference far below tol may be round-off, against an estimate near zero)
+        if mesh_measured > NEGLIGIBLE * scene.tol:
+            mesh_factor = max(mesh_factor, mesh_measured * tuning.SAFETY / max(estimate.mesh_error, 1e-300))
+        if real_measured is not None and real_measured > NEGLIGIBLE * scene.tol:
             real_factor = max(real_factor, real_measured * tuning.SAFETY / max(estimate.real_error, 1e-300))
         predicted = _error_at(current, measured, mesh_factor, real_factor)
         if predicted <= scene.tol or retunes == RETUNE_ROUNDS:
             return current if current is scene else current.replace(predicted_error=predicted)
-        choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin, None,
-                                     scene.walls, scale, mesh_factor, real_factor)
+        try:
+            choice = tuning.choose_ewald(scene.n, box, scene.tol, c_s, c_t, scene.short_range_cutoff, scene.skin,
+                                         None, scene.walls, scale, mesh_factor, real_factor)
+        except ValueError:  # the corrected estimates fit no parameters in this box: keep the best so far
+            return current.replace(predicted_error=predicted)
         current = scene.replace(xi=jnp.asarray(choice.xi, scene.real_dtype), r_cut=choice.r_cut, grid=choice.grid,
                                 order=choice.order, predicted_error=choice.predicted_error)
 

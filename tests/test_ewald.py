@@ -258,6 +258,22 @@ def test_perturbed_fcc_is_detected_and_retuned():
     assert (scene.xi, scene.grid, scene.order, scene.r_cut) != (tuned.xi, tuned.grid, tuned.order, tuned.r_cut)
 
 
+def test_retune_that_fits_no_parameters_keeps_the_scene_and_says_so(monkeypatch):
+    """Where the measured corrections leave the tuner nothing that fits the box (choose_ewald raises),
+    retune_for keeps the parameters it has and reports the error predicted from its measurements,
+    which exceeds tol on the perturbed fcc (1.7e-4 measured at tol 1e-4), instead of failing a run."""
+    x, box, walls, _ = unusual("fcc_perturbed")
+    tuned = Scene.create(x.shape[0], box, tol=1e-4, walls=walls)
+
+    def fits_nothing(*args, **kwargs):
+        raise ValueError("no Ewald parameters reach tol")
+
+    monkeypatch.setattr(ewald.tuning, "choose_ewald", fits_nothing)
+    kept = ewald.retune_for(x, tuned)
+    assert (kept.xi, kept.r_cut, kept.grid, kept.order) == (tuned.xi, tuned.r_cut, tuned.grid, tuned.order)
+    assert kept.predicted_error > kept.tol > tuned.predicted_error
+
+
 def test_flat_box_between_walls_reaches_tolerance():
     """chi = 0.5 (Lz = 4; chi = 0.25 is in the slow matrix): the list cutoff exceeds Lz / 2, which is
     allowed with walls (z is not periodic for short-range physics); Ewald real space stays within it."""
