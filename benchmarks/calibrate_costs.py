@@ -13,6 +13,7 @@ be checked. Writes benchmarks/results/cost_constants.json.
     python benchmarks/calibrate_costs.py [--n 1000 10000] [--rounds 5]
 """
 import argparse
+import functools
 import math
 import pathlib
 import statistics
@@ -24,7 +25,7 @@ jax.config.update("jax_enable_x64", True)  # float64, the default Scene dtype
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dipjax import Scene, ewald, hostmemory, integrate, neighbors, tuning  # noqa: E402
+from dipjax import Scene, ewald, hostmemory, integrate, neighbors, tensors, tuning  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -56,7 +57,9 @@ def candidates(n, box, tol, c_s, c_t):
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def memory_skin():
+    """The list skin of memory.py's scenes (built once: a Scene runs the tuner)."""
     return Scene.from_phi(100, memory.PHI).skin
 
 
@@ -129,7 +132,7 @@ def main():
     args = ap.parse_args()
     hostmemory.reuse_large_blocks()
     programs, units = {}, {}
-    c_s, c_t = Scene.from_phi(100, memory.PHI).kernel_coefficients
+    c_s, c_t = tensors.kernel_coefficients(dep=True, icep=True)  # memory.py's scenes: both mechanisms
     for n in args.n:
         box = (memory.box_length(n),) * 3
         x = jnp.asarray(np.load(memory.positions_file(n, lattice=False)))
