@@ -144,7 +144,7 @@ def _interpolate(fields_padded, positions, box, grid, order):
 
 #: Spheres per block of spreading and interpolation, on CPU and on accelerators: bounds the stencil
 #: arrays (N p^3 rows and weights) so that memory stays linear in the mesh, not in N p^3, for N ~ 1e5;
-#: on CPU also sized for the cache (neighbors.PAIR_ROW_BLOCK_CPU).
+#: on CPU also sized for the cache (benchmarks/blocks.py).
 STENCIL_BLOCK_CPU, STENCIL_BLOCK_ACCELERATOR = 1024, 8192
 
 

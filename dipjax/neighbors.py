@@ -487,12 +487,12 @@ def compact(idx, mask, k: int, n: int | None = None):
     return out.reshape(rows, k + 1)[:, :k], overflow
 
 
-#: Rows of a pair sum evaluated at once (map_row_blocks), on CPU and on accelerators. Blocks bound
-#: the (rows, M) pair arrays (1.1 GB for the real space, 0.8 GB for the near field at N = 1e5
-#: unblocked). On CPU, blocks that stay in cache are also faster: with these and STENCIL_BLOCK_CPU
-#: the velocity took 0.82-0.93x the time of blocks of 16384 / 8192 at N = 2.5e3-1e5 and the same
-#: below (benchmarks/blocks.py); an accelerator wants the whole width at once.
-PAIR_ROW_BLOCK_CPU, PAIR_ROW_BLOCK_ACCELERATOR = 2048, 16384
+#: Pair-sum blocks (map_row_blocks): on CPU at most PAIR_BLOCK_SLOTS_CPU slots (rows x M) at once, on
+#: accelerators PAIR_ROW_BLOCK_ACCELERATOR rows. Blocks bound the (rows, M) pair arrays (1.1 GB for the
+#: real space, 0.8 GB for the near field at N = 1e5 unblocked). On CPU, blocks whose pair arrays stay in
+#: the 1 MB L2 cache are also faster: 2^16 slots took 0.63x / 0.62x the real-space time of 2048-row
+#: blocks (465k slots) at N = 1e4 / 1e5, M = 227 (benchmarks/blocks.py).
+PAIR_BLOCK_SLOTS_CPU, PAIR_ROW_BLOCK_ACCELERATOR = 65536, 16384
 
 
 def block_size(cpu: int, accelerator: int) -> int:
@@ -520,12 +520,13 @@ def padded_blocks(array, most: int, fill=None):
 
 def map_row_blocks(fn, positions, idx):
     """fn(rows (b, 3), idx_rows (b, M)) -> (b, k) (or a pytree of (b, ...) arrays), over blocks of
-    at most PAIR_ROW_BLOCK_CPU (or _ACCELERATOR) rows; returns (N, k) (the same pytree with N rows).
+    at most PAIR_BLOCK_SLOTS_CPU // M rows (on accelerators PAIR_ROW_BLOCK_ACCELERATOR); returns (N, k)
+    (the same pytree with N rows).
 
     Up to one block's rows it is fn(positions, idx); beyond, a lax.map over even_blocks (the last
     padded with empty rows, whose outputs are dropped)."""
     n = idx.shape[0]
-    most = block_size(PAIR_ROW_BLOCK_CPU, PAIR_ROW_BLOCK_ACCELERATOR)
+    most = block_size(max(1, PAIR_BLOCK_SLOTS_CPU // max(idx.shape[1], 1)), PAIR_ROW_BLOCK_ACCELERATOR)
     if n <= most:
         return fn(positions, idx)
     rows, _ = padded_blocks(positions, most)

@@ -126,8 +126,9 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         return np.asarray(real), np.asarray(jax.jit(lambda: mobility.near_field_velocity(x, idx, scene))())
 
     whole = sums()
-    for name in ("PAIR_ROW_BLOCK_CPU", "PAIR_ROW_BLOCK_ACCELERATOR"):  # 100 rows -> 3 blocks of 34, 2 padded
-        monkeypatch.setattr(neighbors, name, 40)
+    # 100 rows -> 3 blocks of 34, 2 padded (on CPU blocks are counted in slots: 40 rows of the list)
+    monkeypatch.setattr(neighbors, "PAIR_BLOCK_SLOTS_CPU", 40 * idx.shape[1])
+    monkeypatch.setattr(neighbors, "PAIR_ROW_BLOCK_ACCELERATOR", 40)
     for blocked, one in zip(sums(), whole):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
