@@ -26,6 +26,9 @@ import os
 
 #: Blocks up to this size (bytes) come from the heap and are kept there after free (1 GiB).
 REUSE_UP_TO = 1 << 30
+#: The largest mmap threshold glibc's adaptive rule reaches on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX):
+#: a program whose temporaries stay below it keeps them in the heap under malloc's defaults.
+GLIBC_MMAP_THRESHOLD_MAX = 32 << 20
 #: glibc's mallopt parameter numbers (malloc.h).
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 #: Environment variables through which the user sets the thresholds before Python starts, and the

@@ -57,8 +57,12 @@ SUB_LIST_MARGIN = 1.3
 SUB_LIST_EXTRA = 4
 
 #: Candidate entries (rows x candidates per row) built at once: bounds the build's working memory
-#: (a few arrays of this many 8-byte entries) independently of N.
-BUILD_BLOCK_ENTRIES = 1 << 21
+#: (a few arrays of this many 8-byte entries) independently of N. A program that can rebuild holds
+#: it as temporaries: with 2^21 (before 2026-12-25) N = 1000's velocity-with-list-check program held
+#: 33.8 MB, above glibc's largest mmap threshold (32 MB), so under malloc's defaults every call
+#: mapped and faulted its temporaries afresh (12.1 ms a call against 5.2 ms with 2^18 and 14.7 MB);
+#: builds take the same time (N = 1e3, 1e5) or less (0.86x at 1e4).
+BUILD_BLOCK_ENTRIES = 1 << 18
 
 
 def sub_list_width(capacity: int, cutoff: float, list_cutoff: float) -> int:

@@ -215,7 +215,7 @@ def _decompress(x: np.ndarray, geo: _Geometry, d_start: float, d_end: float, cle
     x = x.copy()
     skin = 1.0
     lz = geo.box[2]
-    x_ref = pairs = None
+    x_ref = pairs = d_list = None
     for it in range(2 * iters):
         d = d_end + (d_start - d_end) * max(0.0, 1.0 - it / iters) ** 2
         # The list holds pairs within d_list; it stays complete while no sphere has moved more

@@ -201,3 +201,22 @@ def test_compact_keeps_masked_neighbours_in_order(k, width):
         want[r, :len(kept)] = kept
     assert np.array_equal(np.asarray(got), want)
     assert bool(overflow) == bool((mask.sum(axis=1) > k).any())
+
+
+def test_a_small_velocity_program_keeps_its_temporaries_under_mallocs_mmap_ceiling():
+    # A jitted velocity with its list check holds the list build's working memory as temporaries (the
+    # rebuild is a branch). At N = 1000, L = 20 (all-pairs build) that was 33.8 MB with 2^21-entry build
+    # blocks: above glibc's largest adaptive mmap threshold, so under malloc's defaults every call mapped
+    # and faulted them afresh (2.3x the time). XLA's buffer assignment, not timing, decides it.
+    from dipjax import Scene, ewald, hostmemory, packing
+
+    scene = Scene.create(1000, (20.0, 20.0, 20.0), tol=1e-4)
+    x = jnp.asarray(packing.pack(scene, seed=0))
+    nbrs = neighbors.neighbor_fn(scene).allocate(x)
+
+    def velocity(x, nbrs):
+        nbrs = nbrs.update(x)
+        return ewald.velocity(x, nbrs.idx, scene), nbrs
+
+    temporaries = jax.jit(velocity).lower(x, nbrs).compile().memory_analysis().temp_size_in_bytes
+    assert temporaries < hostmemory.GLIBC_MMAP_THRESHOLD_MAX, temporaries
