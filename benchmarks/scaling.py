@@ -9,8 +9,8 @@ dipjax.hostmemory.reuse_large_blocks() as the `dipjax` command sets it) for ever
 reversed every other round), so slow minutes hit every N alike. The exponent is the least-squares
 slope of log(time) against log(N), from the fastest call per N and from the median.
 Positions are memory.py's cached random packings. With --baseline-commit C the same velocity is
-also timed with dipjax/ewald.py and dipjax/tuning.py as they were at commit C (its tuner's choice,
-its mesh code; the near field today's), beside today's, with the paired median of their ratio per N.
+also timed with dipjax/ewald.py, dipjax/tuning.py and the pair-sum blocks of dipjax/neighbors.py as they
+were at commit C (its tuner's choice, its mesh and real-space code; the near field today's), beside today's, with the paired median of their ratio per N.
 Writes benchmarks/results/scaling.json.
 
     python benchmarks/scaling.py [--n 1000 10000 100000] [--rounds 8] [--baseline-commit C]
@@ -71,6 +71,8 @@ def main():
     programs = {str(n): program(n) for n in args.n}
     if args.baseline_commit:
         ewald_then = module_at_commit("dipjax/ewald.py", args.baseline_commit)
+        # its pair-sum blocks too (neighbors.map_row_blocks; the near field's are today's)
+        ewald_then.neighbors = module_at_commit("dipjax/neighbors.py", args.baseline_commit)
         tuning_then = module_at_commit("dipjax/tuning.py", args.baseline_commit)
         programs.update({f"{n} at {args.baseline_commit}": baseline_program(n, ewald_then, tuning_then) for n in args.n})
     times = interleaved_times(programs, args.rounds)
