@@ -119,13 +119,20 @@ def erfc_and_gaussian(x):
     Relative error of erfc <= 5e-16 for x < 8 in float64 (absolute < 1e-43 beyond, where erfc <
     1.2e-29); the derivative is the exact -2 exp(-x^2) / sqrt(pi). In the real-space kernel it takes
     0.65x the time of jax.scipy.special.erfc plus an exp, whose f64 expansion evaluates three rational
-    branches and its own exponential (tests/test_tensors.py).
+    branches and its own exponential (tests/test_tensors.py). The branch below 1 is evaluated only
+    when some x of the array is below 1 (a lax.cond; under vmap both run, as before): in the real
+    space x = xi r, below 1 only for pairs closer than 1/xi, which hard spheres (r >= 2) at xi >= 0.5
+    never are; the real space then takes 0.88x the time (N = 1000, xi 0.69; 0.89x at 1e4, xi 0.47).
     """
     x2 = x * x
     gaussian = jnp.exp(-x2)
     above_one = gaussian * _polynomial(_ERFC_P, x) / _polynomial(_ERFC_Q, x)
-    below_one = 1.0 - x * _polynomial(_ERF_T, x2) / _polynomial(_ERF_U, x2)
-    return jnp.where(x < 1.0, below_one, above_one), gaussian
+
+    def with_below_one(above_one):
+        below_one = 1.0 - x * _polynomial(_ERF_T, x2) / _polynomial(_ERF_U, x2)
+        return jnp.where(x < 1.0, below_one, above_one)
+
+    return jax.lax.cond(jnp.any(x < 1.0), with_below_one, lambda above_one: above_one, above_one), gaussian
 
 
 @erfc_and_gaussian.defjvp

@@ -84,6 +84,13 @@ def test_erfc_and_gaussian_against_scipy_in_both_precisions():
     assert np.max(np.abs(value[kept] - reference[kept]) / reference[kept]) < 2e-15
     assert np.max(np.abs(value[~kept] - reference[~kept])) < 1e-40
     np.testing.assert_allclose(gaussian, np.exp(-x * x), rtol=1e-15, atol=0)
+    # the branch below 1 runs only for arrays that reach below 1: without (x >= 1 only), and with one
+    # such x among many above, the same values
+    above = (x >= 1.0) & kept
+    np.testing.assert_array_equal(np.asarray(tensors.erfc_and_gaussian(jnp.asarray(x[above]))[0]), value[above])
+    one_below = np.r_[x[above][:500], 0.25, x[above][500:1000]]
+    np.testing.assert_array_equal(np.asarray(tensors.erfc_and_gaussian(jnp.asarray(one_below))[0]),
+                                  np.r_[value[above][:500], value[x == 0.25], value[above][500:1000]])
     single = jnp.asarray(x[x < 3.9], jnp.float32)
     value32 = np.asarray(tensors.erfc_and_gaussian(single)[0], np.float64)
     reference32 = erfc(np.asarray(single, np.float64))
