@@ -75,7 +75,8 @@ def parts(n, x, box, candidate, c_s, c_t):
     real = jax.jit(lambda x, i: ewald.real_space_velocity(x, i, b, xi, e, r_cut, c_s, c_t))
     total = jax.jit(lambda x, i: ewald.ewald_sum(x, i, b, xi, e, r_cut, grid, p, c_s, c_t))
     charge = jnp.asarray(np.random.default_rng(0).random(grid))
-    mesh = jax.jit(lambda c: ewald._mesh_fields(c, b, xi, e, grid, p, c_s, c_t))
+    rows = ewald.interpolates_by_rows(n)
+    mesh = jax.jit(lambda c: ewald._mesh_fields(c, b, xi, e, grid, p, c_s, c_t, rows))
     fields = mesh(charge)
     stencil = jax.jit(lambda x, f: stencil_part(x, f, b, grid, p))
     name = f"n {n} xi {xi:.3f} grid {grid[0]} p {p}"
@@ -96,7 +97,8 @@ def stencil_part(x, fields, box, grid, order):
         return ewald._spread(charge, xb, mask.astype(dtype), box, grid, order), None
 
     charge = ewald._fold(jax.lax.scan(add_block, empty, (blocks, real))[0], grid, order)
-    gathered = jax.lax.map(lambda xb: ewald._interpolate(fields, xb, box, grid, order), blocks)
+    rows = ewald.interpolates_by_rows(n)
+    gathered = jax.lax.map(lambda xb: ewald._interpolate(fields, xb, box, grid, order, rows), blocks)
     return gathered.reshape(-1, 3)[:n] + charge[0, 0, 0]
 
 

@@ -113,7 +113,10 @@ def _slab_indices(start, grid, order):
 
 _SPREAD = jax.lax.ScatterDimensionNumbers(update_window_dims=(3,), inserted_window_dims=(0, 1),
                                           scatter_dims_to_operand_dims=(0, 1, 2))
-_GATHER = jax.lax.GatherDimensionNumbers(offset_dims=(1, 2, 3, 4), collapsed_slice_dims=(), start_index_map=(0, 1, 2, 3))
+_GATHER_ROWS = jax.lax.GatherDimensionNumbers(offset_dims=(3, 4), collapsed_slice_dims=(1, 2),
+                                              start_index_map=(0, 1, 2, 3))
+_GATHER_BLOCKS = jax.lax.GatherDimensionNumbers(offset_dims=(1, 2, 3, 4), collapsed_slice_dims=(),
+                                                start_index_map=(0, 1, 2, 3))
 
 
 def _spread(padded, positions, weight, box, grid, order):
@@ -130,16 +133,33 @@ def _fold(padded, grid, order):
     return padded[:, :, : grid[2]].at[:, :, :order].add(padded[:, :, grid[2]:])
 
 
-def _interpolate(fields_padded, positions, box, grid, order):
-    """The fields, padded along every axis (3, Kx + p, Ky + p, Kz + p), at the spheres, (N, 3): one
-    gather of each sphere's whole (3, p, p, p) block, contracted with the z weights first (on CPU
-    0.69-0.75x the time of p^2 gathered z-rows (3, p), measured at N = 1000, grid 45, p = 8)."""
+def _interpolate(fields_padded, positions, box, grid, order, rows):
+    """The padded fields (_field_padding) at the spheres, (N, 3), contracted with the z weights first.
+
+    rows: one gather of p^2 z-rows (3, p) a sphere from fields padded along z; else one gather of each
+    sphere's whole (3, p, p, p) block from fields padded along every axis. In a whole velocity call
+    the rows take 0.90-0.91x the time at N = 1000 (one block of spheres; tol 1e-4 and 1e-6, grids 40
+    and 45, p 8), the blocks 0.93-0.96x at N = 1e4 / 1e5 in mesh-cell order (grids 75 / 162, p 6).
+    """
     start, w = _stencil(positions, box, grid, order)
+    if rows:
+        index = _slab_indices(start, grid, order)
+        index = jnp.concatenate([jnp.zeros(index.shape[:-1] + (1,), index.dtype), index], axis=-1)
+        gathered = jax.lax.gather(fields_padded, index, _GATHER_ROWS, slice_sizes=(3, 1, 1, order),
+                                  mode="promise_in_bounds")  # (N, p, p, 3, p)
+        along_z = jnp.einsum("nabic,nc->nabi", gathered, w[:, 2])
+        return jnp.einsum("nabi,na,nb->ni", along_z, w[:, 0], w[:, 1])
     index = jnp.concatenate([jnp.zeros((start.shape[0], 1), start.dtype), start], axis=-1)
-    blocks = jax.lax.gather(fields_padded, index, _GATHER, slice_sizes=(3, order, order, order),
+    blocks = jax.lax.gather(fields_padded, index, _GATHER_BLOCKS, slice_sizes=(3, order, order, order),
                             mode="promise_in_bounds")  # (N, 3, p, p, p)
     along_z = jnp.einsum("niabc,nc->niab", blocks, w[:, 2])
     return jnp.einsum("niab,na,nb->ni", along_z, w[:, 0], w[:, 1])
+
+
+def _field_padding(order, rows):
+    """jnp.pad widths of the fields (3, Kx, Ky, Kz) for _interpolate: p along z for rows, else p
+    along every axis (periodic copies, so that every row or block is one slice)."""
+    return ((0, 0), (0, 0 if rows else order), (0, 0 if rows else order), (0, order))
 
 
 #: Spheres per block of spreading and interpolation, on CPU and on accelerators: bounds the stencil
@@ -152,14 +172,19 @@ def _stencil_block():
     return neighbors.block_size(STENCIL_BLOCK_CPU, STENCIL_BLOCK_ACCELERATOR)
 
 
-def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t):
-    """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, padded periodically by p along every
-    axis (3, Kx + p, Ky + p, Kz + p) so that every stencil is one block: one rfftn, the combined
-    influence function, three irfftn."""
+def _mesh_fields(charge, box, xi, field, grid, order, c_s, c_t, rows):
+    """Charge mesh (Kx, Ky, Kz) -> the three velocity fields, padded for _interpolate(..., rows)
+    (_field_padding): one rfftn, the combined influence function, three irfftn."""
     spectrum = jnp.fft.rfftn(charge)
     influence = influence_function(grid, order, box, xi, field, c_s, c_t, charge.dtype)
     fields = jnp.fft.irfftn(influence * spectrum[None], s=grid, axes=(1, 2, 3))
-    return jnp.pad(fields, ((0, 0), (0, order), (0, order), (0, order)), mode="wrap")
+    return jnp.pad(fields, _field_padding(order, rows), mode="wrap")
+
+
+def interpolates_by_rows(n: int) -> bool:
+    """Whether reciprocal_velocity interpolates n spheres by z-rows (one block of spheres) or by whole
+    stencil blocks (_interpolate)."""
+    return n <= _stencil_block()
 
 
 def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
@@ -173,10 +198,10 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
     scale = grid[0] * grid[1] * grid[2] / (box[0] * box[1] * box[2])
     n = positions.shape[0]
     empty = jnp.zeros((grid[0], grid[1], grid[2] + order), dtype)
-    if n <= _stencil_block():
+    if interpolates_by_rows(n):
         charge = _spread(empty, positions, jnp.ones(n, dtype), box, grid, order)
-        fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
-        return _interpolate(fields, positions, box, grid, order) * scale
+        fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t, rows=True)
+        return _interpolate(fields, positions, box, grid, order, rows=True) * scale
 
     # In mesh-cell order, each block's stencils share cache lines of a mesh that outgrows the caches.
     in_cell_order = mesh_cell_order(positions, box, grid)
@@ -187,8 +212,8 @@ def reciprocal_velocity(positions, box, xi, field, grid, order, c_s, c_t):
         return _spread(charge, x, mask.astype(dtype), box, grid, order), None
 
     charge = jax.lax.scan(add_block, empty, (blocks, real))[0]
-    fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t)
-    gathered = jax.lax.map(lambda x: _interpolate(fields, x, box, grid, order), blocks)
+    fields = _mesh_fields(_fold(charge, grid, order), box, xi, field, grid, order, c_s, c_t, rows=False)
+    gathered = jax.lax.map(lambda x: _interpolate(fields, x, box, grid, order, rows=False), blocks)
     return jnp.zeros((n, 3), dtype).at[in_cell_order].set(gathered.reshape(-1, 3)[:n] * scale)
 
 

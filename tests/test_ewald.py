@@ -205,7 +205,8 @@ def test_vmap_over_boxes():
 
 
 def test_blocked_spreading_matches_single_block(monkeypatch):
-    """Large N spreads and interpolates in blocks of spheres (bounded memory): same sums."""
+    """Large N spreads and interpolates in blocks of spheres (bounded memory), interpolating whole
+    stencil blocks where one block of spheres gathers z-rows: same sums (round-off, 1e-13)."""
     x = jnp.asarray(configuration(0.3))
     scene = Scene.create(x.shape[0], (L, L, L), tol=1e-5)
     args = (scene.box, scene.xi, scene.field, scene.grid, scene.order, *scene.kernel_coefficients)
