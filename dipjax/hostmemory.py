@@ -4,8 +4,10 @@ XLA on CPU takes each call's temporaries, and those of a lax.scan over steps, fr
 serves a block above its mmap threshold (adaptive, at most 32 MiB) with fresh pages and unmaps it
 on free, so every call faults its temporaries in again. Measured on this project's idle 2-core CPU,
 both settings in one process: a jitted far-field velocity with its neighbour-list check (N = 1000,
-L = 20, 35 MB of temporaries) took 15.2 ms per call, and 6.5 ms with the blocks reused; in a scan,
-7.7 against 6.2 ms per evaluation (benchmarks/results/spme_levers.json). Rollouts of 20 steps at
+L = 20, then 35 MB of temporaries) took 15.2 ms per call, and 6.5 ms with the blocks reused; in a
+scan, 7.7 against 6.2 ms per evaluation (benchmarks/results/spme_levers.json). Since the list build
+works in smaller blocks that program holds 14.7 MB, below the ceiling, and both settings give the
+same time (3.47 / 3.53 ms); from N ~ 1e4 (hundreds of MB) the setting still decides. Rollouts of 20 steps at
 N = 1000 did not change (187 against 183 steps/s, near_field_cost.json): their temporaries are
 already reused under glibc's adaptive threshold. At N = 1e4 (211 MB) rollouts scattered between 5.1
 and 6.9 steps/s with either setting.
