@@ -177,6 +177,9 @@ def fft_size(n: int) -> int:
 #: about the same at p = 6 and 8); ns per mesh point (influence function, one rfftn and three
 #: irfftn). The last two are at a mesh of MESH_REFERENCE_POINTS and grow as powers of the mesh size:
 #: its fields outgrow the caches (a stencil row costs 4x more on a 270^3 mesh than on a 40^3 one).
+#: A refit after the cache-sized pair blocks measured 12 ns a pair (30.6 / 24.5 ns, exponents 0.19 /
+#: 0.045); its choices took 1.05x (N = 1e5) and 1.03x (1e3) the time of these constants' beside them
+#: (it underprices the largest meshes, which the dearer pair offsets), so these stay.
 COST_PAIR_NS, COST_STENCIL_ROW_NS, COST_GRID_NS = 21.0, 37.0, 26.0
 STENCIL_SIZE_EXPONENT, GRID_SIZE_EXPONENT = 0.31, 0.15
 MESH_REFERENCE_POINTS = 1e5
