@@ -248,7 +248,7 @@ def memory_estimate(scene: Scene, frames_per_chunk: int = 1) -> dict[str, float]
     """
     n, itemsize = int(scene.n), np.dtype(scene.dtype).itemsize
     density = n / float(scene.volume)
-    slots = min(n, 1.25 * density * 4.0 / 3.0 * math.pi * scene.list_cutoff ** 3 + 1)
+    slots = min(n, neighbors.ROW_CAPACITY_MULTIPLIER * density * 4.0 / 3.0 * math.pi * scene.list_cutoff ** 3 + 1)
     grid = float(np.prod(scene.grid)) if scene.far_field else 0.0
     return dict(neighbour_list=n * slots * (4 + 12 * itemsize),
                 mesh=grid * 3 * 2 * itemsize * 4,

@@ -314,7 +314,7 @@ def periodic_sums_fn(box, n, tol=1e-6, dtype="float64"):
     kernels = ((1.0, 0.0), (0.0, 1.0))
     choices = [tuning.choose_ewald(int(n), tuple(box_np), float(tol), c_s, c_t, 0.0, SUMS_SKIN) for c_s, c_t in kernels]
     cutoff = max(c.r_cut for c in choices) + SUMS_SKIN
-    builder = neighbors._neighbor_fn(tuple(box_np), cutoff, SUMS_SKIN, 1.25)
+    builder = neighbors._neighbor_fn(tuple(box_np), cutoff, SUMS_SKIN, neighbors.ROW_CAPACITY_MULTIPLIER)
     box_j = jnp.asarray(box_np, dtype)
     field = jnp.asarray([0.0, 0.0, 1.0], dtype)
 

@@ -158,11 +158,23 @@ class NeighborListFns(NamedTuple):
 
 #: Boxes narrower than this many list cutoffs build the list without cells.
 CELLS_PER_SIDE = 5
+#: Slots of a row (of the list and of the near list) over the fullest row at allocation. A row
+#: that fills later sets the overflow bit, and the run reallocates with more room and recomputes its
+#: chunk. In 3000-step runs (N = 1000, phi 0.3 and 0.5) the fullest row grew by at most 3.7 %, the
+#: fullest near row by 5.7 %; with 1.1 instead of 1.25 the velocity at N = 1000, L = 20 took 0.92x
+#: the time (129 slots a row against 147; an A/A pair 0.98x).
+ROW_CAPACITY_MULTIPLIER = 1.1
+#: Spheres a cell holds over the fullest cell at allocation: cells hold fewer spheres than rows, so
+#: their counts fluctuate more; their capacity costs only the build.
+CELL_CAPACITY_MULTIPLIER = 1.25
 
 
-def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None,
+def neighbor_fn(scene: Scene, capacity_multiplier: float | None = None, layout=None,
                 near_list: bool = True) -> NeighborListFns:
     """Neighbour-list functions for the scene (Dense format, periodic, skin = scene.skin).
+
+    capacity_multiplier: the margin of rows, near rows and cells over their occupancy at allocation;
+    by default ROW_CAPACITY_MULTIPLIER for rows and CELL_CAPACITY_MULTIPLIER for cells.
 
     near_list: keep the near list where the scene has a near field (scene.near_list_cutoff; the
     step reads it); False for lists that serve only sums over idx (analysis), which need not pay
@@ -186,8 +198,10 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float = 1.25, layout=None,
     layout = scene.box if layout is None else layout
     layout = tuple(float(b) for b in np.asarray(layout, dtype=float))
     near = scene.near_list_cutoff if near_list else None
-    return _neighbor_fn(layout, float(scene.list_cutoff), float(scene.skin), float(capacity_multiplier),
-                        None if near is None else float(near))
+    rows, cells = ((ROW_CAPACITY_MULTIPLIER, CELL_CAPACITY_MULTIPLIER) if capacity_multiplier is None
+                   else (float(capacity_multiplier),) * 2)
+    return _neighbor_fn(layout, float(scene.list_cutoff), float(scene.skin), rows,
+                        None if near is None else float(near), cells)
 
 
 def layout_box(boxes) -> np.ndarray:
@@ -295,7 +309,8 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
 
 
 @functools.lru_cache(maxsize=32)
-def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=None):
+def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=None,
+                 cell_multiplier=CELL_CAPACITY_MULTIPLIER):
     cells = cells_per_axis(layout, list_cutoff)
     threshold2 = (0.5 * skin) ** 2
 
@@ -333,7 +348,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
         if cells == (1, 1, 1):
             return None
         fullest = int(np.bincount(np.asarray(_cell_ids(u, layout, cells)[1]), minlength=1).max())
-        capacity = int(fullest * capacity_multiplier) + 1 + int(extra_capacity)
+        capacity = int(fullest * cell_multiplier) + 1 + int(extra_capacity)
         return None if len(_stencil(cells)) * capacity >= u.shape[0] else capacity  # the stencil covers ~all
 
     def slots_for(occupancy, extra_capacity, n):
