@@ -182,7 +182,7 @@ def neighbor_fn(scene: Scene, capacity_multiplier: float | None = None, layout=N
 
     layout: the layout box B (3,), by default the scene's own (concrete) box; give the per-axis
     minimum of a batch's boxes (`layout_box`) to serve them all. The functions are cached per
-    (layout, cutoff, skin, multiplier), so repeated runs reuse the compiled builders.
+    (layout, cutoff, skin, multipliers), so repeated runs reuse the compiled builders.
 
     `allocate(positions, extra_capacity=0, box=None)` (host side: sizes the list; `allocate_batch`
     sizes the lists of several members alike) and
@@ -309,7 +309,7 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
 
 
 @functools.lru_cache(maxsize=32)
-def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=None,
+def _neighbor_fn(layout, list_cutoff, skin, row_multiplier, near_cutoff=None,
                  cell_multiplier=CELL_CAPACITY_MULTIPLIER):
     cells = cells_per_axis(layout, list_cutoff)
     threshold2 = (0.5 * skin) ** 2
@@ -353,7 +353,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
 
     def slots_for(occupancy, extra_capacity, n):
         """Slots per row for this occupancy: the multiplier's margin plus extra_capacity, at most n - 1."""
-        return min(int(occupancy * capacity_multiplier + extra_capacity), max(n - 1, 0))
+        return min(int(occupancy * row_multiplier + extra_capacity), max(n - 1, 0))
 
     def near_width(near_occupancy, capacity, n):
         """The near list's slots: capacity.near where given, else its occupancy's (at least 1); 0
@@ -361,7 +361,7 @@ def _neighbor_fn(layout, list_cutoff, skin, capacity_multiplier, near_cutoff=Non
         if near_cutoff is None:
             return 0
         given = None if capacity is None else capacity.near
-        return min(int(given) if given is not None else int(near_occupancy * capacity_multiplier) + 1, max(n - 1, 0))
+        return min(int(given) if given is not None else int(near_occupancy * row_multiplier) + 1, max(n - 1, 0))
 
     def built(u, member_box, max_occupancy, cell_capacity, width):
         n = u.shape[0]
