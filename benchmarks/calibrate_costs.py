@@ -78,7 +78,7 @@ def parts(n, x, box, candidate, c_s, c_t):
     rows = ewald.interpolates_by_rows(n)
     mesh = jax.jit(lambda c: ewald._mesh_fields(c, b, xi, e, grid, p, c_s, c_t, rows))
     fields = mesh(charge)
-    stencil = jax.jit(lambda x, f: stencil_part(x, f, b, grid, p))
+    stencil = jax.jit(lambda x, f: stencil_part(x, f, b, grid, p, rows))
     name = f"n {n} xi {xi:.3f} grid {grid[0]} p {p}"
     return [(name + " real", real, (x, idx), dict(pairs=pairs, slots=int(idx.size))),
             (name + " stencil", stencil, (x, fields), dict(stencil_points=n * p**3)),
@@ -86,8 +86,9 @@ def parts(n, x, box, candidate, c_s, c_t):
             (name + " total", total, (x, idx), dict(pairs=pairs, stencil_points=n * p**3, points=math.prod(grid)))]
 
 
-def stencil_part(x, fields, box, grid, order):
-    """Spreading (folded) and interpolation of the given fields, as reciprocal_velocity runs them."""
+def stencil_part(x, fields, box, grid, order, rows):
+    """Spreading (folded) and interpolation of the given fields (padded for `rows`,
+    ewald.interpolates_by_rows), as reciprocal_velocity runs them."""
     n, dtype = x.shape[0], x.dtype
     empty = jnp.zeros((grid[0], grid[1], grid[2] + order), dtype)
     blocks, real = neighbors.padded_blocks(x, ewald._stencil_block())
@@ -97,7 +98,6 @@ def stencil_part(x, fields, box, grid, order):
         return ewald._spread(charge, xb, mask.astype(dtype), box, grid, order), None
 
     charge = ewald._fold(jax.lax.scan(add_block, empty, (blocks, real))[0], grid, order)
-    rows = ewald.interpolates_by_rows(n)
     gathered = jax.lax.map(lambda xb: ewald._interpolate(fields, xb, box, grid, order, rows), blocks)
     return gathered.reshape(-1, 3)[:n] + charge[0, 0, 0]
 

@@ -30,7 +30,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 30, 20
 #: The commit whose ewald.py spreads and interpolates point by point (p^3 scatter/gather entries a sphere).
 BEFORE = "c241aec"
-#: The last commit whose ewald.py interpolates by p^2 gathered z-rows (3, p), not one (3, p, p, p) block a sphere.
+#: The last commit whose ewald.py interpolates by p^2 gathered z-rows (3, p) at every N, not one (3, p, p, p)
+#: block a sphere. Since 2026-12-25 today's code does so again up to one block of spheres (N = 1000 here),
+#: so this case now differs from today's only in that commit's other mesh code.
 ROWS = "0148038"
 #: The last commit whose real space calls jax.scipy.special.erfc and exp (its ewald.py is today's).
 ERFC = "d446aaa"
