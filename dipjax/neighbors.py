@@ -470,22 +470,14 @@ def same_side_of_walls(positions, idx, box):
     return _does_not_wrap(positions[jnp.minimum(idx, n - 1), 2] - positions[:, None, 2], box[2])
 
 
-def running_count(mask):
-    """Inclusive running count of True along the rows of a bool array (R, M): int32 (R, M), equal
-    to jnp.cumsum(mask, axis=1). jnp.cumsum lowers to a reduce-window, O(M^2) per row on CPU; here
-    each row is packed into 32-bit words and each slot counts the set bits up to it with one
-    population count (plus the words before it): O(M), 5-12x faster at M = 16-76 (measured, 1000
-    rows), without 64-bit integers (so also without JAX's x64 mode)."""
+def _packed_rows(mask):
+    """The rows of a bool array (R, M) packed into 32-bit words: uint32 (R, ceil(M / 32)), slot s of a
+    row at bit s % 32 of word s // 32."""
     rows, m = mask.shape
     words = -(-m // 32)
     padded = jnp.pad(mask, ((0, 0), (0, words * 32 - m))).reshape(rows, words, 32)
     bit = jnp.left_shift(jnp.uint32(1), jnp.arange(32, dtype=jnp.uint32))
-    packed = jnp.sum(jnp.where(padded, bit, jnp.uint32(0)), axis=2, dtype=jnp.uint32)  # distinct bits: an OR
-    per_word = jax.lax.population_count(packed).astype(jnp.int32)
-    before = jnp.cumsum(per_word, axis=1) - per_word  # over the few words of a row
-    up_to = jnp.where(jnp.arange(32) == 31, jnp.uint32(0xFFFFFFFF), bit * jnp.uint32(2) - jnp.uint32(1))
-    counts = jax.lax.population_count(packed[:, :, None] & up_to).astype(jnp.int32) + before[:, :, None]
-    return counts.reshape(rows, words * 32)[:, :m]
+    return jnp.sum(jnp.where(padded, bit, jnp.uint32(0)), axis=2, dtype=jnp.uint32)  # distinct bits: an OR
 
 
 def compact(idx, mask, k: int, n: int | None = None):
@@ -493,17 +485,39 @@ def compact(idx, mask, k: int, n: int | None = None):
 
     idx (N, M) Dense indices, mask (N, M) bool, k static; n: the number of spheres (the empty-slot
     marker), by default N (give it for a block of rows). Returns (idx_k (N, k) with n marking an
-    empty slot, overflow bool: some row had more than k). A running-count scatter, O(N M), into the
-    flattened output (on CPU 2x faster than the same scatter with two index columns).
+    empty slot, overflow bool: some row had more than k).
+    Each output slot j finds the slot of its row's (j+1)-th True and gathers it: the row is packed
+    into 32-bit words, the word holding it is the number of words whose inclusive population count
+    is <= j, and the bit within the word comes from a five-step binary search on population counts.
+    That is O(k (M / 32 + 5)) vector work a row and one gather of k, instead of a scatter of all M
+    slots (XLA's CPU scatter is serial; on accelerators a scatter is atomic). Alone it takes 0.29-0.58x
+    the time of the running-count scatter it replaced on 1000 rows of M = 67-148 (k = 16, 67: contact
+    candidates, near lists) and 0.44-0.46x on a list build's blocks (M = 1593-1944, k = 200); whole
+    contact projections and list rebuilds took the same time within the spread, 1.02-1.03x
+    (benchmarks/compact.py): other work dominates them.
+    Integer work only, so also without JAX's x64 mode.
     """
-    rows = idx.shape[0]
+    rows, m = mask.shape
     n = rows if n is None else n
-    position = running_count(mask) - 1
-    target = jnp.where(mask, jnp.minimum(position, k), k)  # slot k collects the unused and the excess
-    flat = (jnp.arange(rows, dtype=target.dtype)[:, None] * (k + 1) + target).reshape(-1)
-    out = jnp.full((rows * (k + 1),), n, idx.dtype).at[flat].set(jnp.where(mask, idx, n).reshape(-1), mode="drop")
-    overflow = jnp.any(position[:, -1] >= k)
-    return out.reshape(rows, k + 1)[:, :k], overflow
+    if m == 0 or k == 0:
+        return jnp.full((rows, k), n, idx.dtype), jnp.any(jnp.sum(mask, axis=1) > k)
+    packed = _packed_rows(mask)
+    per_word = jax.lax.population_count(packed).astype(jnp.int32)
+    through = jnp.cumsum(per_word, axis=1)  # over the M / 32 words of a row
+    total = through[:, -1]
+    slot = jnp.arange(k, dtype=jnp.int32)
+    word_of = jnp.minimum(jnp.sum(through[:, :, None] <= slot, axis=1, dtype=jnp.int32), packed.shape[1] - 1)
+    word = jnp.take_along_axis(packed, word_of, axis=1)
+    rank = slot - jnp.take_along_axis(through - per_word, word_of, axis=1)  # among the word's set bits
+    bit = jnp.zeros((rows, k), jnp.uint32)
+    for half in (16, 8, 4, 2, 1):
+        below = jax.lax.population_count((word >> bit) & jnp.uint32((1 << half) - 1)).astype(jnp.int32)
+        above = rank >= below
+        rank = jnp.where(above, rank - below, rank)
+        bit = jnp.where(above, bit + jnp.uint32(half), bit)
+    source = jnp.minimum(word_of * 32 + bit.astype(jnp.int32), m - 1)
+    out = jnp.where(slot < total[:, None], jnp.take_along_axis(idx, source, axis=1), n)
+    return out.astype(idx.dtype), jnp.any(total > k)
 
 
 #: Pair-sum blocks (map_row_blocks): on CPU at most PAIR_BLOCK_SLOTS_CPU slots (rows x M) at once, on

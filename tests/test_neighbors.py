@@ -168,22 +168,16 @@ def test_even_blocks_are_the_fewest_and_pad_less_than_one_item_each():
     assert neighbors.even_blocks(10_000, 8192) == (2, 5000)
 
 
-def test_running_count_equals_cumsum():
-    """neighbors.running_count (bit-packed words and population counts) against NumPy's cumsum,
-    exactly, at widths around the 32-bit word boundaries (and none), densities from empty to full,
-    jitted and under vmap."""
-    rng = np.random.default_rng(5)
-    for width in (0, 1, 5, 31, 32, 33, 63, 64, 65, 76, 130):
-        for density in (0.0, 0.3, 0.9, 1.0):
-            mask = rng.random((23, width)) < density
-            got = jax.jit(neighbors.running_count)(jnp.asarray(mask))
-            assert got.dtype == jnp.int32 and got.shape == mask.shape
-            assert np.array_equal(np.asarray(got), np.cumsum(mask, axis=1)), (width, density)
-    batch = rng.random((3, 7, 40)) < 0.5
-    assert np.array_equal(np.asarray(jax.vmap(neighbors.running_count)(jnp.asarray(batch))), np.cumsum(batch, axis=2))
+def _compact_reference(idx, mask, k, n):
+    """neighbors.compact row by row in NumPy: the masked entries of each row, in order, first k kept."""
+    want = np.full((idx.shape[0], k), n, np.int32)
+    for r in range(idx.shape[0]):
+        kept = idx[r][mask[r]][:k]
+        want[r, :len(kept)] = kept
+    return want, bool((mask.sum(axis=1) > k).any())
 
 
-@pytest.mark.parametrize("width", [12, 40])  # 40: wider than one 32-bit word of running_count
+@pytest.mark.parametrize("width", [12, 40])  # 40: wider than one 32-bit word
 @pytest.mark.parametrize("k", [3, 7, 12])
 def test_compact_keeps_masked_neighbours_in_order(k, width):
     """neighbors.compact against a NumPy row-by-row selection: the masked entries of each row, in
@@ -195,12 +189,34 @@ def test_compact_keeps_masked_neighbours_in_order(k, width):
     idx[rng.random((rows, width)) < 0.2] = n  # empty slots
     mask = (rng.random((rows, width)) < 0.45) & (idx < n)
     got, overflow = jax.jit(lambda i, m: neighbors.compact(i, m, k, n))(jnp.asarray(idx), jnp.asarray(mask))
-    want = np.full((rows, k), n, np.int32)
-    for r in range(rows):
-        kept = idx[r][mask[r]][:k]
-        want[r, :len(kept)] = kept
+    want, want_overflow = _compact_reference(idx, mask, k, n)
     assert np.array_equal(np.asarray(got), want)
-    assert bool(overflow) == bool((mask.sum(axis=1) > k).any())
+    assert bool(overflow) == want_overflow
+
+
+def test_compact_at_word_boundaries_densities_and_under_vmap():
+    """compact's word search and in-word binary search, exactly against NumPy: row widths around
+    the 32-bit word boundaries (and none), densities from empty to full (every bit of a word set:
+    the search's last step), k none, below and above the width, jitted and under vmap."""
+    rng = np.random.default_rng(5)
+    n = 1000
+    run = jax.jit(neighbors.compact, static_argnums=(2, 3))
+    for width in (0, 1, 31, 32, 33, 65, 130):
+        idx = rng.integers(0, n, size=(36, width)).astype(np.int32)
+        density = np.repeat([0.0, 0.3, 0.9, 1.0], 9)[:, None]  # nine rows of each
+        mask = rng.random((36, width)) < density
+        for k in sorted({0, max(width // 2, 1), width + 3}):
+            got, overflow = run(jnp.asarray(idx), jnp.asarray(mask), k, n)
+            want, want_overflow = _compact_reference(idx, mask, k, n)
+            assert got.shape == (36, k) and got.dtype == jnp.int32
+            assert np.array_equal(np.asarray(got), want), (width, k)
+            assert bool(overflow) == want_overflow, (width, k)
+    idx = rng.integers(0, n, size=(3, 7, 40)).astype(np.int32)
+    mask = rng.random((3, 7, 40)) < 0.5
+    got, overflow = jax.vmap(lambda i, m: neighbors.compact(i, m, 25, n))(jnp.asarray(idx), jnp.asarray(mask))
+    for b in range(3):
+        want, want_overflow = _compact_reference(idx[b], mask[b], 25, n)
+        assert np.array_equal(np.asarray(got[b]), want) and bool(overflow[b]) == want_overflow
 
 
 def test_a_small_velocity_program_keeps_its_temporaries_under_mallocs_mmap_ceiling():
