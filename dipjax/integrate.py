@@ -138,7 +138,7 @@ def contact_candidates(pairs, move):
     if pairs is None:
         return None
     reach = 0.5 * (NEAR_FIELD_CUTOFF - CONTACT - contact.CANDIDATE_MARGIN)
-    moved_far = jnp.max(jnp.sum(move * move, axis=-1)) >= reach**2
+    moved_far = jnp.max(neighbors.squared_norm(move)) >= reach**2
     return pairs.idx, pairs.complete & ~moved_far
 
 
@@ -188,7 +188,7 @@ def advance_frames(state: State, scene: Scene, n_frames: int, save_every: int, s
         s, flags, health = carry
         new, u, info = step(s, scene)
         flags = _update_flags(flags, s, new, u, info)
-        move = jnp.max(jnp.sqrt(jnp.sum((new.positions - s.positions) ** 2, axis=-1)))
+        move = jnp.sqrt(jnp.max(neighbors.squared_norm(new.positions - s.positions)))
         overlap = contact.max_overlap(new.positions, new.nbrs.idx, scene)
         unstable = (health["unstable_step"] < 0) & ((move > MAX_STEP_DISPLACEMENT) | (overlap > UNRESOLVED_OVERLAP))
         health = dict(max_displacement=jnp.maximum(health["max_displacement"], move),

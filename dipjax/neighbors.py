@@ -225,6 +225,12 @@ def cells_per_axis(layout, list_cutoff: float) -> tuple:
     return tuple(c if c >= 3 else 1 for c in counts)
 
 
+def squared_norm(v):
+    """|v|^2 over a trailing axis of 3, (..., 3) -> (...), written out as an elementwise sum: XLA's CPU
+    reduction over a trailing axis of 3 took most of a list build's time (benchmarks/list_build.py)."""
+    return v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
+
+
 def _displacement(ua, ub, layout, member_box):
     """Minimum-image x_a - x_b from layout coordinates, in the member's box (or the layout's)."""
     ds = (ua - ub) / jnp.asarray(layout, ua.dtype)
@@ -282,7 +288,7 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
             ok = (slot < count[flat][..., None]).reshape(rows, width)
             cand = order[jnp.minimum(start[flat][..., None] + slot, n - 1)].reshape(rows, width)
         d = _displacement(u[a][:, None, :], u[cand], layout, member_box)
-        d2 = jnp.sum(d * d, axis=-1)
+        d2 = squared_norm(d)
         ok = ok & (cand != a[:, None]) & (d2 < cut2)
         occupancy = jnp.max(jnp.sum(ok, axis=1))
         none = jnp.zeros((), occupancy.dtype)
@@ -295,7 +301,7 @@ def _build(u, member_box, layout, cells, cutoff, cell_capacity, max_occupancy, n
         # from the packed rows, not the candidates: M slots instead of 27 cells' (or all N) per row (a
         # row that overflowed is flagged by the list's own bit)
         dn = _displacement(u[a][:, None, :], u[jnp.minimum(idx, n - 1)], layout, member_box)
-        close = (idx < n) & (jnp.sum(dn * dn, axis=-1) < near_cutoff**2)
+        close = (idx < n) & (squared_norm(dn) < near_cutoff**2)
         return (idx, compact(idx, close, near_width, n)[0]), (occupancy, jnp.max(jnp.sum(close, axis=1)))
 
     if blocks == 1:
@@ -332,7 +338,7 @@ def _neighbor_fn(layout, list_cutoff, skin, row_multiplier, near_cutoff=None,
         if rebuild:
             return build(u, member_box, nbrs)
         moved = _displacement(u, nbrs.reference_position, layout, member_box)
-        stale = jnp.any(jnp.sum(moved * moved, axis=-1) > threshold2)
+        stale = jnp.any(squared_norm(moved) > threshold2)
         return batching.member_cond(stale, lambda: build(u, member_box, nbrs), lambda: nbrs)  # a branch in a batch too
 
     @functools.partial(jax.jit, static_argnums=(2,))

@@ -133,6 +133,19 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
 
+def test_squared_norm_is_the_sum_of_squares_over_the_last_axis():
+    """neighbors.squared_norm (written out for XLA's CPU) against NumPy's sum of squares, to round-off
+    (the order of three additions), on batched shapes, jitted and with float32."""
+    rng = np.random.default_rng(11)
+    for shape in ((7, 3), (4, 5, 3), (3,)):
+        v = rng.normal(size=shape) * 10.0
+        got = jax.jit(neighbors.squared_norm)(jnp.asarray(v))
+        assert got.shape == shape[:-1]
+        np.testing.assert_allclose(np.asarray(got), np.sum(v * v, axis=-1), rtol=4e-16, atol=0)
+    v32 = jnp.asarray(rng.normal(size=(9, 3)), jnp.float32)
+    assert neighbors.squared_norm(v32).dtype == jnp.float32
+
+
 def test_slot_major_components_are_the_transposed_pair_displacements():
     """neighbors.slot_major_components (columns (3, N), idx.T (M, N)) gives, exactly, the transpose of
     pair_displacements' minimum images and validity (the same arithmetic, another layout); with
