@@ -222,7 +222,8 @@ def mesh_cell_order(positions, box, grid):
     mesh cell holding them (x slowest, as the mesh is laid out)."""
     cell = jnp.floor(positions / box * jnp.asarray(grid, positions.dtype)).astype(jnp.int32)
     cell = jnp.clip(cell, 0, jnp.asarray(grid, jnp.int32) - 1)
-    return jnp.argsort((cell[:, 0] * grid[1] + cell[:, 1]) * grid[2] + cell[:, 2])
+    return neighbors.stable_argsort((cell[:, 0] * grid[1] + cell[:, 1]) * grid[2] + cell[:, 2],
+                                    grid[0] * grid[1] * grid[2])
 
 
 def real_space_velocity(positions, idx, box, xi, field, r_cut, c_s, c_t):

@@ -133,6 +133,22 @@ def test_pair_sums_in_row_blocks_equal_one_block(monkeypatch):
         np.testing.assert_allclose(blocked, one, rtol=0, atol=1e-13 * np.max(np.abs(one)))
 
 
+def test_stable_argsort_is_numpys_stable_argsort_with_and_without_x64():
+    """neighbors.stable_argsort (one packed int64 sort with x64 mode, jnp.argsort without) against
+    NumPy's stable argsort, exactly: many ties (so the packing must keep the index order), keys up to
+    the bound, one key, jitted, and with JAX's x64 mode switched off."""
+    rng = np.random.default_rng(2)
+    for n, bound in ((1, 1), (257, 5), (1000, 162**3), (4096, 2)):
+        keys = rng.integers(0, bound, n).astype(np.int32)
+        keys[-1] = bound - 1
+        want = np.argsort(keys, kind="stable")
+        got = jax.jit(neighbors.stable_argsort, static_argnums=1)(jnp.asarray(keys), bound)
+        assert got.dtype == jnp.int32 and np.array_equal(np.asarray(got), want), (n, bound)
+        with jax.enable_x64(False):
+            got32 = jax.jit(neighbors.stable_argsort, static_argnums=1)(jnp.asarray(keys), bound)
+            assert got32.dtype == jnp.int32 and np.array_equal(np.asarray(got32), want), (n, bound)
+
+
 def test_squared_norm_is_the_sum_of_squares_over_the_last_axis():
     """neighbors.squared_norm (written out for XLA's CPU) against NumPy's sum of squares, to round-off
     (the order of three additions), on batched shapes, jitted and with float32."""
