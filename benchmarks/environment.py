@@ -1,4 +1,5 @@
 """What every benchmark records with its figures: device, dtype, jax version and machine load."""
+import functools
 import importlib.util
 import json
 import os
@@ -53,10 +54,10 @@ def under_both_malloc_settings(measure):
     return phases
 
 
-def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
-    """Best time of a jitted size^3 rfftn + irfftn round trip: the machine yardstick."""
-    import time
-
+@functools.lru_cache(maxsize=None)
+def fft_round_trip_program(dtype="float64", size=64):
+    """(jitted size^3 rfftn + irfftn round trip, its mesh), compiled once per (dtype, size): timing it
+    again later in a process must not recompile it between the calls it is compared with."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -64,6 +65,16 @@ def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
     mesh = jnp.asarray(np.random.default_rng(0).random((size,) * 3), dtype)
     round_trip = jax.jit(lambda m: jnp.fft.irfftn(jnp.fft.rfftn(m), s=m.shape))
     jax.block_until_ready(round_trip(mesh))
+    return round_trip, mesh
+
+
+def fft_round_trip_seconds(dtype="float64", size=64, repeat=20):
+    """Best time of a jitted size^3 rfftn + irfftn round trip: the machine yardstick."""
+    import time
+
+    import jax
+
+    round_trip, mesh = fft_round_trip_program(dtype, size)
     best = float("inf")
     for _ in range(repeat):
         t = time.perf_counter()

@@ -11,7 +11,10 @@ evaluations inside one lax.scan (per evaluation), as a run's steps meet them. Tw
 malloc's default, then dipjax.hostmemory.reuse_large_blocks() (what the `dipjax` command sets),
 which keeps XLA's per-call temporaries in the heap instead of faulting them in afresh. The setting
 cannot be undone in a process, hence phases rather than interleaving; each phase times its own
-FFT yardstick. Writes benchmarks/results/spme_levers.json.
+FFT yardstick (best of 3 calls at the start of every round, compiled once: until 2026-12-25 it was
+compiled anew in every round, just before the first case). Each case's ratio to the yardstick is
+given from the best times and as the median over rounds of the ratio to that round's yardstick.
+Writes benchmarks/results/spme_levers.json.
 """
 import json
 import pathlib
@@ -108,8 +111,10 @@ def _phase(cases, x, nbrs):
             times[name].append((time.perf_counter() - t) / (INSCAN if name == IN_SCAN else 1))
     best = {k: min(v) for k, v in times.items()}
     yard = min(fft)
+    times["fft"] = fft
     return dict(ms={k: v * 1e3 for k, v in best.items()}, fft_round_trip_64_ms=yard * 1e3,
                 over_fft_round_trip={k: v / yard for k, v in best.items()},
+                paired_over_fft_round_trip={k: paired_median(times, k, "fft") for k in cases},
                 paired_over_float64_mesh={k: paired_median(times, k, "float64 mesh") for k in cases})
 
 
