@@ -8,8 +8,8 @@ series at full (1e-10) accuracy rather than cut for the scene's tol (nearfield.N
 the length every scene used before; and the near-field rollout with the opt-in float32 mesh
 (Scene.create's mesh_dtype). The contact projection's share:
 on STEPS consecutive frames of the near-field run (their realistic overlaps), the time of
-contact.project on each frame's Euler move, with the candidates a step gives it (the near list,
-integrate.contact_candidates) and from the full list, against that of the velocity a step
+contact.project on each frame's Euler move, with the candidates a step gives it (the pairs of its
+velocity evaluation, integrate.contact_candidates) and from the full list, against that of the velocity a step
 evaluates (over the near list) on the same frames.
 With --baseline-commit C, the contact.py of git commit C is timed beside it on the same frames, and
 the near field is also timed with the mobility.py and nearfield.py of commit C (one with the near
@@ -155,13 +155,13 @@ def _projection_programs(scene, state, baseline=None):
     frames = jax.jit(lambda s: integrate.advance_frames(s, scene, STEPS, 1))
     state, (pos, vel, _), *_ = frames(state)
     idx, near = state.nbrs.idx, mobility.near_list(state.nbrs)
-    # the step's candidates: the near list (kept with the neighbour list), the same at every frame
-    pairs = jax.tree_util.tree_map(lambda a: jax.numpy.broadcast_to(a, (STEPS,) + a.shape), near)
+    # the step's candidates: the pairs its velocity evaluation hands on (the near list kept with the
+    # neighbour list, and those of its pairs closer than contact.TOUCH_REACH), frame by frame
+    pairs = jax.jit(lambda p: jax.lax.map(lambda x: mobility.velocity_and_near_pairs(x, idx, scene, near)[1], p))(pos)
 
     def with_candidates(f):
-        x, v, near = f
-        return contact.project(x + scene.dt * v, idx, scene,
-                               candidates=integrate.contact_candidates(near, scene.dt * v))[0]
+        x, v, pairs = f
+        return contact.project(x + scene.dt * v, idx, scene, **integrate.contact_candidates(pairs, scene.dt * v))[0]
 
     def from_full_list(module):
         return jax.jit(lambda p, v: jax.lax.map(lambda f: module.project(f[0] + scene.dt * f[1], idx, scene)[0],

@@ -20,7 +20,11 @@ is below `overlap_tol` or `max_sweeps` (MAX_SWEEPS) is reached; the sweep count 
 flag come back with the positions (ContactInfo), so a projection stopped by its cap is never
 silent. Sweeps run over a compact list of the pairs that can touch (closer
 than 2 + CANDIDATE_MARGIN at the start), at most CANDIDATES per sphere: more than 12 spheres
-cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list. The
+cannot touch one sphere, so 16 leaves room; a row with more falls back to the full list. In a
+step the list comes ready from the velocity evaluation before the move (`touching`: its near-field
+pairs closer than TOUCH_REACH, which covers moves below CANDIDATE_MOVE), so that no selection
+reads the pairs again: at N = 1000 a projection took 0.74x / 0.62x the time at phi 0.6 / 0.3, the
+velocity the same (paired medians, benchmarks/near_field_cost.py's frames). The
 per-pair displacements (`with_displacements`, the contact forces) come from the same sweeps, placed
 back at the slots of the full list. Inside, the sweeps hold the positions as columns (3, N) and the
 list slot-major, (K, N) = idx.T, so that their sums over a sphere's slots vectorise
@@ -66,6 +70,10 @@ from dipjax.scene import Scene
 DRAG = 6.0 * jnp.pi
 CANDIDATES = 16
 CANDIDATE_MARGIN = 0.1
+#: Candidates taken before a step (closer than TOUCH_REACH there, mobility.NearPairs.touching) hold
+#: every pair that can touch after it while no sphere moved CANDIDATE_MOVE or more in it.
+CANDIDATE_MOVE = 0.05
+TOUCH_REACH = 2.0 + CANDIDATE_MARGIN + 2.0 * CANDIDATE_MOVE
 AUTODIFF_MODES = ("reverse", "forward")
 #: Default sweep cap: dense runs (phi = 0.64) take up to ~200 sweeps (module notes); the reverse-mode
 #: buffers are max_sweeps long.
@@ -110,7 +118,7 @@ def max_overlap(positions, idx, scene: Scene):
 
 
 def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SWEEPS, with_displacements=False,
-            autodiff="reverse", candidates=None):
+            autodiff="reverse", candidates=None, touching=None):
     """Move overlapping spheres back to contact (and inside the walls).
 
     positions (N, 3) unwrapped; idx the scene's Dense neighbour indices (N, M), M may be 0;
@@ -121,12 +129,18 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     that can touch whenever `usable` (integrate.step: the near field's pairs closer than 4 before
     the move, usable when no sphere moved 0.95 and none was left out); the candidate selection
     then reads K slots instead of M. Not with `with_displacements` (its slots are those of idx).
+    touching: (close (N, min(CANDIDATES, M)), usable () bool), with `candidates`: the candidates
+    themselves, already selected (in the order of idx), used without a selection whenever `usable`
+    (integrate.step: the near field's pairs closer than TOUCH_REACH before the move, usable when no
+    sphere moved CANDIDATE_MOVE and none was left out); else the selection from `candidates` runs.
     Returns (new positions (N, 3), ContactInfo); with `with_displacements`, (positions, the total
     displacement (N, M, 3) of each sphere a caused by each listed neighbour b (for the contact
     forces), ContactInfo).
     """
     if autodiff not in AUTODIFF_MODES:
         raise ValueError(f"autodiff={autodiff!r} is not allowed: choose one of {AUTODIFF_MODES}")
+    if touching is not None and candidates is None:
+        raise ValueError("touching needs candidates: they are its fallback")
     if candidates is not None and with_displacements:
         raise ValueError("candidates and with_displacements cannot be combined: the displacements are "
                          "placed at the slots of idx")
@@ -157,7 +171,16 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
             near, close, overflow = select(idx)
         else:
             sub, usable = candidates
-            close, overflow = batching.member_cond(~usable, lambda: select(idx)[1:], lambda: select(sub)[1:])
+
+            def selected():
+                return batching.member_cond(~usable, lambda: select(idx)[1:], lambda: select(sub)[1:])
+
+            if touching is None:
+                close, overflow = selected()
+            else:
+                ready, ready_usable = touching
+                close, overflow = batching.member_cond(~ready_usable, selected,
+                                                       lambda: (ready, jnp.zeros((), bool)))
 
         def on_candidates():
             x, acc, sweeps, converged = on(close)

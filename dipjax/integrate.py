@@ -126,20 +126,25 @@ def step(state: State, scene: Scene, *, autodiff: str = "reverse"):
     increment = jnp.where(state.step == 0, u, 1.5 * u - 0.5 * state.velocity)
     moved = state.positions + scene.dt * increment
     x, info = contact.project(moved, nbrs.idx, scene, autodiff=autodiff,
-                              candidates=contact_candidates(pairs, moved - state.positions))
+                              **contact_candidates(pairs, moved - state.positions))
     return State(x, u, nbrs, state.step + 1, state.key), u, info
 
 
 def contact_candidates(pairs, move):
-    """contact.project's candidates from the near field's pairs (mobility.NearPairs or None: the near
-    list) before a move (N, 3): a pair touching (closer than 2 + CANDIDATE_MARGIN) after the move was
-    closer than 4 before it unless a sphere moved (4 - 2 - margin) / 2 or more, so the pairs suffice
-    when none did and none was left out of them. None without a near field."""
+    """contact.project's candidates from the near field's pairs (mobility.NearPairs or None) before a
+    move (N, 3), as keyword arguments: candidates, the near list (a pair touching, closer than 2 +
+    CANDIDATE_MARGIN, after the move was closer than 4 before it unless a sphere moved (4 - 2 -
+    margin) / 2 or more, so the pairs suffice when none did and none was left out of them), and
+    touching, the pairs closer than contact.TOUCH_REACH before it (enough while no sphere moved
+    contact.CANDIDATE_MOVE). {} without a near field."""
     if pairs is None:
-        return None
+        return {}
+    largest = jnp.max(neighbors.squared_norm(move))
     reach = 0.5 * (NEAR_FIELD_CUTOFF - CONTACT - contact.CANDIDATE_MARGIN)
-    moved_far = jnp.max(neighbors.squared_norm(move)) >= reach**2
-    return pairs.idx, pairs.complete & ~moved_far
+    out = dict(candidates=(pairs.idx, pairs.complete & (largest < reach**2)))
+    if pairs.touching is not None:
+        out["touching"] = (pairs.touching, pairs.all_touching & (largest < contact.CANDIDATE_MOVE**2))
+    return out
 
 
 def rollout(state: State, scene: Scene, n_steps: int, *, autodiff: str = "reverse", checkpoint: bool = True):

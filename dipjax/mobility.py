@@ -7,6 +7,8 @@
   (nearfield.pair_correction), skipped entirely when scene.near_field is False. It is a
   short-range term: with walls it never acts across a wall. Its pairs come from the near list kept
   with the neighbour list (integrate.step) or, given only the list, from a search of its rows.
+  Over the near list it also hands on the pairs closer than contact.TOUCH_REACH, the step's contact
+  candidates (NearPairs.touching).
 
 Every pair term is odd in R_ab, so the mean velocity is zero to round-off.
 """
@@ -18,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dipjax import batching, ewald, nearfield, neighbors
+from dipjax import batching, contact, ewald, nearfield, neighbors
 from dipjax.scene import NEAR_FIELD_CUTOFF, Scene
 
 
@@ -26,9 +28,15 @@ class NearPairs(NamedTuple):
     """Pairs that hold every listed pair closer than NEAR_FIELD_CUTOFF at the positions of a velocity
     evaluation (and maybe farther ones): idx (N, W) Dense indices (N marks an empty slot), complete
     () bool: False when some row had more such pairs than W (then idx misses some, and only the full
-    list is safe). Built per evaluation (`_near_field`) or kept with the neighbour list (`near_list`)."""
+    list is safe). Built per evaluation (`_near_field`) or kept with the neighbour list (`near_list`).
+    An evaluation over the near list also keeps touching (N, min(contact.CANDIDATES, M)): the pairs
+    of idx closer than contact.TOUCH_REACH, in idx's order (the contact candidates of the step, taken
+    from the separations the near field computes anyway), and all_touching () bool: none was left out
+    (idx complete and no row had more); None elsewhere."""
     idx: jax.Array
     complete: jax.Array
+    touching: jax.Array | None = None
+    all_touching: jax.Array | None = None
 
 
 def near_list(nbrs) -> NearPairs | None:
@@ -53,9 +61,11 @@ def _near_field(positions, idx, scene: Scene, near: NearPairs | None = None):
     neighbors.map_row_blocks' rows.
     """
     if near is not None:
-        u = neighbors.map_row_blocks(lambda rows, rows_idx: _summed(positions, rows, rows_idx, scene),
-                                     positions, near.idx)
-        return u, near  # incomplete only when the list overflowed: then every pair sum is flagged invalid
+        width = min(contact.CANDIDATES, idx.shape[1])
+        u, touching, overflow = neighbors.map_row_blocks(
+            lambda rows, rows_idx: _summed_and_touching(positions, rows, rows_idx, scene, width), positions, near.idx)
+        # incomplete only when the list overflowed: then every pair sum is flagged invalid
+        return u, NearPairs(near.idx, near.complete, touching, near.complete & ~jnp.any(overflow))
     u, compact, overflow = neighbors.map_row_blocks(
         lambda rows, rows_idx: _near_field_rows(positions, rows, rows_idx, scene), positions, idx)
     return u, NearPairs(compact, ~jnp.any(overflow))
@@ -75,9 +85,23 @@ def _components(positions, rows, idx, scene: Scene):
 def _summed(positions, rows, idx, scene: Scene):
     """Near-field velocity (b, 3) of the spheres at rows (b, 3) from the pairs of idx (b, M) closer
     than 4."""
-    (X, Y, Z), valid = _components(positions, rows, idx, scene)
+    return _velocity_of_pairs(_components(positions, rows, idx, scene), scene)
+
+
+def _velocity_of_pairs(components, scene: Scene):
+    """The near-field velocity (b, 3) from pair separations ((X, Y, Z), valid), each (b, M)."""
+    (X, Y, Z), valid = components
     u = nearfield.pair_correction_components(X, Y, Z, scene.field, scene.dep, scene.icep, scene.tol, valid)
     return jnp.stack([jnp.sum(c, axis=1) for c in u], axis=-1)
+
+
+def _summed_and_touching(positions, rows, idx, scene: Scene, width: int):
+    """_summed, and from the same separations the pairs of idx (b, M) closer than contact.TOUCH_REACH
+    packed into `width` slots (b, width), with the overflow flag (b,) (the same in every row)."""
+    (X, Y, Z), valid = components = _components(positions, rows, idx, scene)
+    close = valid & (X * X + Y * Y + Z * Z < contact.TOUCH_REACH**2)
+    touching, overflow = neighbors.compact(idx, close, width, positions.shape[0])
+    return _velocity_of_pairs(components, scene), touching, jnp.broadcast_to(overflow, (idx.shape[0],))
 
 
 def _near_field_rows(positions, rows, idx, scene: Scene):

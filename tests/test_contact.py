@@ -224,3 +224,23 @@ def test_step_takes_its_contact_candidates_from_the_near_field_pairs(walls):
     np.testing.assert_array_equal(np.asarray(ignored), np.asarray(expected))
     with pytest.raises(ValueError, match="with_displacements"):
         contact.project(moved, nbrs.idx, scene, candidates=(pairs.idx, jnp.asarray(True)), with_displacements=True)
+    # the step's candidates proper: the near field's pairs closer than TOUCH_REACH before the move, in
+    # the near list's order (every such pair, checked row by row against the separations here)
+    assert bool(pairs.all_touching) and pairs.touching.shape == (x.shape[0], contact.CANDIDATES)
+    (Rx, Ry, Rz), valid = neighbors.pair_components(state.positions, pairs.idx, scene.box)
+    if walls:
+        Rz = state.positions[jnp.minimum(pairs.idx, x.shape[0] - 1), 2] - state.positions[:, None, 2]
+    reach = np.asarray(valid & (Rx * Rx + Ry * Ry + Rz * Rz < contact.TOUCH_REACH**2))
+    for row in range(x.shape[0]):
+        want = np.asarray(pairs.idx[row])[reach[row]]
+        got = np.asarray(pairs.touching[row])
+        assert np.array_equal(got[: len(want)], want) and np.all(got[len(want):] == x.shape[0]), row
+    both = dict(candidates=(pairs.idx, jnp.asarray(True)))
+    (Tx, Ty, Tz), _ = neighbors.pair_components(moved, pairs.touching, scene.box)
+    broken_touching = jnp.where(Tx * Tx + Ty * Ty + Tz * Tz < 4.0, x.shape[0], pairs.touching)  # overlaps dropped
+    broken, _ = contact.project(moved, nbrs.idx, scene, touching=(broken_touching, jnp.asarray(True)), **both)
+    assert float(jnp.max(jnp.abs(broken - expected))) > 1e-4
+    ignored, _ = contact.project(moved, nbrs.idx, scene, touching=(broken_touching, jnp.asarray(False)), **both)
+    np.testing.assert_array_equal(np.asarray(ignored), np.asarray(expected))
+    with pytest.raises(ValueError, match="touching needs candidates"):
+        contact.project(moved, nbrs.idx, scene, touching=(pairs.touching, jnp.asarray(True)))
