@@ -54,6 +54,35 @@ def test_switches_remove_their_cost():
     assert "fft" not in str(jaxpr) and "erfc" not in str(jaxpr)  # no mesh, no real-space kernel
 
 
+def test_health_overlap_reads_the_near_list_only_where_it_holds_every_overlap():
+    """integrate.deepest_overlap (a run's per-step health check) equals contact.max_overlap over the
+    whole list where it reads the near list; and it does read it there, and the whole list where the
+    step moved a sphere 1 or more or the list overflowed: a near list with the overlapping pair
+    removed then gives a shallower overlap only in the first case."""
+    import dataclasses
+
+    scene = Scene.from_phi(200, 0.45, tol=1e-4, near_field=True)
+    x = jnp.asarray(packing.pack(scene, seed=3))
+    state = integrate.init_state(scene, x)
+    n = x.shape[0]
+    (Rx, Ry, Rz), valid = neighbors.pair_components(x, state.nbrs.near_idx, scene.box)
+    r = np.where(np.asarray(valid[0]), np.sqrt(np.asarray(Rx[0] ** 2 + Ry[0] ** 2 + Rz[0] ** 2)), np.inf)
+    b = int(state.nbrs.near_idx[0, np.argmin(r)])  # sphere 0's nearest neighbour
+    R = np.asarray([Rx[0, np.argmin(r)], Ry[0, np.argmin(r)], Rz[0, np.argmin(r)]])
+    overlapped = x.at[0].add(R * (1.0 - 1.9 / np.linalg.norm(R)))  # sphere 0 moved to 1.9 from b
+    state = dataclasses.replace(state, positions=overlapped)
+    whole = float(contact.max_overlap(overlapped, state.nbrs.idx, scene))
+    assert abs(whole - 0.1) < 1e-9  # the pair made here is the deepest
+    assert float(integrate.deepest_overlap(state, 0.1, scene)) == whole
+    near = state.nbrs.near_idx
+    without = jnp.where((jnp.arange(n)[:, None] == 0) & (near == b) | (jnp.arange(n)[:, None] == b) & (near == 0), n, near)
+    broken = dataclasses.replace(state, nbrs=dataclasses.replace(state.nbrs, near_idx=without))
+    assert float(integrate.deepest_overlap(broken, 0.1, scene)) < whole  # the near list was read
+    assert float(integrate.deepest_overlap(broken, 1.0, scene)) == whole  # moved too far: the whole list
+    overflowed = dataclasses.replace(broken, nbrs=dataclasses.replace(broken.nbrs, error=jnp.asarray(1, jnp.uint8)))
+    assert float(integrate.deepest_overlap(overflowed, 0.1, scene)) == whole
+
+
 def test_contact_projection_resolves_cluster():
     scene = Scene.from_phi(200, 0.55, tol=1e-3)
     x = packing.pack(scene, seed=2)
@@ -78,7 +107,6 @@ def test_walls_keep_spheres_inside():
 
 def test_time_step_converges_at_second_order():
     """10 well separated spheres over t = 1: error(dt) against a dt/8 reference falls ~4x per halving."""
-    rng = np.random.default_rng(4)
     L = 24.0
     x = packing.random_packing(10, (L, L, L), seed=7)
     finals = {}
@@ -169,7 +197,6 @@ def test_dense_suspension_keeps_overlaps_below_1e6():
     scene = Scene.from_phi(300, 0.6, tol=1e-3, dt=0.005)
     x = packing.pack(scene, seed=0)
     traj = dipjax.simulate(scene, x, 2000, save_every=100)
-    idx = _idx(scene, traj.positions[-1])
     worst = max(float(contact.max_overlap(jnp.asarray(p), _idx(scene, p), scene)) for p in traj.positions[-5:])
     assert worst < 1e-6
 
