@@ -26,7 +26,7 @@ from dipjax import ewald, hostmemory, neighbors  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import memory  # noqa: E402
-from environment import describe, interleaved_times, paired_median, write_json  # noqa: E402
+from environment import describe, interleaved_times, paired_median, patched, write_json  # noqa: E402
 
 #: "rows" stands for 2048 rows of the real-space list (the blocks used before).
 SLOTS = ("rows", 2**15, 2**16, 2**17)
@@ -44,14 +44,10 @@ def _cases(width):
 def _traced(cases, fn, args):
     """{'slots/spheres': (compiled fn, args)}, each traced with its block sizes (read when tracing)."""
     programs = {}
-    saved = neighbors.PAIR_BLOCK_SLOTS_CPU, ewald.STENCIL_BLOCK_CPU
-    try:
-        for slots, spheres in cases:
-            neighbors.PAIR_BLOCK_SLOTS_CPU, ewald.STENCIL_BLOCK_CPU = slots, spheres
+    for slots, spheres in cases:
+        with patched(neighbors, "PAIR_BLOCK_SLOTS_CPU", slots), patched(ewald, "STENCIL_BLOCK_CPU", spheres):
             # a new function object each time: jax caches traces by function, not by these constants
             programs[f"{slots}/{spheres}"] = (jax.jit(lambda *a: fn(*a)).lower(*args).compile(), args)
-    finally:
-        neighbors.PAIR_BLOCK_SLOTS_CPU, ewald.STENCIL_BLOCK_CPU = saved
     return programs
 
 

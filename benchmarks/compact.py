@@ -29,19 +29,15 @@ HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import memory  # noqa: E402
 import near_field_cost  # noqa: E402
-from environment import describe, interleaved_times, module_at_commit, paired_median, write_json  # noqa: E402
+from environment import describe, interleaved_times, module_at_commit, paired_median, patched, write_json  # noqa: E402
 
 REPEATS, ROUNDS = 30, 9
 
 
 def _traced(fn, args, compact):
     """fn jitted and compiled with neighbors.compact set to `compact` while tracing."""
-    saved = neighbors.compact
-    neighbors.compact = compact
-    try:
+    with patched(neighbors, "compact", compact):
         return jax.jit(lambda *a: fn(*a)).lower(*args).compile()
-    finally:
-        neighbors.compact = saved
 
 
 def _compare(name, fn, args, compacts, rounds):
@@ -88,15 +84,11 @@ def main():
     L = (n * 4 / 3 * math.pi / phi) ** (1 / 3)
     scene = Scene.create(n, (L, L, L), tol=1e-4, near_field=True)
     state = integrate.init_state(scene, packing.random_packing(n, (L, L, L), seed=0))
-    saved = neighbors.compact
     projections = {}
     for key, c in compacts.items():
-        neighbors.compact = c
-        try:  # _projection_programs traces and compiles its programs on the call
+        with patched(neighbors, "compact", c):  # _projection_programs traces and compiles on the call
             program = near_field_cost._projection_programs(scene, state)["contact"][0]
-            projections[key] = (lambda program=program: program(None), ())
-        finally:
-            neighbors.compact = saved
+        projections[key] = (lambda program=program: program(None), ())
     width, near_width = state.nbrs.idx.shape[1], state.nbrs.near_idx.shape[1]
     times = interleaved_times(projections, ROUNDS)
     result["calls"]["contact_projection_phi06"] = dict(

@@ -1,4 +1,5 @@
 """What every benchmark records with its figures: device, dtype, jax version and machine load."""
+import contextlib
 import functools
 import importlib.util
 import json
@@ -121,6 +122,19 @@ def write_json(path, result, indent=1):
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
         json.dump(result, f, indent=indent)
+
+
+@contextlib.contextmanager
+def patched(module, name, value):
+    """module.name set to `value` inside the block, restored after it (also on an error): a program
+    traced inside sees the replacement. jax caches traces by function object, not by the attributes
+    a trace reads, so trace a new function object inside (e.g. `jax.jit(lambda *a: f(*a))`)."""
+    original = getattr(module, name)
+    setattr(module, name, value)
+    try:
+        yield
+    finally:
+        setattr(module, name, original)
 
 
 def module_at_commit(relative_path, commit):

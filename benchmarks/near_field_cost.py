@@ -33,7 +33,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from dipjax import Scene, contact, integrate, mobility, nearfield, packing  # noqa: E402
-from environment import describe, interleaved_times, module_at_commit, paired_median, under_both_malloc_settings  # noqa: E402
+from environment import (describe, interleaved_times, module_at_commit, paired_median, patched,  # noqa: E402
+                         under_both_malloc_settings)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, STEPS, REPEATS, NEAR_REPEATS = 1000, 20, 12, 50
@@ -138,13 +139,9 @@ def _near_field_alone(module, scene, state):
 def _traced_with(module, name, replacement, scene, state):
     """The jitted near-field rollout traced (and compiled, on this call) while module.name is
     `replacement`; the patch is undone before returning."""
-    original = getattr(module, name)
-    setattr(module, name, replacement)
-    try:
+    with patched(module, name, replacement):
         run = jax.jit(lambda s: integrate.rollout(s, scene, STEPS))
         jax.block_until_ready(run(state))
-    finally:
-        setattr(module, name, original)
     return run
 
 

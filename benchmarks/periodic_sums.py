@@ -42,8 +42,8 @@ def main():
         return tuple(ewald.ewald_sum(x, idx, box, c.xi, field, c.r_cut, c.grid, c.order, *k)
                      for c, k in zip(choices, ((1.0, 0.0), (0.0, 1.0))))
 
-    mesh = jnp.asarray(np.random.default_rng(0).random((64, 64, 64)))
-    round_trip = jax.jit(lambda m: jnp.fft.irfftn(jnp.fft.rfftn(m), s=m.shape))  # environment.fft_round_trip_seconds
+    from environment import fft_round_trip_program
+    round_trip, mesh = fft_round_trip_program()
     flip = [0]
 
     def new_positions():

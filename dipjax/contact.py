@@ -109,6 +109,12 @@ def _wall_push(columns, box, walls: bool):
     return jnp.zeros_like(columns).at[2].set(jnp.clip(z, 1.0, box[2] - 1.0) - z)
 
 
+def candidate_width(list_width: int) -> int:
+    """Slots a row of the candidate lists has for a list of list_width slots: CANDIDATES, at most the
+    list's (the selection's and mobility.NearPairs.touching's, which must agree)."""
+    return min(CANDIDATES, list_width)
+
+
 def max_overlap(positions, idx, scene: Scene):
     """Deepest sphere-sphere or sphere-wall overlap (lengths a), a scalar >= 0."""
     columns = positions.T
@@ -129,7 +135,7 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     that can touch whenever `usable` (integrate.step: the near field's pairs closer than 4 before
     the move, usable when no sphere moved 0.95 and none was left out); the candidate selection
     then reads K slots instead of M. Not with `with_displacements` (its slots are those of idx).
-    touching: (close (N, min(CANDIDATES, M)), usable () bool), with `candidates`: the candidates
+    touching: (close (N, candidate_width(M)), usable () bool), with `candidates`: the candidates
     themselves, already selected (in the order of idx), used without a selection whenever `usable`
     (integrate.step: the near field's pairs closer than TOUCH_REACH before the move, usable when no
     sphere moved CANDIDATE_MOVE and none was left out); else the selection from `candidates` runs.
@@ -160,7 +166,7 @@ def project(positions, idx, scene: Scene, *, overlap_tol=None, max_sweeps=MAX_SW
     if idx.shape[1] == 0:  # no pairs at all
         x, acc, sweeps, converged = full()
     else:
-        width = min(CANDIDATES, idx.shape[1])
+        width = candidate_width(idx.shape[1])
 
         def select(source):
             (Rx, Ry, Rz), valid = neighbors.pair_components(positions, source, scene.box)

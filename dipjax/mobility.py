@@ -29,7 +29,7 @@ class NearPairs(NamedTuple):
     evaluation (and maybe farther ones): idx (N, W) Dense indices (N marks an empty slot), complete
     () bool: False when some row had more such pairs than W (then idx misses some, and only the full
     list is safe). Built per evaluation (`_near_field`) or kept with the neighbour list (`near_list`).
-    An evaluation over the near list also keeps touching (N, min(contact.CANDIDATES, M)): the pairs
+    An evaluation over the near list also keeps touching (N, contact.candidate_width(M)): the pairs
     of idx closer than contact.TOUCH_REACH, in idx's order (the contact candidates of the step, taken
     from the separations the near field computes anyway), and all_touching () bool: none was left out
     (idx complete and no row had more); None elsewhere."""
@@ -61,7 +61,7 @@ def _near_field(positions, idx, scene: Scene, near: NearPairs | None = None):
     neighbors.map_row_blocks' rows.
     """
     if near is not None:
-        width = min(contact.CANDIDATES, idx.shape[1])
+        width = contact.candidate_width(idx.shape[1])
         u, touching, overflow = neighbors.map_row_blocks(
             lambda rows, rows_idx: _summed_and_touching(positions, rows, rows_idx, scene, width), positions, near.idx)
         # incomplete only when the list overflowed: then every pair sum is flagged invalid
