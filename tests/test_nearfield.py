@@ -78,8 +78,8 @@ def test_interpolation_matches_fresh_solves_between_nodes(target):
     for mech in nf.MECHANISMS:
         got = np.array([float(f) for f in nf.pair_functions(jnp.array(R), mech)])
         ref = np.array(fresh[mech])
-        # the brief's accuracy target, relative to the mechanism's largest function at this R
-        assert np.max(np.abs(got - ref)) < 1e-6 * np.max(np.abs(ref)), (R, mech, got - ref)
+        # issue 14's target, 1e-8 relative to each function (measured <= 7.4e-10 from R = 2.005 on)
+        np.testing.assert_allclose(got, ref, rtol=1e-8, atol=0, err_msg=f"R = {R}, {mech}")
 
 
 @pytest.mark.slow
@@ -90,7 +90,8 @@ def test_interpolation_near_contact_between_nodes():
         for mech in nf.MECHANISMS:
             got = np.array([float(f) for f in nf.pair_functions(jnp.array(R), mech)])
             ref = np.array(fresh[mech])
-            assert np.max(np.abs(got - ref)) < 1e-6 * np.max(np.abs(ref)), (R, mech, got - ref)
+            # 1e-8 of each function: the first node gaps above R_MIN = 2.001 measure <= 6.9e-9
+            np.testing.assert_allclose(got, ref, rtol=1e-8, atol=0, err_msg=f"R = {R}, {mech}")
 
 
 def test_exact_at_nodes_and_documented_extrapolation():
