@@ -95,9 +95,9 @@ def measure(n, positions, rounds, check):
         scenes[dtype] = (scene, x, nbrs)
         programs[f"{dtype} call"] = (one_call(scene), (x, nbrs))
         programs[f"{dtype} scan"] = (in_scan(scene), (x, nbrs))
-    compile_start = time.perf_counter()
-    times = interleaved_times(programs, rounds)
-    wall = time.perf_counter() - compile_start
+    start = time.perf_counter()
+    times = interleaved_times(programs, rounds)  # compiles each program at its warm-up call
+    wall = time.perf_counter() - start
     rows = []
     for dtype, tol in CONTRACTS:
         scene, x, nbrs = scenes[dtype]

@@ -12,7 +12,7 @@ def bench():
 
 def test_relative_rms_is_the_rms_of_the_difference_over_the_rms_of_the_reference(bench):
     """A reference scaled by 1 + eps on every sphere differs by exactly eps (relative RMS); a
-    difference on one sphere of m counts as sqrt(|d|^2 / sum |ref|^2), written out here."""
+    change d on one sphere alone gives sqrt(|d|^2 / sum of |ref|^2 over the spheres)."""
     rng = np.random.default_rng(0)
     reference = rng.normal(size=(50, 3))
     assert bench.relative_rms(reference * (1 + 3e-5), reference) == pytest.approx(3e-5, rel=1e-9)
