@@ -137,6 +137,17 @@ def patched(module, name, value):
         setattr(module, name, original)
 
 
+def commit_available(commit):
+    """Whether git can read `commit` in this checkout. The cases that time earlier code need the
+    repository's history, which a copy of the working tree (a lent device machine) does not have."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        done = subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=root, capture_output=True)
+    except OSError:  # no git on this machine
+        return False
+    return done.returncode == 0
+
+
 def module_at_commit(relative_path, commit):
     """A dipjax source file as it was at a git commit (e.g. "dipjax/contact.py"), loaded as a separate
     module, so that a benchmark can time the previous code beside the current one in one process."""

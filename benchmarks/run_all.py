@@ -24,7 +24,7 @@ SUITE = [
     ("near_field_cost.py", [], []),
     ("near_list.py", [], []),
     ("scaling.py", ["--n", "1000", "10000", "--rounds", "4"], []),
-    ("throughput.py", ["--n", "1000", "10000", "--rounds", "2"], []),
+    ("throughput.py", ["--rounds", "2"], []),
     ("analytic_differentiation.py", [], []),
     ("accuracy_unusual.py", [], []),
     ("step.py", ["--quick"], []),

@@ -14,7 +14,8 @@ cannot be undone in a process, hence phases rather than interleaving; each phase
 FFT yardstick (best of 3 calls at the start of every round, compiled once: until 2026-12-25 it was
 compiled anew in every round, just before the first case). Each case's ratio to the yardstick is
 given from the best times and as the median over rounds of the ratio to that round's yardstick.
-Writes benchmarks/results/spme_levers.json.
+Without the repository's history (a copy of the working tree, as a lent device machine gets) the
+earlier-code cases are skipped and the JSON says so. Writes benchmarks/results/spme_levers.json.
 """
 import json
 import pathlib
@@ -26,8 +27,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 from dipjax import Scene, ewald, neighbors, packing  # noqa: E402
-from environment import (describe, fft_round_trip_seconds, module_at_commit, paired_median,  # noqa: E402
-                         under_both_malloc_settings)
+from environment import (commit_available, describe, fft_round_trip_seconds, module_at_commit,  # noqa: E402
+                         paired_median, under_both_malloc_settings)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 N, L, TOL, REPEATS, INSCAN = 1000, 20.0, 1e-4, 30, 20
@@ -43,6 +44,10 @@ ERFC = "d446aaa"
 TUNER = "d6551f8"
 IN_SCAN = "float64 mesh, in a scan (per evaluation)"
 TUNED_THEN = f"float64 mesh, parameters tuned by {TUNER}"
+PER_POINT = f"float64 mesh, per-point stencil ({BEFORE})"
+#: The commits the earlier-code cases load: without the repository's history (a copy of the working
+#: tree on a lent device) those cases are skipped, and the JSON says so.
+HISTORY = (BEFORE, ROWS, ERFC, TUNER)
 
 
 def _with_tensors_of(commit):
@@ -80,18 +85,17 @@ def _programs(scene, x):
             return (x + 1e-9 * u, nbrs), None  # a new configuration each step: nothing is loop-invariant
         return jax.lax.scan(body, (pos, nbrs), None, length=INSCAN)[0]
 
+    cases = {"float64 mesh": jax.jit(one), "float32 mesh": jax.jit(velocity_of(jnp.float32)), IN_SCAN: in_scan}
+    if not all(commit_available(c) for c in HISTORY):
+        return cases
     then = scene_tuned_then()
     nbrs_then = neighbors.neighbor_fn(then).allocate(x)
     tuned_then = jax.jit(velocity_of(jnp.float64, scene=then))
-
-    return {"float64 mesh": jax.jit(one), "float32 mesh": jax.jit(velocity_of(jnp.float32)),
-            TUNED_THEN: lambda pos, nbrs: tuned_then(pos, nbrs_then),  # its own list (its r_cut)
-            f"float64 mesh, per-point stencil ({BEFORE})":
-                jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
+    return {**cases, TUNED_THEN: lambda pos, nbrs: tuned_then(pos, nbrs_then),  # its own list (its r_cut)
+            PER_POINT: jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", BEFORE))),
             f"float64 mesh, interpolation by z-rows ({ROWS})":
                 jax.jit(velocity_of(jnp.float64, module_at_commit("dipjax/ewald.py", ROWS))),
-            f"float64 mesh, jax.scipy erfc ({ERFC})": jax.jit(velocity_of(jnp.float64, _with_tensors_of(ERFC))),
-            IN_SCAN: in_scan}
+            f"float64 mesh, jax.scipy erfc ({ERFC})": jax.jit(velocity_of(jnp.float64, _with_tensors_of(ERFC)))}
 
 
 def _phase(cases, x, nbrs):
@@ -124,13 +128,15 @@ def main():
     nbrs = neighbors.neighbor_fn(scene).allocate(x)
     cases = _programs(scene, x)
     phases = under_both_malloc_settings(lambda: _phase(cases, x, nbrs))
-    u64, u32, before = (cases[k](x, nbrs)[0] for k in list(cases)[:3])
-    rel = lambda u: float(jnp.sqrt(jnp.mean((u64 - u) ** 2) / jnp.mean(u64**2)))  # noqa: E731
+    u64 = cases["float64 mesh"](x, nbrs)[0]
+    rel = lambda name: float(jnp.sqrt(jnp.mean((u64 - cases[name](x, nbrs)[0]) ** 2) / jnp.mean(u64**2)))  # noqa: E731
     temp = jax.jit(cases["float64 mesh"]).lower(x, nbrs).compile().memory_analysis()
     out = dict(environment=describe("float64 (mesh float64 or float32)"), n=N, L=L, tol=TOL, grid=scene.grid,
                order=scene.order, r_cut=scene.r_cut, xi=float(scene.xi), repeats=REPEATS, in_scan_length=INSCAN,
                temporaries_bytes_per_call=getattr(temp, "temp_size_in_bytes", None), phases=phases,
-               float32_mesh_relative_difference=rel(u32), per_point_relative_difference=rel(before),
+               float32_mesh_relative_difference=rel("float32 mesh"),
+               per_point_relative_difference=rel(PER_POINT) if PER_POINT in cases else None,
+               earlier_code_cases="timed" if PER_POINT in cases else "skipped: no git history of " + ", ".join(HISTORY),
                target_ms=5.0, target_over_fft_round_trip=3.0)
     print(json.dumps(out, indent=1))
     (ROOT / "benchmarks" / "results" / "spme_levers.json").write_text(json.dumps(out, indent=1))
