@@ -11,6 +11,8 @@ new constants, and each candidate's total measured time beside its model, so tha
 be checked. Writes benchmarks/results/cost_constants.json.
 
     python benchmarks/calibrate_costs.py [--n 1000 10000] [--rounds 5]
+
+On an accelerator N defaults to 1e4 and 1e5.
 """
 import argparse
 import functools
@@ -129,10 +131,14 @@ def model_seconds(r, c):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, nargs="+", default=[1000, 10000])
+    ap.add_argument("--n", type=int, nargs="+", default=None,
+                    help="default 1e3 and 1e4 on CPU, 1e4 and 1e5 on an accelerator (small N are dispatch-bound there)")
     ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
-    hostmemory.reuse_large_blocks()
+    accelerator = jax.default_backend() != "cpu"
+    args.n = args.n or ([10_000, 100_000] if accelerator else [1000, 10_000])
+    if not accelerator:
+        hostmemory.reuse_large_blocks()  # as the dipjax command does on CPU
     programs, units = {}, {}
     c_s, c_t = tensors.kernel_coefficients(dep=True, icep=True)  # memory.py's scenes: both mechanisms
     for n in args.n:
