@@ -15,9 +15,11 @@ tol / REFERENCE_MARGIN. The best published Stokes-Ewald figure is about 8e6 part
     python benchmarks/throughput.py [--n 10000 100000 1000000] [--rounds 5] [--check-up-to 100000]
 
 Defaults: N = 1e4, 1e5, 1e6 on an accelerator, 1e3, 1e4 on CPU. Writes
-benchmarks/results/throughput_<platform>.json.
+benchmarks/results/throughput_<platform>.json after every N, replacing its rows of that N and keeping
+the others.
 """
 import argparse
+import json
 import pathlib
 import statistics
 import sys
@@ -132,18 +134,26 @@ def main():
         ap.error("--n needs at least 2 spheres and --rounds at least 1")
     if not accelerator:
         hostmemory.reuse_large_blocks()  # as the dipjax command does on CPU
-    runs = []
+    path = HERE / "results" / f"throughput_{jax.default_backend()}.json"
     for n in sizes:
         positions = np.load(memory.positions_file(n, lattice=n > args.lattice_above))
         rows, wall = measure(n, positions, args.rounds, args.check_up_to)
         for row in rows:
             row.update(positions="jittered cubic lattice" if n > args.lattice_above else "random hard-sphere packing",
-                       seconds_of_this_n=wall)
-        runs += rows
-    out = dict(environment=describe("per row"), phi=memory.PHI, scan_length=SCAN_LENGTH, rounds=args.rounds,
-               reference_margin=REFERENCE_MARGIN, published_best="about 8e6 particle-evaluations/s at 9 digits, one H200",
-               runs=runs)
-    write_json(HERE / "results" / f"throughput_{jax.default_backend()}.json", out)
+                       seconds_of_this_n=wall, rounds=args.rounds, environment=describe(row["dtype"]),
+                       measured=time.strftime("%Y-%m-%d %H:%M"))
+        write_json(path, merged(path, rows))  # after every N: a long run keeps what it has measured
+
+
+def merged(path, rows):
+    """The results file's content with `rows` replacing its rows of the same (n, dtype): runs for
+    other N are kept (each row records its own environment and time)."""
+    old = json.loads(path.read_text()) if path.exists() else {}
+    earlier = [dict(r, environment=r.get("environment", old.get("environment"))) for r in old.get("runs", [])]
+    fresh = {(r["n"], r["dtype"]) for r in rows}
+    runs = sorted([r for r in earlier if (r["n"], r["dtype"]) not in fresh] + rows, key=lambda r: (r["n"], r["dtype"]))
+    return dict(phi=memory.PHI, scan_length=SCAN_LENGTH, reference_margin=REFERENCE_MARGIN,
+                published_best="about 8e6 particle-evaluations/s at 9 digits, one H200", runs=runs)
 
 
 if __name__ == "__main__":

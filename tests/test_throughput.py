@@ -40,3 +40,17 @@ def test_each_contract_meets_its_tolerance_and_throughput_is_n_over_the_fastest_
         rates = row["particle_evaluations_per_second"]
         assert rates["call"] == pytest.approx(n / row["call_seconds"]["best"])
         assert rates["in_scan"] == pytest.approx(n / row["in_scan_seconds_per_evaluation"]["best"])
+
+
+def test_results_keep_the_rows_of_other_sizes(bench, tmp_path):
+    """A run for some N replaces that N's rows and keeps the others, sorted by (n, dtype); rows
+    written before rows carried their own environment take the file's."""
+    path = tmp_path / "throughput_cpu.json"
+    path.write_text(bench.json.dumps({"environment": {"device": "old"}, "runs": [
+        {"n": 1000, "dtype": "float64", "rate": 1}, {"n": 10000, "dtype": "float32", "rate": 2}]}))
+    fresh = [{"n": 1000, "dtype": "float64", "rate": 3, "environment": {"device": "new"}},
+             {"n": 100, "dtype": "float32", "rate": 4, "environment": {"device": "new"}}]
+    runs = bench.merged(path, fresh)["runs"]
+    assert [(r["n"], r["dtype"], r["rate"]) for r in runs] == [(100, "float32", 4), (1000, "float64", 3),
+                                                                (10000, "float32", 2)]
+    assert [r["environment"]["device"] for r in runs] == ["new", "new", "old"]
