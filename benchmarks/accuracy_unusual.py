@@ -22,11 +22,10 @@ from ewald_reference import UNUSUAL_CASES as CASES, ewald_reference  # noqa: E40
 
 from dipjax import Scene, ewald, neighbors, tuning  # noqa: E402
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from environment import describe, relative_rms  # noqa: E402
+
 ICEP_DEP = (-9 / 8, -11 / 24 + 1 / 12)
-
-
-def rel_rms(u, ref):
-    return float(np.sqrt(np.mean((np.asarray(u) - ref) ** 2) / np.mean(ref**2)))
 
 
 def evaluate(name, tol):
@@ -39,7 +38,7 @@ def evaluate(name, tol):
         u = jax.jit(ewald.velocity)(xj, neighbors.neighbor_fn(s).allocate(xj).idx, s)
         rows.append(dict(case=name, tol=tol, stage=stage, n=int(x.shape[0]), box=list(box), walls=walls,
                          xi=float(s.xi), r_cut=s.r_cut, grid=list(s.grid), order=s.order,
-                         predicted=s.predicted_error, achieved=rel_rms(u, ref),
+                         predicted=s.predicted_error, achieved=relative_rms(u, ref),
                          rms_over_assumed=float(np.sqrt(np.mean(np.sum(ref**2, 1)))
                                                 / tuning.assumed_velocity_rms(x.shape[0], box, *ICEP_DEP))))
         print(rows[-1], flush=True)
@@ -48,7 +47,6 @@ def evaluate(name, tol):
 
 def main():
     rows = [r for name in CASES for tol in (1e-4, 1e-6) for r in evaluate(name, tol)]
-    from environment import describe
     out = dict(environment=describe("float64"), rows=rows)
     path = ROOT / "benchmarks" / "results" / "accuracy_unusual.json"
     path.write_text(json.dumps(out, indent=1))

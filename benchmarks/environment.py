@@ -124,6 +124,15 @@ def write_json(path, result, indent=1):
         json.dump(result, f, indent=indent)
 
 
+def relative_rms(u, reference):
+    """sqrt(mean |u - reference|^2) / sqrt(mean |reference|^2) over the spheres; (N, 3) arrays: the
+    relative RMS error the tolerances of dipjax's Ewald sums refer to."""
+    import numpy as np
+
+    u, reference = np.asarray(u, np.float64), np.asarray(reference, np.float64)
+    return float(np.sqrt(np.mean(np.sum((u - reference) ** 2, 1)) / np.mean(np.sum(reference**2, 1))))
+
+
 @contextlib.contextmanager
 def patched(module, name, value):
     """module.name set to `value` inside the block, restored after it (also on an error): a program

@@ -63,16 +63,17 @@ def positions_file(n, lattice):
     return path
 
 
-def velocity_inputs(n):
-    """(Scene, positions (n, 3), neighbour list) for the cached packing of n spheres at PHI, TOL."""
+def velocity_inputs(n, positions=None, tol=TOL, **scene_options):
+    """(Scene, positions (n, 3) in its dtype, neighbour list) for n spheres at PHI: by default the
+    cached packing and tol TOL; scene_options go to Scene.from_phi (dtype, near_field, ...)."""
     import jax.numpy as jnp
     import numpy as np
 
     from dipjax import integrate, neighbors
     from dipjax.scene import Scene
 
-    scene = Scene.from_phi(n, PHI, tol=TOL)
-    x = jnp.asarray(np.load(positions_file(n, lattice=False)))
+    scene = Scene.from_phi(n, PHI, tol=tol, **scene_options)
+    x = jnp.asarray(np.load(positions_file(n, lattice=False)) if positions is None else positions, scene.real_dtype)
     return scene, x, neighbors.neighbor_fn(scene).allocate(integrate.wrap(x, scene), box=scene.box)
 
 

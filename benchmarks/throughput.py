@@ -31,13 +31,12 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dipjax import ewald, hostmemory, integrate, neighbors  # noqa: E402
-from dipjax.scene import Scene  # noqa: E402
+from dipjax import ewald, hostmemory, integrate  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import memory  # noqa: E402
-from environment import describe, interleaved_times, write_json  # noqa: E402
+from environment import describe, interleaved_times, relative_rms, write_json  # noqa: E402
 
 #: (dtype, tol): the issue's two accuracy contracts.
 CONTRACTS = (("float32", 1e-4), ("float64", 1e-6))
@@ -50,9 +49,8 @@ SCAN_MOVE = 1e-6
 
 def scene_and_inputs(n, dtype, tol, positions):
     """(Scene, positions (n, 3) in its dtype wrapped into the box, its neighbour list)."""
-    scene = Scene.from_phi(n, memory.PHI, tol=tol, dtype=dtype, near_field=False)
-    x = integrate.wrap(jnp.asarray(positions, scene.real_dtype), scene)
-    return scene, x, neighbors.neighbor_fn(scene).allocate(x, box=scene.box)
+    scene, x, nbrs = memory.velocity_inputs(n, positions, tol=tol, dtype=dtype, near_field=False)
+    return scene, integrate.wrap(x, scene), nbrs
 
 
 def one_call(scene):
@@ -73,12 +71,6 @@ def in_scan(scene, length=SCAN_LENGTH):
         return (x + jnp.asarray(SCAN_MOVE, x.dtype) * u, nbrs), None
 
     return jax.jit(lambda x, nbrs: jax.lax.scan(body, (x, nbrs), None, length=length)[0])
-
-
-def relative_rms(u, reference):
-    """sqrt(mean |u - reference|^2) / sqrt(mean |reference|^2) over the spheres; (N, 3) arrays."""
-    u, reference = np.asarray(u, np.float64), np.asarray(reference, np.float64)
-    return float(np.sqrt(np.mean(np.sum((u - reference) ** 2, 1)) / np.mean(np.sum(reference**2, 1))))
 
 
 def achieved_error(x64, dtype, tol, u):
